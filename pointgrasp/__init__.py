@@ -1,0 +1,27 @@
+"""pointgrasp: see, reach and grasp with a low-cost arm and an RGB-D camera.
+
+The perception API::
+
+    import pointgrasp
+    from drivers import DatasetCamera
+
+    camera = DatasetCamera("data/sample")
+    scene = pointgrasp.perceive(camera.load(camera.ids[0]))
+    for obj in scene.objects:
+        print(obj.box.center, obj.grasp.width)
+"""
+
+from pointgrasp.errors import NoDepthError, NoPlaneError, PerceptionError, PointgraspError
+from pointgrasp.grasp import Box, Grasp, GraspParams
+from pointgrasp.objects import ObjectParams
+from pointgrasp.patches import PatchParams
+from pointgrasp.plane import Plane, segment_plane
+from pointgrasp.scene import DetectedObject, PerceptionParams, Scene, perceive
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Box", "DetectedObject", "Grasp", "GraspParams", "NoDepthError", "NoPlaneError",
+    "ObjectParams", "PatchParams", "PerceptionError", "PerceptionParams", "Plane",
+    "PointgraspError", "Scene", "perceive", "segment_plane",
+]

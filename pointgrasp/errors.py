@@ -1,0 +1,17 @@
+"""Typed errors of the perception and control layers."""
+
+
+class PointgraspError(Exception):
+    """Base class of every error raised by :mod:`pointgrasp`."""
+
+
+class PerceptionError(PointgraspError):
+    """A frame could not be interpreted."""
+
+
+class NoDepthError(PerceptionError):
+    """The frame has (almost) no valid depth inside the working range."""
+
+
+class NoPlaneError(PerceptionError):
+    """No supporting plane was found in the frame."""

@@ -1,0 +1,277 @@
+"""Aggregation of planar patches into convex objects (paper 002, section 4).
+
+Two patches may belong to one object only if neither has points more than
+``convex_tolerance`` in front of the other's plane; a patch joins an object
+only if that holds against every patch already in it. Since the normals point
+toward the camera, "in front" is the outside of a convex body: two touching
+objects whose union is not convex come out separate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import ConvexHull, QhullError
+
+from pointgrasp.geometry import plane_basis
+from pointgrasp.patches import Patches, _shifted
+from pointgrasp.plane import Plane
+
+
+@dataclass(frozen=True)
+class ObjectParams:
+    """Aggregation parameters (m, grid pixels)."""
+
+    convex_tolerance: float = 0.008
+    max_front_fraction: float = 0.03
+    adjacency_radius: int = 2
+    attach_reach: int = 4
+    min_object_points: int = 60
+    min_extent: float = 0.015
+
+
+def adjacent_pairs(points: np.ndarray, patches: Patches, radius: int) -> set[tuple[int, int]]:
+    """Pairs (i, j), i < j, of patches that touch in the image and in depth.
+
+    Patches touch when pixels of both lie within ``radius`` grid pixels along
+    a row, column or diagonal with a depth difference below the jump
+    tolerance times the pixel distance.
+    """
+    labels, z = patches.labels, points[..., 2]
+    count = len(patches)
+    keys = []
+    for k in range(1, radius + 1):
+        for dy, dx in ((0, k), (k, 0), (k, k), (k, -k)):
+            other = _shifted(labels, dy, dx, -1)
+            touch = (labels >= 0) & (other >= 0) & (labels != other)
+            touch &= np.abs(_shifted(z, dy, dx, 0) - z) < patches.jump_tolerance * k
+            a, b = labels[touch].astype(np.int64), other[touch].astype(np.int64)
+            keys.append(np.minimum(a, b) * count + np.maximum(a, b))
+    unique = np.unique(np.concatenate(keys)) if keys else np.empty(0, np.int64)
+    return {(int(key // count), int(key % count)) for key in unique}
+
+
+def convex_compatibility(points: np.ndarray, patches: Patches, pairs: set[tuple[int, int]],
+                         tolerance: float, max_fraction: float) -> np.ndarray:
+    """Pairwise convexity test of patches that may end up in one object.
+
+    Patches i and j are compatible when at most ``max_fraction`` of j's
+    points lie more than ``tolerance`` in front of (on the camera side of)
+    i's plane, and vice versa. Only patches connected through ``pairs`` can
+    meet in an object, so only those are tested.
+
+    Parameters
+    ----------
+    points : ndarray, shape (h, w, 3)
+        Points of the patches' window.
+    patches : Patches
+    pairs : set of (int, int)
+        Adjacent patches.
+
+    Returns
+    -------
+    ndarray, shape (P, P), bool
+        Symmetric; False for pairs in different adjacency components.
+    """
+    count = len(patches)
+    compatible = np.zeros((count, count), bool)
+    if not pairs:
+        return compatible
+    edges = np.array(sorted(pairs))
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(count, count))
+    _, component = connected_components(graph, directed=False)
+    labels = patches.labels
+    ys, xs = np.nonzero(labels >= 0)
+    lab = labels[ys, xs]
+    order = np.argsort(lab, kind="stable")
+    lab, p = lab[order], points[ys[order], xs[order]]
+    starts = np.searchsorted(lab, np.arange(count + 1))
+    sizes = np.bincount(component, minlength=count)
+    for c in np.nonzero(sizes >= 2)[0]:
+        members = np.nonzero(component == c)[0]
+        rows = np.concatenate([np.arange(starts[m], starts[m + 1]) for m in members])
+        distances = p[rows] @ patches.normal[members].T.astype(np.float32) + \
+            patches.offset[members].astype(np.float32)
+        segment_starts = np.searchsorted(rows, starts[members])
+        # in_front[j, i]: points of member j in front of member i's plane.
+        in_front = np.add.reduceat((distances > tolerance).view(np.uint8), segment_starts,
+                                   axis=0, dtype=np.int32)
+        ok = in_front <= max_fraction * patches.count[members][:, None]
+        compatible[np.ix_(members, members)] = ok & ok.T
+    return compatible
+
+
+def aggregate(pairs: set[tuple[int, int]], compatible: np.ndarray,
+              order: np.ndarray) -> list[list[int]]:
+    """Greedy convex aggregation.
+
+    Parameters
+    ----------
+    pairs : set of (int, int)
+        Adjacent patches.
+    compatible : ndarray, shape (P, P), bool
+        Symmetric pairwise convexity test.
+    order : ndarray, shape (P,)
+        Patch indices, most important (largest) first; each unassigned one seeds an object.
+
+    Returns
+    -------
+    list of list of int
+        Patch indices of each object.
+    """
+    neighbours: dict[int, set[int]] = {}
+    for i, j in pairs:
+        neighbours.setdefault(i, set()).add(j)
+        neighbours.setdefault(j, set()).add(i)
+    rank = np.empty(len(order), np.int64)
+    rank[order] = np.arange(len(order))
+    assigned = np.zeros(len(order), bool)
+    objects = []
+    for seed in order:
+        if assigned[seed]:
+            continue
+        members = [int(seed)]
+        assigned[seed] = True
+        frontier = sorted(neighbours.get(int(seed), ()), key=rank.__getitem__)
+        while frontier:
+            candidate = frontier.pop(0)
+            if assigned[candidate] or not all(compatible[candidate, m] for m in members):
+                continue
+            members.append(candidate)
+            assigned[candidate] = True
+            frontier.extend(k for k in neighbours.get(candidate, ()) if not assigned[k])
+        objects.append(members)
+    return objects
+
+
+def table_outline(points: np.ndarray, plane: Plane, rng: np.random.Generator,
+                  sample: int = 400) -> np.ndarray | None:
+    """Convex outline of the plane's inliers as half-planes in plane coordinates.
+
+    Parameters
+    ----------
+    points : ndarray, shape (M, 3)
+        Inlier points of the plane (m).
+
+    Returns
+    -------
+    ndarray, shape (K, 3) or None
+        Rows (a, b, c): a point (x, y) of :func:`plane_basis` coordinates is
+        inside when ``a x + b y + c <= 0`` for every row; None when degenerate.
+    """
+    if len(points) < 3:
+        return None
+    uv = points[rng.integers(0, len(points), size=sample)] @ plane_basis(plane.normal)
+    try:
+        return ConvexHull(uv).equations
+    except QhullError:                 # collinear inliers: no area to test against
+        return None
+
+
+@dataclass(frozen=True)
+class SegmentedObject:
+    """Points of one convex object.
+
+    Attributes
+    ----------
+    patch_ids : list of int
+        Its planar patches (indices into :class:`~pointgrasp.patches.Patches`).
+    pixels : ndarray, shape (N, 2), int
+        Grid (row, column) of each point in the organised cloud.
+    points : ndarray, shape (N, 3), float32
+        Camera-frame points (m), patch points and attached edge points.
+    """
+
+    patch_ids: list[int]
+    pixels: np.ndarray
+    points: np.ndarray
+
+
+def _attach(labels: np.ndarray, candidates: np.ndarray, z: np.ndarray,
+            jump_tolerance: np.ndarray, reach: int) -> np.ndarray:
+    """Give free ``candidates`` the label of the nearest labelled pixel within ``reach``
+    pixels, unless the depth steps more than the jump tolerance per pixel on the way."""
+    free = candidates & (labels < 0)
+    if not np.any(free) or not np.any(labels >= 0):
+        return labels
+    distance, (near_y, near_x) = distance_transform_edt(labels < 0, return_indices=True)
+    ys, xs = np.nonzero(free & (distance <= reach))
+    ny, nx = near_y[ys, xs], near_x[ys, xs]
+    same_surface = np.abs(z[ny, nx] - z[ys, xs]) < jump_tolerance[ys, xs] * distance[ys, xs]
+    attached = labels.copy()
+    attached[ys[same_surface], xs[same_surface]] = labels[ny[same_surface], nx[same_surface]]
+    return attached
+
+
+def segment_objects(points: np.ndarray, plane: Plane, plane_points: np.ndarray,
+                    patches: Patches, params: ObjectParams = ObjectParams(),
+                    rng: np.random.Generator | None = None) -> list[SegmentedObject]:
+    """Convex objects standing on (or above) the supporting plane.
+
+    Parameters
+    ----------
+    points : ndarray, shape (H, W, 3)
+        The whole organised cloud, camera frame (m).
+    plane : Plane
+        Supporting plane.
+    plane_points : ndarray, shape (M, 3)
+        The plane's inlier points, for the table's extent.
+    patches : Patches
+    params : ObjectParams
+    rng : Generator, optional
+        For sub-sampling the table outline.
+
+    Returns
+    -------
+    list of SegmentedObject
+        Objects above the table's extent, largest first.
+    """
+    if len(patches) == 0:
+        return []
+    rng = np.random.default_rng(0) if rng is None else rng
+    points = points[patches.window]
+    pairs = adjacent_pairs(points, patches, params.adjacency_radius)
+    compatible = convex_compatibility(points, patches, pairs, params.convex_tolerance,
+                                      params.max_front_fraction)
+    order = np.argsort(-patches.count, kind="stable")
+    groups = [g for g in aggregate(pairs, compatible, order)
+              if patches.count[g].sum() >= params.min_object_points // 2]
+
+    object_of_patch = np.full(len(patches), -1, np.int32)
+    for index, group in enumerate(groups):
+        object_of_patch[group] = index
+    labels = np.where(patches.labels >= 0, object_of_patch[np.maximum(patches.labels, 0)], -1)
+    labels = _attach(labels, patches.above, points[..., 2], patches.jump_tolerance,
+                     params.attach_reach)
+
+    outline = table_outline(plane_points, plane, rng)
+    ys, xs = np.nonzero(labels >= 0)
+    lab = labels[ys, xs]
+    sort = np.argsort(lab, kind="stable")
+    ys, xs, lab = ys[sort], xs[sort], lab[sort]
+    object_points = points[ys, xs]
+    starts = np.searchsorted(lab, np.arange(len(groups) + 1))
+    sizes = np.diff(starts)
+    keep = np.nonzero(sizes >= params.min_object_points)[0]
+    if len(keep) == 0:
+        return []
+    # Footprints in plane coordinates: extent and centre of every object at once.
+    footprint = object_points @ plane_basis(plane.normal)
+    extent = np.maximum.reduceat(footprint, starts[keep], axis=0) - \
+        np.minimum.reduceat(footprint, starts[keep], axis=0)
+    center = np.add.reduceat(footprint, starts[keep], axis=0) / sizes[keep, None]
+    keep_mask = np.all(extent >= params.min_extent, axis=1)
+    if outline is not None:                   # the centre must lie above the table
+        keep_mask &= np.all(center @ outline[:, :2].T + outline[:, 2] <= 0.01, axis=1)
+    origin = np.array([patches.window[0].start, patches.window[1].start])
+    objects = []
+    for index in keep[keep_mask]:
+        rows = slice(starts[index], starts[index + 1])
+        pixels = np.stack([ys[rows], xs[rows]], axis=1) + origin
+        objects.append(SegmentedObject(sorted(groups[index]), pixels, object_points[rows]))
+    objects.sort(key=lambda o: -len(o.points))
+    return objects

@@ -1,0 +1,312 @@
+"""Planar patches of the points above the supporting plane.
+
+The cloud stays organised (image-shaped), so every step is an image
+operation on a 320x240 grid rather than a nearest-neighbour search:
+
+1. normals from a box-filtered point image (average 3-D gradient), never
+   across a depth jump;
+2. greedy normal clustering: the most common normal direction, the pixels
+   within ``cone_deg`` of it, their connected components; repeated;
+3. growing of the remaining pixels (creases, jump borders) into the
+   nearest patch whose plane they fit;
+4. per-patch statistics: centroid, point covariance, eigen-decomposition.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+
+from pointgrasp.cloud import OrganizedCloud
+from pointgrasp.plane import Plane
+
+
+@dataclass(frozen=True)
+class PatchParams:
+    """Segmentation parameters (lengths in m, angles in degrees, sizes in grid pixels)."""
+
+    min_height: float = 0.01
+    max_height: float = 0.5
+    smoothing_radius: int = 2
+    cone_deg: float = 12.0
+    min_patch_pixels: int = 25
+    fit_tolerance: float = 0.006
+    grow_reach: int = 6
+    max_clusters: int = 40
+
+
+@dataclass(frozen=True)
+class Patches:
+    """Planar patches of one frame.
+
+    The image-shaped attributes cover ``window``, a sub-rectangle of the
+    organised cloud's grid: ``cloud.points[window]`` are their points.
+
+    Attributes
+    ----------
+    window : tuple of slice
+        Rows and columns of the grid that the images below cover.
+    labels : ndarray, shape (h, w), int32
+        Patch index of each window pixel, -1 for none.
+    above : ndarray, shape (h, w), bool
+        Window pixels between ``min_height`` and ``max_height`` above the plane.
+    height : ndarray, shape (h, w), float32
+        Signed distance of every window point from the supporting plane (m).
+    jump_tolerance : ndarray, shape (h, w), float32
+        Largest depth step (m) between neighbouring grid pixels on one surface.
+    count : ndarray, shape (P,), int
+        Points per patch.
+    centroid : ndarray, shape (P, 3)
+        Patch centroids, camera frame (m).
+    normal : ndarray, shape (P, 3)
+        Unit normals, toward the camera.
+    offset : ndarray, shape (P,)
+        Plane offsets: ``normal . p + offset = 0`` (m).
+    eigenvalues : ndarray, shape (P, 3)
+        Point-covariance eigenvalues, descending (m^2).
+    eigenvectors : ndarray, shape (P, 3, 3)
+        Matching eigenvectors as columns; column 2 is the (unoriented) normal.
+    """
+
+    window: tuple[slice, slice]
+    labels: np.ndarray
+    above: np.ndarray
+    height: np.ndarray
+    jump_tolerance: np.ndarray
+    count: np.ndarray
+    centroid: np.ndarray
+    normal: np.ndarray
+    offset: np.ndarray
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.count)
+
+
+# 4-neighbour shifts (dy, dx) used by the image-space operations.
+_NEIGHBOURS = ((0, 1), (0, -1), (1, 0), (-1, 0))
+
+
+def _shifted(image: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
+    """``image`` moved so that out[y, x] = image[y + dy, x + dx] (``fill`` outside)."""
+    out = np.full_like(image, fill)
+    h, w = image.shape[:2]
+    ys, yd = (slice(dy, h), slice(0, h - dy)) if dy >= 0 else (slice(0, h + dy), slice(-dy, h))
+    xs, xd = (slice(dx, w), slice(0, w - dx)) if dx >= 0 else (slice(0, w + dx), slice(-dx, w))
+    out[yd, xd] = image[ys, xs]
+    return out
+
+
+def depth_jumps(z: np.ndarray, mask: np.ndarray, tolerance: np.ndarray) -> np.ndarray:
+    """Pixels of ``mask`` with a 4-neighbour in ``mask`` more than ``tolerance`` away in depth."""
+    jump = np.zeros(z.shape, bool)
+    for axis in (0, 1):
+        step = np.abs(np.diff(z, axis=axis)) > (tolerance[:-1] if axis == 0 else tolerance[:, :-1])
+        both = (mask[1:] & mask[:-1]) if axis == 0 else (mask[:, 1:] & mask[:, :-1])
+        step &= both
+        if axis == 0:
+            jump[1:] |= step
+            jump[:-1] |= step
+        else:
+            jump[:, 1:] |= step
+            jump[:, :-1] |= step
+    return jump
+
+
+def estimate_normals(points: np.ndarray, mask: np.ndarray, jump: np.ndarray,
+                     radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Normals of an organised cloud from box-filtered 3-D gradients.
+
+    Parameters
+    ----------
+    points : ndarray, shape (h, w, 3)
+    mask : ndarray, shape (h, w), bool
+        Points that take part.
+    jump : ndarray, shape (h, w), bool
+        Depth-jump pixels; no normal is estimated within ``radius`` of one.
+    radius : int
+        Half-size of the smoothing window and of the difference step (px).
+
+    Returns
+    -------
+    normals : ndarray, shape (h, w, 3), float32
+        Unit normals toward the camera where ``ok``.
+    ok : ndarray, shape (h, w), bool
+    """
+    size = 2 * radius + 1
+    weight = (mask & ~jump).astype(np.float32)
+    total = cv2.boxFilter(weight, -1, (size, size), normalize=False,
+                          borderType=cv2.BORDER_CONSTANT)
+    sums = cv2.boxFilter(points * weight[..., None], -1, (size, size), normalize=False,
+                         borderType=cv2.BORDER_CONSTANT)
+    full = total >= 0.5 * size * size
+    smooth = sums / np.maximum(total, 1.0)[..., None]
+    r = radius
+    du = _shifted(smooth, 0, r, 0) - _shifted(smooth, 0, -r, 0)
+    dv = _shifted(smooth, r, 0, 0) - _shifted(smooth, -r, 0, 0)
+    ok = full & mask
+    for dy, dx in ((0, r), (0, -r), (r, 0), (-r, 0)):
+        ok &= _shifted(full, dy, dx, False)
+    near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((size, size), np.uint8)).astype(bool)
+    ok &= ~near_jump
+    normals = np.empty_like(du)
+    normals[..., 0] = du[..., 1] * dv[..., 2] - du[..., 2] * dv[..., 1]
+    normals[..., 1] = du[..., 2] * dv[..., 0] - du[..., 0] * dv[..., 2]
+    normals[..., 2] = du[..., 0] * dv[..., 1] - du[..., 1] * dv[..., 0]
+    length = np.sqrt(np.einsum("hwc,hwc->hw", normals, normals))
+    ok &= length > 0
+    normals /= np.maximum(length, 1e-12)[..., None]
+    # Orient toward the camera at the origin: n . p < 0.
+    flip = np.einsum("hwc,hwc->hw", normals, points) > 0
+    normals[flip] *= -1
+    return normals, ok
+
+
+def _cluster_normals(normals: np.ndarray, ok: np.ndarray, params: PatchParams) -> np.ndarray:
+    """Greedy clustering of normal directions, then connected regions of each cluster.
+
+    Each round takes the most populated cell of a coarse normal histogram,
+    refines its direction by two mean-shift steps and claims every remaining
+    normal within ``cone_deg`` of it. One connected-components pass then
+    splits the clusters into regions: a pixel whose right or lower neighbour
+    belongs to another cluster is left out, so no region spans two clusters.
+    """
+    ys, xs = np.nonzero(ok)
+    n = normals[ys, xs]
+    bins = 12
+    cells = np.clip(((n + 1.0) * (bins / 2)).astype(np.int32), 0, bins - 1)
+    keys = (cells[:, 0] * bins + cells[:, 1]) * bins + cells[:, 2]
+    cluster = np.full(len(n), -1, np.int32)
+    cos_cone = np.cos(np.radians(params.cone_deg))
+    cos_seed = np.cos(np.radians(params.cone_deg * 0.75))
+    left = np.arange(len(n))                    # unclaimed normals; shrinks every round
+    for index in range(params.max_clusters):
+        if len(left) < params.min_patch_pixels:
+            break
+        n_left, keys_left = n[left], keys[left]
+        mode = int(np.argmax(np.bincount(keys_left, minlength=bins**3)))
+        direction = (keys_left == mode).astype(np.float32) @ n_left
+        for _ in range(2):
+            direction /= np.linalg.norm(direction)
+            direction = (n_left @ direction > cos_seed).astype(np.float32) @ n_left
+        direction /= np.linalg.norm(direction)
+        claimed = n_left @ direction > cos_cone
+        cluster[left[claimed]] = index
+        left = left[~claimed]
+    image = np.full(ok.shape, -1, np.int32)
+    image[ys, xs] = cluster
+    clustered = image >= 0
+    border = np.zeros(ok.shape, bool)
+    border[:, :-1] |= clustered[:, 1:] & (image[:, 1:] != image[:, :-1])
+    border[:-1, :] |= clustered[1:, :] & (image[1:, :] != image[:-1, :])
+    inner = (clustered & ~border).astype(np.uint8)
+    count, components, stats, _ = cv2.connectedComponentsWithStats(inner, connectivity=4)
+    big = stats[:, cv2.CC_STAT_AREA] >= params.min_patch_pixels
+    big[0] = False
+    relabel = np.full(count, -1, np.int32)
+    relabel[big] = np.arange(np.count_nonzero(big), dtype=np.int32)
+    return relabel[components]
+
+
+def _plane_of_labels(points: np.ndarray, labels: np.ndarray, count: int):
+    """Least-squares planes of labelled points: (count, centroid, normal, offset, evals, evecs)."""
+    flat = labels >= 0
+    lab = labels[flat]
+    p = points[flat].astype(np.float64)
+    reference = p.mean(axis=0) if len(p) else np.zeros(3)
+    p = p - reference                          # keeps the moments well conditioned
+    counts = np.bincount(lab, minlength=count).astype(np.float64)
+    safe = np.maximum(counts, 1.0)
+    mean = np.stack([np.bincount(lab, p[:, i], count) for i in range(3)], axis=1) / safe[:, None]
+    second = np.empty((count, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            second[:, i, j] = second[:, j, i] = np.bincount(lab, p[:, i] * p[:, j], count) / safe
+    covariance = second - mean[:, :, None] * mean[:, None, :]
+    eigenvalues, eigenvectors = np.linalg.eigh(covariance)
+    eigenvalues, eigenvectors = eigenvalues[:, ::-1], eigenvectors[:, :, ::-1]
+    centroid = mean + reference
+    normal = eigenvectors[:, :, 2].copy()
+    flip = np.einsum("pc,pc->p", normal, centroid) > 0
+    normal[flip] *= -1
+    offset = -np.einsum("pc,pc->p", normal, centroid)
+    return counts.astype(np.int64), centroid, normal, offset, np.maximum(eigenvalues, 0), \
+        eigenvectors
+
+
+def _grow(points, labels, candidates, normal, offset, tolerance, jump_tolerance, reach):
+    """Give unlabelled ``candidates`` the label of the nearest patch pixel, if they fit its plane.
+
+    A candidate joins when the nearest labelled pixel is at most ``reach``
+    pixels away, the depth step to it is below the jump tolerance times that
+    distance, and the candidate lies within ``tolerance`` of the patch plane.
+    """
+    free = candidates & (labels < 0)
+    if not np.any(free) or not np.any(labels >= 0):
+        return labels
+    distance, (near_y, near_x) = distance_transform_edt(labels < 0, return_indices=True)
+    ys, xs = np.nonzero(free & (distance <= reach))
+    ny, nx = near_y[ys, xs], near_x[ys, xs]
+    lab = labels[ny, nx]
+    p = points[ys, xs]
+    fits = np.abs(np.einsum("nc,nc->n", p, normal[lab]) + offset[lab]) < tolerance
+    fits &= np.abs(points[ny, nx, 2] - p[:, 2]) < jump_tolerance[ys, xs] * distance[ys, xs]
+    grown = labels.copy()
+    grown[ys[fits], xs[fits]] = lab[fits]
+    return grown
+
+
+def segment_patches(cloud: OrganizedCloud, plane: Plane, focal_px: float,
+                    params: PatchParams = PatchParams()) -> Patches:
+    """Segment the points above ``plane`` into planar patches.
+
+    The work is done on the smallest grid window holding every point above
+    the plane (plus a margin), which is usually a fraction of the frame.
+
+    Parameters
+    ----------
+    cloud : OrganizedCloud
+    plane : Plane
+        The supporting plane, camera frame.
+    focal_px : float
+        Focal length of the full-resolution image (px), for the grid spacing.
+    params : PatchParams
+    """
+    height_full = plane.signed_distance(cloud.points).astype(np.float32)
+    above_full = cloud.valid & (height_full > params.min_height) & \
+        (height_full < params.max_height)
+    window = _window(above_full, params.smoothing_radius + 1)
+    points = cloud.points[window]
+    if points.size == 0:                       # nothing above the plane
+        empty = np.zeros((0, 0), np.float32)
+        return Patches(window, empty.astype(np.int32), empty.astype(bool), empty, empty,
+                       *_plane_of_labels(np.zeros((0, 0, 3), np.float32),
+                                         empty.astype(np.int32), 0))
+    height, above = height_full[window], above_full[window]
+    z = points[..., 2]
+    # A surface inclined 75 degrees to the view ray steps ~4 grid spacings in depth.
+    jump_tolerance = (0.005 + 4.0 * z * cloud.stride / focal_px).astype(np.float32)
+    jump = depth_jumps(z, above, jump_tolerance)
+    normals, ok = estimate_normals(points, above, jump, params.smoothing_radius)
+    labels = _cluster_normals(normals, ok, params)
+    count = int(labels.max()) + 1
+    if count:
+        _, _, normal, offset, _, _ = _plane_of_labels(points, labels, count)
+        labels = _grow(points, labels, above, normal, offset, params.fit_tolerance,
+                       jump_tolerance, params.grow_reach)
+    stats = _plane_of_labels(points, labels, count)
+    return Patches(window, labels, above, height, jump_tolerance, *stats)
+
+
+def _window(mask: np.ndarray, margin: int) -> tuple[slice, slice]:
+    """Rows and columns of the bounding box of ``mask``, grown by ``margin``."""
+    rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+    if len(rows) == 0:
+        return slice(0, 0), slice(0, 0)
+    h, w = mask.shape
+    return (slice(max(rows[0] - margin, 0), min(rows[-1] + margin + 1, h)),
+            slice(max(cols[0] - margin, 0), min(cols[-1] + margin + 1, w)))

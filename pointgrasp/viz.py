@@ -1,0 +1,77 @@
+"""Overlays of what perception found, drawn over the colour image (like paper 002, Fig. 4)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from drivers.frames import Intrinsics, RGBDFrame
+from pointgrasp.scene import Scene
+
+# Edges of a box between the corner indices of Box.corners() (bits: x, y, z).
+_BOX_EDGES = [(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7),
+              (0, 4), (1, 5), (2, 6), (3, 7)]
+_PALETTE = np.array([(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200),
+                     (245, 130, 48), (145, 30, 180), (70, 240, 240), (240, 50, 230),
+                     (210, 245, 60), (250, 190, 212), (0, 128, 128), (170, 110, 40)],
+                    dtype=np.uint8)
+
+
+def _pixels(points: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    return np.rint(intrinsics.project(points)).astype(np.int32)
+
+
+def draw_overlay(frame: RGBDFrame, scene: Scene) -> np.ndarray:
+    """The colour image with the table tinted, objects coloured, boxes and grasps drawn.
+
+    Returns
+    -------
+    ndarray, shape (H, W, 3), uint8
+        RGB image.
+    """
+    k = frame.intrinsics
+    image = frame.color.copy()
+    stride = scene.cloud.stride
+    tint = np.zeros_like(image)
+    weight = np.zeros(image.shape[:2], np.float32)
+    table = cv2.resize(scene.plane_mask().astype(np.uint8), (k.width, k.height),
+                       interpolation=cv2.INTER_NEAREST).astype(bool)
+    tint[table] = (40, 90, 255)
+    weight[table] = 0.25
+    labels = np.kron(scene.object_labels(), np.ones((stride, stride), np.int32))
+    labels = labels[:k.height, :k.width]
+    for index in range(len(scene.objects)):
+        mask = labels == index
+        tint[mask] = _PALETTE[index % len(_PALETTE)]
+        weight[mask] = 0.45
+    image = (image * (1 - weight[..., None]) + tint * weight[..., None]).astype(np.uint8)
+    for index, obj in enumerate(scene.objects):
+        color = tuple(int(c) for c in _PALETTE[index % len(_PALETTE)])
+        corners = _pixels(obj.box.corners(), k)
+        for a, b in _BOX_EDGES:
+            cv2.line(image, tuple(corners[a]), tuple(corners[b]), color, 2, cv2.LINE_AA)
+        grasp = obj.grasp
+        u = np.cross(scene.plane.normal, grasp.direction)
+        fingers = _pixels(np.stack([grasp.position - u * grasp.width / 2,
+                                    grasp.position + u * grasp.width / 2]), k)
+        finger_color = (255, 255, 255) if grasp.feasible else (255, 0, 0)
+        cv2.line(image, tuple(fingers[0]), tuple(fingers[1]), finger_color, 2, cv2.LINE_AA)
+        for point in fingers:
+            cv2.circle(image, tuple(point), 4, finger_color, -1, cv2.LINE_AA)
+        label_at = tuple(_pixels(grasp.position[None], k)[0] + np.array([6, -6]))
+        cv2.putText(image, f"{index}: {grasp.width * 1000:.0f} mm", label_at,
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(image, f"{index}: {grasp.width * 1000:.0f} mm", label_at,
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return image
+
+
+def write_overlay(path: str | Path, frame: RGBDFrame, scene: Scene) -> Path:
+    """Draw the overlay of ``scene`` and write it as a PNG."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(draw_overlay(frame, scene), cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {path}")
+    return path
