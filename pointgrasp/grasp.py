@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial import ConvexHull, QhullError
 
 from pointgrasp.geometry import cross3, plane_basis, unit
 from pointgrasp.objects import SegmentedObject
@@ -30,8 +31,11 @@ class GraspParams:
     min_width: float = 0.0
     steep_cos: float = 0.5           # |n_i . n_s| below this: the patch is a side face
     base_snap: float = 0.025         # a lowest point this close to the plane: box reaches it
-    trim_fraction: float = 0.005     # extents ignore this fraction of points at each end
+    trim_fraction: float = 0.005
     min_sigma2: float = 1e-6         # floor on a patch's residual variance (m^2)
+    circle_rms: float = 0.002        # side points this close to a circle: a cylinder
+    circle_max_radius: float = 0.15
+    circle_min_arc_deg: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -150,6 +154,84 @@ def box_along(points: np.ndarray, plane: Plane, g: np.ndarray,
                np.stack([g, u, n_s], axis=1))
 
 
+def fit_circle(xy: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, float, float]:
+    """Geometric least-squares circle through 2-D points.
+
+    An algebraic (Kasa) fit starts Gauss-Newton on the radial residuals
+    ``|p - c| - r``; the algebraic fit alone shrinks circles seen over a
+    partial arc with noise.
+
+    Parameters
+    ----------
+    xy : ndarray, shape (N, 2)
+        Points (m), N >= 3.
+
+    Returns
+    -------
+    center : ndarray, shape (2,)
+    radius : float
+    rms : float
+        Root-mean-square radial residual (m).
+    """
+    xy = np.asarray(xy, dtype=float)
+    design = np.column_stack([xy, np.ones(len(xy))])
+    (a, b, c), *_ = np.linalg.lstsq(design, -(xy**2).sum(axis=1), rcond=None)
+    center = np.array([-a / 2, -b / 2])
+    radius = float(np.sqrt(max(center @ center - c, 0.0)))
+    for _ in range(iterations):
+        offset = xy - center
+        distance = np.maximum(np.hypot(offset[:, 0], offset[:, 1]), 1e-12)
+        residual = distance - radius
+        jacobian = np.column_stack([-offset / distance[:, None], -np.ones(len(xy))])
+        step, *_ = np.linalg.lstsq(jacobian, -residual, rcond=None)
+        center, radius = center + step[:2], radius + step[2]
+        if np.abs(step).max() < 1e-7:
+            break
+    residual = np.hypot(*(xy - center).T) - radius
+    return center, float(radius), float(np.sqrt(np.mean(residual**2)))
+
+
+def _cylinder_footprint(obj: SegmentedObject, patches: Patches, plane: Plane,
+                        params: GraspParams):
+    """Circle of an upright cylinder, in plane coordinates, or None.
+
+    An object is taken for a cylinder when its side faces (steep patches)
+    turn through at least ``circle_min_arc_deg`` about the vertical and a
+    circle fits its non-top points within ``circle_rms``; or, with no side
+    faces in view, when a circle fits its footprint's convex outline all round.
+
+    Returns
+    -------
+    (basis, center, radius) or None
+        ``basis`` (3, 2) spans the plane; ``center`` (2,) in its coordinates (m).
+    """
+    n_s = plane.normal
+    basis = plane_basis(n_s)
+    steep = [p for p in obj.patch_ids if abs(patches.normal[p] @ n_s) < params.steep_cos]
+    if len(steep) >= 2:
+        azimuth = np.unwrap(np.sort(np.arctan2(*(patches.normal[steep] @ basis)[:, ::-1].T)))
+        if np.degrees(np.ptp(azimuth)) >= params.circle_min_arc_deg:
+            top = [p for p in obj.patch_ids if p not in steep]
+            center, radius, rms = fit_circle(obj.points[~np.isin(obj.patch_labels, top)] @ basis)
+            if radius <= params.circle_max_radius and rms <= params.circle_rms:
+                return basis, center, radius
+    # Seen from above (no side faces): the footprint's outline may still be a circle.
+    footprint = obj.points @ basis
+    try:
+        outline = footprint[ConvexHull(footprint).vertices]
+    except QhullError:
+        return None
+    if len(outline) < 8:
+        return None
+    center, radius, rms = fit_circle(outline)
+    angles = np.sort(np.arctan2(outline[:, 1] - center[1], outline[:, 0] - center[0]))
+    largest_gap = np.max(np.diff(np.append(angles, angles[0] + 2 * np.pi)))
+    if radius <= params.circle_max_radius and rms <= params.circle_rms and \
+            largest_gap < np.radians(90):
+        return basis, center, radius
+    return None
+
+
 def _outline_candidates(points: np.ndarray, plane: Plane, spacing: float):
     """Grasp vectors along the edges of the footprint's minimum-area rectangle.
 
@@ -204,6 +286,14 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, plane: Plane, spacing: fl
         scored.append((not feasible, sigma_g, patch, g, feasible))
     _, sigma_g, patch, g, feasible = min(scored, key=lambda item: (item[0], item[1]))
     box = box_along(obj.points, plane, g, params)
+    cylinder = _cylinder_footprint(obj, patches, plane, params)
+    if cylinder is not None:
+        # The back of a cylinder is never seen: its circle gives the true width and centre.
+        basis, center, radius = cylinder
+        height_center = box.center @ n_s
+        box = Box(basis @ center + height_center * n_s,
+                  np.array([2 * radius, 2 * radius, box.size[2]]), box.rotation)
+        feasible = params.min_width <= 2 * radius <= params.max_width
     width = float(box.size[1])
     return box, Grasp(box.center.copy(), g, width, sigma_g, feasible, patch)
 

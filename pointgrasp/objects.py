@@ -12,13 +12,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError
 
 from pointgrasp.geometry import plane_basis
-from pointgrasp.patches import Patches, _shifted
+from pointgrasp.patches import _NEIGHBOURS, Patches, _shifted
 from pointgrasp.plane import Plane
 
 
@@ -29,7 +28,7 @@ class ObjectParams:
     convex_tolerance: float = 0.008
     max_front_fraction: float = 0.03
     adjacency_radius: int = 2
-    attach_reach: int = 4
+    attach_reach: int = 8
     min_object_points: int = 60
     min_extent: float = 0.015
 
@@ -184,27 +183,34 @@ class SegmentedObject:
         Grid (row, column) of each point in the organised cloud.
     points : ndarray, shape (N, 3), float32
         Camera-frame points (m), patch points and attached edge points.
+    patch_labels : ndarray, shape (N,), int
+        Patch of each point; -1 for attached points.
     """
 
     patch_ids: list[int]
     pixels: np.ndarray
     points: np.ndarray
+    patch_labels: np.ndarray
 
 
 def _attach(labels: np.ndarray, candidates: np.ndarray, z: np.ndarray,
             jump_tolerance: np.ndarray, reach: int) -> np.ndarray:
-    """Give free ``candidates`` the label of the nearest labelled pixel within ``reach``
-    pixels, unless the depth steps more than the jump tolerance per pixel on the way."""
-    free = candidates & (labels < 0)
-    if not np.any(free) or not np.any(labels >= 0):
-        return labels
-    distance, (near_y, near_x) = distance_transform_edt(labels < 0, return_indices=True)
-    ys, xs = np.nonzero(free & (distance <= reach))
-    ny, nx = near_y[ys, xs], near_x[ys, xs]
-    same_surface = np.abs(z[ny, nx] - z[ys, xs]) < jump_tolerance[ys, xs] * distance[ys, xs]
-    attached = labels.copy()
-    attached[ys[same_surface], xs[same_surface]] = labels[ny[same_surface], nx[same_surface]]
-    return attached
+    """Grow labels into free ``candidates``, one pixel per pass for ``reach`` passes,
+    only between 4-neighbours without a depth jump (so never across a gap)."""
+    labels = labels.copy()
+    for _ in range(reach):
+        free = candidates & (labels < 0)
+        grown = False
+        for dy, dx in _NEIGHBOURS:
+            other = _shifted(labels, dy, dx, -1)
+            take = free & (other >= 0) & (np.abs(_shifted(z, dy, dx, 0) - z) < jump_tolerance)
+            if np.any(take):
+                labels[take] = other[take]
+                free &= ~take
+                grown = True
+        if not grown:
+            break
+    return labels
 
 
 def segment_objects(points: np.ndarray, plane: Plane, plane_points: np.ndarray,
@@ -272,6 +278,7 @@ def segment_objects(points: np.ndarray, plane: Plane, plane_points: np.ndarray,
     for index in keep[keep_mask]:
         rows = slice(starts[index], starts[index + 1])
         pixels = np.stack([ys[rows], xs[rows]], axis=1) + origin
-        objects.append(SegmentedObject(sorted(groups[index]), pixels, object_points[rows]))
+        objects.append(SegmentedObject(sorted(groups[index]), pixels, object_points[rows],
+                                       patches.labels[ys[rows], xs[rows]]))
     objects.sort(key=lambda o: -len(o.points))
     return objects

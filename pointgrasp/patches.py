@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.ndimage import distance_transform_edt
 
 from pointgrasp.cloud import OrganizedCloud
 from pointgrasp.plane import Plane
@@ -101,6 +100,26 @@ def _shifted(image: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
     return out
 
 
+def nearest_labelled(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every pixel, the nearest pixel with ``labels >= 0`` and the distance to it.
+
+    Returns
+    -------
+    near_y, near_x : ndarray, shape (h, w), int
+    distance : ndarray, shape (h, w), float32
+        Euclidean distance (px); 0 on labelled pixels.
+    """
+    unlabelled = (labels < 0).astype(np.uint8)
+    _, index = cv2.distanceTransformWithLabels(unlabelled, cv2.DIST_L2, 5,
+                                               labelType=cv2.DIST_LABEL_PIXEL)
+    # DIST_LABEL_PIXEL numbers the zero (labelled) pixels from 1 in raster order.
+    zy, zx = np.nonzero(unlabelled == 0)
+    near_y, near_x = zy[index - 1], zx[index - 1]
+    rows, cols = np.indices(labels.shape)
+    distance = np.hypot(near_y - rows, near_x - cols).astype(np.float32)
+    return near_y, near_x, distance
+
+
 def depth_jumps(z: np.ndarray, mask: np.ndarray, tolerance: np.ndarray) -> np.ndarray:
     """Pixels of ``mask`` with a 4-neighbour in ``mask`` more than ``tolerance`` away in depth."""
     jump = np.zeros(z.shape, bool)
@@ -161,8 +180,8 @@ def estimate_normals(points: np.ndarray, mask: np.ndarray, jump: np.ndarray,
     ok &= length > 0
     normals /= np.maximum(length, 1e-12)[..., None]
     # Orient toward the camera at the origin: n . p < 0.
-    flip = np.einsum("hwc,hwc->hw", normals, points) > 0
-    normals[flip] *= -1
+    toward = np.where(np.einsum("hwc,hwc->hw", normals, points) > 0, -1.0, 1.0)
+    normals *= toward.astype(np.float32)[..., None]
     return normals, ok
 
 
@@ -183,20 +202,21 @@ def _cluster_normals(normals: np.ndarray, ok: np.ndarray, params: PatchParams) -
     cluster = np.full(len(n), -1, np.int32)
     cos_cone = np.cos(np.radians(params.cone_deg))
     cos_seed = np.cos(np.radians(params.cone_deg * 0.75))
-    left = np.arange(len(n))                    # unclaimed normals; shrinks every round
+    # Directions are sought on an even subsample, claimed on all normals.
+    step = max(1, len(n) // 3000)
+    sample_n, sample_keys = n[::step], keys[::step]
+    sample_free = np.ones(len(sample_n), np.float32)
     for index in range(params.max_clusters):
-        if len(left) < params.min_patch_pixels:
+        if sample_free.sum() * step < params.min_patch_pixels:
             break
-        n_left, keys_left = n[left], keys[left]
-        mode = int(np.argmax(np.bincount(keys_left, minlength=bins**3)))
-        direction = (keys_left == mode).astype(np.float32) @ n_left
+        mode = int(np.argmax(np.bincount(sample_keys, weights=sample_free, minlength=bins**3)))
+        direction = ((sample_keys == mode) * sample_free) @ sample_n
         for _ in range(2):
             direction /= np.linalg.norm(direction)
-            direction = (n_left @ direction > cos_seed).astype(np.float32) @ n_left
+            direction = ((sample_n @ direction > cos_seed) * sample_free) @ sample_n
         direction /= np.linalg.norm(direction)
-        claimed = n_left @ direction > cos_cone
-        cluster[left[claimed]] = index
-        left = left[~claimed]
+        cluster[(n @ direction > cos_cone) & (cluster < 0)] = index
+        sample_free[sample_n @ direction > cos_cone] = 0
     image = np.full(ok.shape, -1, np.int32)
     image[ys, xs] = cluster
     clustered = image >= 0
@@ -248,7 +268,7 @@ def _grow(points, labels, candidates, normal, offset, tolerance, jump_tolerance,
     free = candidates & (labels < 0)
     if not np.any(free) or not np.any(labels >= 0):
         return labels
-    distance, (near_y, near_x) = distance_transform_edt(labels < 0, return_indices=True)
+    near_y, near_x, distance = nearest_labelled(labels)
     ys, xs = np.nonzero(free & (distance <= reach))
     ny, nx = near_y[ys, xs], near_x[ys, xs]
     lab = labels[ny, nx]

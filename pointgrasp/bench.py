@@ -1,0 +1,108 @@
+"""Speed benchmark: pointgrasp's pipeline against the plain Open3D pipeline.
+
+Both run on the same frames in the same process, interleaved, so machine
+noise hits them alike and their ratio is meaningful.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from drivers.dataset import DatasetCamera
+from drivers.frames import RGBDFrame
+from pointgrasp.scene import perceive
+
+
+def plain_open3d_pipeline(frame: RGBDFrame, z_range=(0.3, 2.0)) -> int:
+    """What a user would write with Open3D alone; returns the number of boxes.
+
+    Voxel 5 mm, ``segment_plane`` (1 cm, 1000 iterations), ``estimate_normals``,
+    ``detect_planar_patches``, ``cluster_dbscan`` (2 cm) of the points off the
+    plane and ``get_oriented_bounding_box`` per cluster.
+    """
+    import open3d as o3d
+
+    k = frame.intrinsics
+    depth = np.where((frame.depth >= z_range[0]) & (frame.depth <= z_range[1]), frame.depth, 0)
+    rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+        o3d.geometry.Image(np.ascontiguousarray(frame.color)),
+        o3d.geometry.Image(depth.astype(np.float32)), depth_scale=1.0,
+        depth_trunc=z_range[1], convert_rgb_to_intensity=False)
+    intrinsic = o3d.camera.PinholeCameraIntrinsic(k.width, k.height, k.fx, k.fy, k.cx, k.cy)
+    cloud = o3d.geometry.PointCloud.create_from_rgbd_image(rgbd, intrinsic)
+    cloud = cloud.voxel_down_sample(0.005)
+    _, inliers = cloud.segment_plane(0.01, 3, 1000)
+    rest = cloud.select_by_index(inliers, invert=True)
+    rest.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.02, max_nn=30))
+    rest.detect_planar_patches()
+    labels = np.asarray(rest.cluster_dbscan(eps=0.02, min_points=10))
+    boxes = 0
+    for label in range(labels.max() + 1 if len(labels) else 0):
+        cluster = rest.select_by_index(np.flatnonzero(labels == label))
+        if len(cluster.points) >= 4:
+            try:
+                cluster.get_oriented_bounding_box()
+                boxes += 1
+            except RuntimeError:          # flat or degenerate cluster
+                pass
+    return boxes
+
+
+def run_benchmark(datasets: list[Path], repeat: int = 5, seed: int = 0) -> dict:
+    """Time both pipelines on every frame of ``datasets``.
+
+    Returns
+    -------
+    dict
+        Medians per frame (ms) of both pipelines, their ratio, frame count and
+        the stage medians of pointgrasp's pipeline.
+    """
+    frames = []
+    for path in datasets:
+        camera = DatasetCamera(path)
+        frames.extend(camera.load(i) for i in camera.ids)
+    ours, plain, stages, objects, boxes = [], [], {}, [], []
+    for frame in tqdm(frames, desc="bench", unit="frame", disable=None, file=sys.stderr):
+        perceive(frame, seed=seed)              # warm caches once per frame
+        for _ in range(repeat):
+            start = time.perf_counter()
+            scene = perceive(frame, seed=seed)
+            ours.append((time.perf_counter() - start) * 1e3)
+            for name, value in scene.timing_ms.items():
+                stages.setdefault(name, []).append(value)
+            start = time.perf_counter()
+            boxes.append(plain_open3d_pipeline(frame))
+            plain.append((time.perf_counter() - start) * 1e3)
+        objects.append(len(scene.objects))
+    ours_median, plain_median = statistics.median(ours), statistics.median(plain)
+    return {
+        "frames": len(frames), "repeat": repeat, "cpus": os.cpu_count(),
+        "pointgrasp_median_ms": round(ours_median, 2),
+        "open3d_median_ms": round(plain_median, 2),
+        "speedup": round(plain_median / ours_median, 2),
+        "pointgrasp_p90_ms": round(float(np.percentile(ours, 90)), 2),
+        "stage_median_ms": {k: round(statistics.median(v), 2) for k, v in stages.items()},
+        "objects_per_frame": round(statistics.mean(objects), 1),
+        "open3d_boxes_per_frame": round(statistics.mean(boxes), 1),
+    }
+
+
+def format_report(report: dict) -> str:
+    stages = ", ".join(f"{k} {v:.1f}" for k, v in report["stage_median_ms"].items()
+                       if k != "total")
+    return "\n".join([
+        f"frames: {report['frames']} x {report['repeat']} runs on {report['cpus']} CPUs",
+        f"pointgrasp median: {report['pointgrasp_median_ms']:.1f} ms per frame "
+        f"(p90 {report['pointgrasp_p90_ms']:.1f}; {stages})",
+        f"plain Open3D median: {report['open3d_median_ms']:.1f} ms per frame",
+        f"speed-up: {report['speedup']:.2f}x",
+        f"objects per frame: pointgrasp {report['objects_per_frame']}, "
+        f"Open3D boxes {report['open3d_boxes_per_frame']}",
+    ])

@@ -1,0 +1,190 @@
+"""The ``pointgrasp`` command.
+
+Every sub-command exits 0 on success and 2 on bad input, with a one-line
+reason on stderr and never a traceback for a user's mistake.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from drivers.errors import DriverError
+from pointgrasp.errors import PointgraspError
+
+EXIT_OK, EXIT_BAD_INPUT = 0, 2
+
+
+class UsageError(Exception):
+    """Bad command-line arguments."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line instead of argparse's usage block
+        raise UsageError(message)
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _perception_params(args):
+    from dataclasses import replace
+
+    from pointgrasp.scene import PerceptionParams
+
+    params = PerceptionParams(stride=args.stride, z_range=(args.z_min, args.z_max))
+    if args.z_min <= 0 or args.z_max <= args.z_min:
+        raise UsageError(f"--z-min and --z-max must satisfy 0 < min < max, got "
+                         f"{args.z_min} and {args.z_max}")
+    if args.gripper_width <= 0:
+        raise UsageError("--gripper-width must be positive")
+    return replace(params, grasp=replace(params.grasp, max_width=args.gripper_width))
+
+
+def _format_scene(scene) -> str:
+    plane = scene.plane
+    lines = [f"frame {scene.frame_id}: plane n=({plane.normal[0]:+.3f}, {plane.normal[1]:+.3f}, "
+             f"{plane.normal[2]:+.3f}) d={plane.offset:.3f} m, {plane.inlier_ratio:.0%} inliers, "
+             f"{len(scene.objects)} objects, {scene.timing_ms['total']:.1f} ms"]
+    for index, obj in enumerate(scene.objects):
+        c, s, g = obj.box.center, obj.box.size * 1000, obj.grasp
+        lines.append(f"  {index:2d}  centre ({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:.3f}) m  "
+                     f"size {s[0]:5.1f} x {s[1]:5.1f} x {s[2]:5.1f} mm  grasp width "
+                     f"{g.width * 1000:5.1f} mm  {'feasible' if g.feasible else 'too wide'}")
+    return "\n".join(lines)
+
+
+def cmd_perceive(args) -> int:
+    from drivers.dataset import DatasetCamera
+    from pointgrasp.scene import perceive
+    from pointgrasp.viz import write_overlay
+
+    params = _perception_params(args)
+    camera = DatasetCamera(args.dataset)
+    frames, failures = [], 0
+    for frame_id in tqdm(camera.ids, desc="perceive", unit="frame", disable=None,
+                         file=sys.stderr):
+        try:
+            frame = camera.load(frame_id)
+            scene = perceive(frame, params, seed=args.seed)
+        except (DriverError, PointgraspError) as exc:
+            failures += 1
+            print(f"pointgrasp: frame {frame_id} skipped: {exc}", file=sys.stderr)
+            continue
+        if args.overlay:
+            write_overlay(Path(args.overlay) / f"{frame_id}.png", frame, scene)
+        if args.json:
+            frames.append(scene.to_dict())
+        else:
+            print(_format_scene(scene))
+    if args.json:
+        json.dump({"frames": frames}, sys.stdout)
+        sys.stdout.write("\n")
+    return EXIT_BAD_INPUT if failures else EXIT_OK
+
+
+def cmd_synth(args) -> int:
+    from drivers.dataset import DatasetWriter
+    from drivers.synthetic import ASTRA_INTRINSICS, random_tabletop, render
+
+    out = Path(args.out)
+    writer = DatasetWriter(out, ASTRA_INTRINSICS, depth_scale=1000.0)
+    truth = {}
+    for index in tqdm(range(args.frames), desc="synth", unit="frame", disable=None,
+                      file=sys.stderr):
+        rng = np.random.default_rng([args.seed, index])
+        scene = random_tabletop(rng, n_objects=args.objects)
+        frame_id = f"{index:06d}"
+        writer.write(render(scene, rng=rng, frame_id=frame_id))
+        truth[frame_id] = scene.truth()
+    (out / "truth.json").write_text(json.dumps({"frames": truth}, indent=1) + "\n")
+    if args.json:
+        print(json.dumps({"dataset": str(out), "frames": args.frames}))
+    else:
+        print(f"wrote {args.frames} frames to {out}")
+    return EXIT_OK
+
+
+def cmd_bench(args) -> int:
+    from pointgrasp.bench import format_report, run_benchmark
+
+    report = run_benchmark([Path(d) for d in args.datasets], repeat=args.repeat,
+                           seed=args.seed)
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="pointgrasp", description="Vision-only grasping for low-cost "
+                     "robot arms with an RGB-D camera.")
+    parser.add_argument("--version", action="version", version="pointgrasp 0.1.0")
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    perceive = commands.add_parser(
+        "perceive", help="find the table, objects, boxes and grasps in a dataset",
+        description="Run the perception pipeline on every frame of DATASET (the project's "
+                    "layout or a TUM RGB-D folder). Results are in the camera frame, metres.")
+    perceive.add_argument("dataset", help="dataset folder")
+    perceive.add_argument("--json", action="store_true", help="print one JSON document")
+    perceive.add_argument("--overlay", metavar="DIR", help="write an overlay PNG per frame")
+    perceive.add_argument("--seed", type=int, default=0, help="RANSAC seed (default 0)")
+    perceive.add_argument("--stride", type=_positive_int, default=2,
+                          help="pixel step of the point grid (default 2)")
+    perceive.add_argument("--z-min", type=float, default=0.3, help="near limit, m (0.3)")
+    perceive.add_argument("--z-max", type=float, default=2.0, help="far limit, m (2.0)")
+    perceive.add_argument("--gripper-width", type=float, default=0.15,
+                          help="largest gripper opening, m (0.15)")
+    perceive.set_defaults(handler=cmd_perceive)
+
+    synth = commands.add_parser(
+        "synth", help="generate a synthetic tabletop dataset with ground truth",
+        description="Render random tables with boxes and cylinders through an Astra-like "
+                    "depth model; writes the dataset layout plus truth.json.")
+    synth.add_argument("out", help="dataset folder to write")
+    synth.add_argument("--frames", type=_positive_int, default=4)
+    synth.add_argument("--objects", type=_positive_int, default=4)
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--json", action="store_true")
+    synth.set_defaults(handler=cmd_synth)
+
+    bench = commands.add_parser(
+        "bench", help="time the pipeline against a plain Open3D pipeline",
+        description="Per-frame median time of pointgrasp's pipeline and of the plain Open3D "
+                    "pipeline (voxel 5 mm, segment_plane, estimate_normals, "
+                    "detect_planar_patches, cluster_dbscan, get_oriented_bounding_box) "
+                    "on the same frames, in one run.")
+    bench.add_argument("datasets", nargs="+", help="dataset folders")
+    bench.add_argument("--repeat", type=_positive_int, default=5)
+    bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--json", action="store_true")
+    bench.set_defaults(handler=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return args.handler(args)
+    except UsageError as exc:
+        print(f"pointgrasp: error: {exc}", file=sys.stderr)
+    except (DriverError, PointgraspError) as exc:
+        print(f"pointgrasp: {exc}", file=sys.stderr)
+    except OSError as exc:
+        print(f"pointgrasp: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("pointgrasp: interrupted", file=sys.stderr)
+        return 130
+    return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())
