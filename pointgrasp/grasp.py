@@ -278,13 +278,15 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, plane: Plane, spacing: fl
         candidates.append((g, sigma_g, patch))
     if not candidates:
         candidates = [(g, s, -1) for g, s in _outline_candidates(obj.points, plane, spacing)]
-    # Width feasibility first, then the least orientation uncertainty.
+    # A patch fixes both box axes: the fingers may close onto it (along its normal) or,
+    # turned 90 degrees, across it. Width feasibility first, then the least uncertainty.
     scored = []
     for g, sigma_g, patch in candidates:
-        low, high = _extent(obj.points @ cross3(n_s, g), params.trim_fraction)
-        feasible = params.min_width <= high - low <= params.max_width
-        scored.append((not feasible, sigma_g, patch, g, feasible))
-    _, sigma_g, patch, g, feasible = min(scored, key=lambda item: (item[0], item[1]))
+        for turned, direction in enumerate((g, cross3(n_s, g))):
+            low, high = _extent(obj.points @ cross3(n_s, direction), params.trim_fraction)
+            feasible = params.min_width <= high - low <= params.max_width
+            scored.append((not feasible, sigma_g, turned, patch, direction, feasible))
+    _, sigma_g, _, patch, g, feasible = min(scored, key=lambda item: item[:3])
     box = box_along(obj.points, plane, g, params)
     cylinder = _cylinder_footprint(obj, patches, plane, params)
     if cylinder is not None:

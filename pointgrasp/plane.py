@@ -105,7 +105,8 @@ def normal_covariance(eigenvalues: np.ndarray, eigenvectors: np.ndarray, count: 
 
 def segment_plane(points: np.ndarray, threshold: float = 0.01, iterations: int = 200,
                   rng: np.random.Generator | int | None = 0, score_sample: int = 800,
-                  min_inliers: int = 500, refits: int = 2) -> Plane:
+                  min_inliers: int = 500, min_inlier_ratio: float = 0.1,
+                  refits: int = 2) -> Plane:
     """Find the dominant plane in ``points`` by RANSAC and refine it by least squares.
 
     Parameters
@@ -121,8 +122,9 @@ def segment_plane(points: np.ndarray, threshold: float = 0.01, iterations: int =
     score_sample : int
         Hypotheses are scored on this many random points; the best eight on
         about 10 000 evenly thinned points, which also serve the refits.
-    min_inliers : int
-        Fewer inliers than this means there is no plane.
+    min_inliers, min_inlier_ratio : int, float
+        Fewer inliers than this, or a smaller fraction of the points, means
+        there is no supporting plane.
     refits : int
         Least-squares refits, each on the consensus set of the previous
         plane, after the first fit to the RANSAC winner's consensus set.
@@ -130,7 +132,7 @@ def segment_plane(points: np.ndarray, threshold: float = 0.01, iterations: int =
     Raises
     ------
     NoPlaneError
-        When no plane has ``min_inliers`` inliers.
+        When no plane has enough inliers.
     """
     rng = np.random.default_rng(rng)
     points = np.asarray(points, dtype=np.float32)
@@ -162,10 +164,11 @@ def segment_plane(points: np.ndarray, threshold: float = 0.01, iterations: int =
         normal = normal.astype(np.float32)
     inliers = np.abs(points @ normal + np.float32(offset)) < threshold
     count = int(np.count_nonzero(inliers))
-    if count < min_inliers:
-        raise NoPlaneError(f"no plane: the best one has {count} inliers, fewer than "
-                           f"{min_inliers}")
+    if count < max(min_inliers, min_inlier_ratio * n):
+        raise NoPlaneError(f"no plane: the best one holds {count} of {n} points "
+                           f"({count / n:.1%}), too few for a supporting plane")
     normal = normal.astype(np.float64)
+    normal /= np.linalg.norm(normal)
     residuals = consensus @ normal + offset
     sigma2 = float(np.mean(residuals**2))
     fitted = len(consensus)

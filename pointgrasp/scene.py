@@ -11,7 +11,7 @@ from drivers.frames import RGBDFrame
 from pointgrasp.cloud import OrganizedCloud, organized_cloud, to_open3d
 from pointgrasp.grasp import Box, Grasp, GraspParams, plan_grasp
 from pointgrasp.objects import ObjectParams, SegmentedObject, segment_objects
-from pointgrasp.patches import PatchParams, Patches, segment_patches
+from pointgrasp.patches import Patches, PatchParams, segment_patches
 from pointgrasp.plane import Plane, segment_plane
 
 

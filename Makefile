@@ -1,0 +1,58 @@
+# pointgrasp: `make demo`, `make test`, `make bench`. Each sets up .venv first when
+# it is missing or older than pyproject.toml, installing the Debian packages that a
+# fresh machine lacks (Open3D needs libusb, libGL, libEGL, libX11 and libgomp).
+
+PYTHON ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed
+BIN := $(VENV)/bin
+SAMPLE := data/sample
+DEBIAN_PACKAGES := python3 python3-venv python3-pip libusb-1.0-0 libgl1 libegl1 libx11-6 \
+	libgomp1 libudev1
+REALDATA := ../shared/realdata
+
+.PHONY: demo test bench lint system-packages clean
+
+demo: $(STAMP) $(SAMPLE)/truth.json
+	$(BIN)/pointgrasp perceive $(SAMPLE) --overlay out/demo
+	@echo "overlays written to out/demo/"
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest
+
+bench: $(STAMP) $(SAMPLE)/truth.json
+	@if [ -d $(REALDATA)/realsense-tabletop ]; then \
+		$(BIN)/pointgrasp bench $(REALDATA)/realsense-tabletop $(REALDATA)/osd-tabletop; \
+	else \
+		echo "$(REALDATA) is absent: benchmarking on the generated sample"; \
+		$(BIN)/pointgrasp bench $(SAMPLE); \
+	fi
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+$(SAMPLE)/truth.json: $(STAMP)
+	$(BIN)/pointgrasp synth $(SAMPLE) --frames 4 --objects 5 --seed 0
+
+# Installs only what is missing; needs root or sudo on a machine that lacks something.
+system-packages:
+	@missing=$$(for p in $(DEBIAN_PACKAGES); do \
+		dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || echo $$p; \
+	done); \
+	if [ -n "$$missing" ]; then \
+		echo "installing Debian packages:" $$missing; \
+		if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
+		$$SUDO apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
+	fi
+
+$(STAMP): pyproject.toml
+	@command -v dpkg-query >/dev/null && $(MAKE) --no-print-directory system-packages || true
+	@if ! $(BIN)/python -c "" 2>/dev/null; then rm -rf $(VENV); $(PYTHON) -m venv $(VENV); fi
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+clean:
+	rm -rf $(VENV) $(SAMPLE) out .pytest_cache .ruff_cache

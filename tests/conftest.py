@@ -1,0 +1,43 @@
+"""Shared fixtures: the real data folder (tests skip without it) and synthetic datasets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.dataset import DatasetWriter
+from drivers.synthetic import ASTRA_INTRINSICS, random_tabletop, render
+
+REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
+
+
+def realdata(name: str) -> Path:
+    """Path of a real-data folder; skips the test when it is absent."""
+    path = REALDATA / name
+    if not path.is_dir():
+        pytest.skip(f"{path} is absent")
+    return path
+
+
+def write_synthetic_dataset(root: Path, frames: int, seed: int = 0, objects: int = 4) -> dict:
+    """A synthetic dataset in the project layout; returns its truth per frame id."""
+    writer = DatasetWriter(root, ASTRA_INTRINSICS)
+    truth = {}
+    for index in range(frames):
+        rng = np.random.default_rng([seed, index])
+        scene = random_tabletop(rng, objects)
+        frame_id = f"{index:06d}"
+        writer.write(render(scene, rng=rng, frame_id=frame_id))
+        truth[frame_id] = scene.truth()
+    (root / "truth.json").write_text(json.dumps({"frames": truth}))
+    return truth
+
+
+@pytest.fixture(scope="session")
+def synthetic_dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synthetic")
+    write_synthetic_dataset(root, frames=3, seed=7)
+    return root

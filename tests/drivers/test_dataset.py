@@ -1,0 +1,155 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from drivers.dataset import DatasetCamera, DatasetWriter, read_camera_json
+from drivers.errors import DatasetError, FrameError
+from drivers.frames import Intrinsics, RGBDFrame
+
+K = Intrinsics(525.0, 525.0, 31.5, 23.5, 64, 48)
+CAMERA = {"width": 64, "height": 48, "fx": 525.0, "fy": 525.0, "cx": 31.5, "cy": 23.5,
+          "depth_scale": 1000.0}
+
+
+def make_frame(frame_id="a", seed=0):
+    rng = np.random.default_rng(seed)
+    color = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    depth = (rng.integers(300, 3000, (48, 64)) / 1000.0).astype(np.float32)
+    depth[:3, :3] = 0
+    return RGBDFrame(color, depth, K, 0.0, frame_id)
+
+
+def test_write_then_read_is_exact(tmp_path):
+    writer = DatasetWriter(tmp_path, K)
+    original = make_frame()
+    writer.write(original)
+    camera = DatasetCamera(tmp_path)
+    assert camera.ids == ["a"] and camera.layout == "project"
+    loaded = camera.load("a")
+    np.testing.assert_array_equal(loaded.color, original.color)
+    np.testing.assert_allclose(loaded.depth, original.depth, atol=1e-6)
+    assert loaded.intrinsics == K
+    assert json.loads((tmp_path / "camera.json").read_text()) == CAMERA
+    assert camera.read().id == "a"
+
+
+def write_camera(root, doc):
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "camera.json").write_text(doc if isinstance(doc, str) else json.dumps(doc))
+
+
+@pytest.mark.parametrize("doc, message", [
+    ("{not json", "not valid JSON"),
+    ("[1, 2]", "JSON object"),
+    ({k: v for k, v in CAMERA.items() if k != "fx"}, "lacks fx"),
+    ({**CAMERA, "fx": "wide"}, "camera.json"),
+    ({**CAMERA, "depth_scale": 0}, "depth_scale"),
+    ({**CAMERA, "width": 64.5}, "integers"),
+    ({**CAMERA, "fy": -1}, "positive"),
+])
+def test_malformed_camera_json(tmp_path, doc, message):
+    write_camera(tmp_path, doc)
+    with pytest.raises(DatasetError, match=message):
+        read_camera_json(tmp_path / "camera.json")
+
+
+def test_missing_camera_json_and_folder(tmp_path):
+    with pytest.raises(DatasetError, match="missing"):
+        DatasetCamera(tmp_path)
+    with pytest.raises(DatasetError, match="no such dataset"):
+        DatasetCamera(tmp_path / "nowhere")
+
+
+json_values = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6),
+                        st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=4),
+                        st.lists(st.integers(), max_size=2))
+
+
+@settings(max_examples=300, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(st.dictionaries(st.sampled_from(list(CAMERA)), json_values, max_size=7),
+       st.sets(st.sampled_from(list(CAMERA)), max_size=3))
+def test_camera_json_parser_never_crashes(tmp_path, replaced, dropped):
+    """Valid documents with fields replaced by arbitrary JSON or dropped: a CameraInfo
+    or a DatasetError, never another exception."""
+    doc = {k: v for k, v in {**CAMERA, **replaced}.items() if k not in dropped}
+    path = tmp_path / "camera.json"
+    path.write_text(json.dumps(doc))
+    try:
+        info = read_camera_json(path)
+    except DatasetError:
+        return
+    assert info.depth_scale > 0 and info.intrinsics.fx > 0 and info.intrinsics.width >= 1
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    writer = DatasetWriter(tmp_path, K)
+    for index in range(3):
+        writer.write(make_frame(f"{index}", index))
+    return tmp_path
+
+
+def test_truncated_png_is_a_frame_error(dataset):
+    path = dataset / "color" / "1.png"
+    path.write_bytes(path.read_bytes()[:200])
+    camera = DatasetCamera(dataset)
+    with pytest.raises(FrameError, match="unreadable or truncated"):
+        camera.load("1")
+    camera.load("0")                       # the others still load
+
+
+def test_wrong_depth_size_type_and_missing_colour(dataset):
+    cv2.imwrite(str(dataset / "depth" / "0.png"), np.ones((24, 32), np.uint16))
+    cv2.imwrite(str(dataset / "depth" / "1.png"), np.ones((48, 64), np.uint8))
+    (dataset / "color" / "2.png").unlink()
+    camera = DatasetCamera(dataset)
+    with pytest.raises(FrameError, match="differ in size"):
+        camera.load("0")
+    with pytest.raises(FrameError, match="uint16"):
+        camera.load("1")
+    with pytest.raises(FrameError, match="no colour"):
+        camera.load("2")
+
+
+def test_jpg_colour_and_grey_images(tmp_path):
+    write_camera(tmp_path, CAMERA)
+    (tmp_path / "color").mkdir()
+    (tmp_path / "depth").mkdir()
+    cv2.imwrite(str(tmp_path / "color" / "x.jpg"), np.full((48, 64), 128, np.uint8))
+    cv2.imwrite(str(tmp_path / "depth" / "x.png"), np.full((48, 64), 700, np.uint16))
+    frame = DatasetCamera(tmp_path).load("x")
+    assert frame.color.shape == (48, 64, 3)
+    assert frame.depth[0, 0] == pytest.approx(0.7)
+
+
+def test_tum_folder_pairs_by_time(tmp_path):
+    (tmp_path / "rgb").mkdir()
+    (tmp_path / "depth").mkdir()
+    rgb_lines, depth_lines = ["# colour"], ["# depth"]
+    for index, t in enumerate([1.0, 1.1, 1.2]):
+        cv2.imwrite(str(tmp_path / "rgb" / f"{t:.6f}.png"), np.zeros((480, 640, 3), np.uint8))
+        rgb_lines.append(f"{t:.6f} rgb/{t:.6f}.png")
+        td = t + 0.005 if index < 2 else t + 0.05           # the last has no partner
+        cv2.imwrite(str(tmp_path / "depth" / f"{td:.6f}.png"),
+                    np.full((480, 640), 5000 * (index + 1), np.uint16))
+        depth_lines.append(f"{td:.6f} depth/{td:.6f}.png")
+    (tmp_path / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
+    (tmp_path / "depth.txt").write_text("\n".join(depth_lines) + "\n")
+    camera = DatasetCamera(tmp_path)
+    assert camera.layout == "tum" and camera.ids == ["1.000000", "1.100000"]
+    frame = camera.load("1.100000")
+    assert frame.depth[10, 10] == pytest.approx(2.0)
+    assert frame.timestamp == pytest.approx(1.1)
+    assert frame.intrinsics.fx == 525.0
+
+
+def test_tum_bad_line(tmp_path):
+    (tmp_path / "rgb.txt").write_text("abc\n")
+    (tmp_path / "depth.txt").write_text("")
+    with pytest.raises(DatasetError, match="timestamp filename"):
+        DatasetCamera(tmp_path)

@@ -1,0 +1,127 @@
+"""The ``pointgrasp`` command, run as a user would: a separate process."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.conftest import write_synthetic_dataset
+
+
+def run(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "pointgrasp.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def assert_one_line_error(result):
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    return lines[0]
+
+
+def test_perceive_json(synthetic_dataset, tmp_path):
+    result = run("perceive", synthetic_dataset, "--json", "--overlay", tmp_path / "overlay")
+    assert result.returncode == 0, result.stderr
+    doc = json.loads(result.stdout)
+    truth = json.loads((synthetic_dataset / "truth.json").read_text())["frames"]
+    assert [f["id"] for f in doc["frames"]] == sorted(truth)
+    for frame in doc["frames"]:
+        assert len(frame["objects"]) == len(truth[frame["id"]]["objects"])
+        overlay = cv2.imread(str(tmp_path / "overlay" / f"{frame['id']}.png"))
+        assert overlay.shape == (480, 640, 3)
+
+
+def test_perceive_text_output(synthetic_dataset):
+    result = run("perceive", synthetic_dataset)
+    assert result.returncode == 0
+    assert "frame 000000: plane" in result.stdout and "grasp width" in result.stdout
+
+
+def test_help_and_usage_errors():
+    assert run("--help").returncode == 0
+    assert "--overlay" in run("perceive", "--help").stdout
+    assert "unrecognized" in assert_one_line_error(run("perceive", "x", "--bogus"))
+    assert_one_line_error(run())
+    assert_one_line_error(run("perceive", "x", "--stride", "0"))
+    assert_one_line_error(run("synth", "x", "--frames", "many"))
+
+
+@pytest.fixture
+def small_dataset(tmp_path):
+    root = tmp_path / "data"
+    write_synthetic_dataset(root, frames=2, seed=3)
+    return root
+
+
+def test_missing_and_malformed_camera_json(small_dataset):
+    (small_dataset / "camera.json").write_text("{")
+    assert "camera.json" in assert_one_line_error(run("perceive", small_dataset))
+    (small_dataset / "camera.json").unlink()
+    assert "missing" in assert_one_line_error(run("perceive", small_dataset))
+    assert_one_line_error(run("perceive", small_dataset / "nothing-here"))
+
+
+@pytest.mark.parametrize("damage, reason", [
+    ("truncate", "truncated"),
+    ("resize", "differ in size"),
+    ("8bit", "uint16"),
+    ("zero", "no valid depth"),
+    ("noplane", "plane"),
+    ("nocolor", "no colour"),
+])
+def test_one_bad_frame_is_reported_and_the_other_kept(small_dataset, damage, reason):
+    color, depth = small_dataset / "color" / "000001.png", small_dataset / "depth" / "000001.png"
+    if damage == "truncate":
+        color.write_bytes(color.read_bytes()[:1000])
+    elif damage == "resize":
+        cv2.imwrite(str(depth), np.full((240, 320), 800, np.uint16))
+    elif damage == "8bit":
+        cv2.imwrite(str(depth), np.full((480, 640), 80, np.uint8))
+    elif damage == "zero":
+        cv2.imwrite(str(depth), np.zeros((480, 640), np.uint16))
+    elif damage == "noplane":
+        rng = np.random.default_rng(0)
+        cv2.imwrite(str(depth), rng.integers(300, 2000, (480, 640)).astype(np.uint16))
+    else:
+        color.unlink()
+    result = run("perceive", small_dataset, "--json")
+    line = assert_one_line_error(result)
+    assert "000001" in line and reason in line
+    frames = json.loads(result.stdout)["frames"]
+    assert [f["id"] for f in frames] == ["000000"]
+
+
+def test_synth_writes_a_readable_dataset(tmp_path):
+    result = run("synth", tmp_path / "s", "--frames", "1", "--seed", "4", "--json")
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["frames"] == 1
+    truth = json.loads((tmp_path / "s" / "truth.json").read_text())
+    assert list(truth["frames"]) == ["000000"]
+    again = run("synth", tmp_path / "t", "--frames", "1", "--seed", "4")
+    assert again.returncode == 0
+    for sub in ("color", "depth"):
+        a = cv2.imread(str(tmp_path / "s" / sub / "000000.png"), cv2.IMREAD_UNCHANGED)
+        b = cv2.imread(str(tmp_path / "t" / sub / "000000.png"), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(a, b)
+
+
+def test_installed_entry_point(synthetic_dataset):
+    exe = shutil.which("pointgrasp", path=str(__import__("pathlib").Path(sys.executable).parent))
+    if exe is None:
+        pytest.skip("the pointgrasp script is not installed next to this Python")
+    result = subprocess.run([exe, "perceive", synthetic_dataset, "--json"], capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0 and json.loads(result.stdout)["frames"]
+
+
+def test_bench_on_a_small_dataset(synthetic_dataset):
+    result = run("bench", synthetic_dataset, "--repeat", "1", "--json", timeout=300)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["frames"] == 3 and report["speedup"] > 0
