@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from pointgrasp.geometry import cross3, plane_basis, unit
+from pointgrasp.geometry import cross3, cross_rows, unit
 from pointgrasp.objects import SegmentedObject
 from pointgrasp.patches import Patches
 from pointgrasp.plane import Plane
@@ -36,6 +36,7 @@ class GraspParams:
     circle_rms: float = 0.002        # side points this close to a circle: a cylinder
     circle_max_radius: float = 0.15
     circle_min_arc_deg: float = 30.0
+    circle_max_step_deg: float = 45.0
 
 
 @dataclass(frozen=True)
@@ -91,70 +92,68 @@ class Grasp:
 
 
 def grasp_uncertainty(n_s: np.ndarray, eigenvalues: np.ndarray, eigenvectors: np.ndarray,
-                      count: int, sigma2: float) -> tuple[np.ndarray, float]:
-    """Grasp vector of a patch and its orientation uncertainty (eqs 10-13).
+                      count: np.ndarray, sigma2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Grasp vectors of patches and their orientation uncertainty (eqs 10-13).
 
     Parameters
     ----------
     n_s : ndarray, shape (3,)
         Supporting-plane normal.
-    eigenvalues : ndarray, shape (3,)
-        The patch's point-covariance eigenvalues, descending (m^2).
-    eigenvectors : ndarray, shape (3, 3)
+    eigenvalues : ndarray, shape (P, 3)
+        Each patch's point-covariance eigenvalues, descending (m^2).
+    eigenvectors : ndarray, shape (P, 3, 3)
         Matching columns; column 2 is the patch normal.
-    count : int
-        Points in the patch.
-    sigma2 : float
-        Residual variance of the points about the patch plane (m^2).
+    count : ndarray, shape (P,)
+        Points per patch.
+    sigma2 : ndarray, shape (P,)
+        Residual variance of the points about each patch plane (m^2).
 
     Returns
     -------
-    g : ndarray, shape (3,)
-    sigma_g : float
-        ``u^T Sigma_g u`` (rad^2).
+    g : ndarray, shape (P, 3)
+        ``n_s x n_i / |n_s x n_i|`` (eq 10).
+    sigma_g : ndarray, shape (P,)
+        ``u^T Sigma_g u`` with ``u = n_s x g`` (eq 13, rad^2).
     """
-    n_i = eigenvectors[:, 2]
-    cross = cross3(n_s, n_i)
-    length = np.sqrt(cross @ cross)
-    g = cross / length
-    u = cross3(n_s, g)
-    # n_i = n_hat + M s (eq 11), M = [e1 e2]; dg/ds = (I - g g^T) [n_s]x M / |n_s x n_hat|.
-    M = eigenvectors[:, :2]
-    skew = np.array([[0, -n_s[2], n_s[1]], [n_s[2], 0, -n_s[0]], [-n_s[1], n_s[0], 0]])
-    jacobian = (np.eye(3) - np.outer(g, g)) @ skew @ M / length
-    sigma_s = np.diag([sigma2 / (count * max(eigenvalues[0], 1e-12)),
-                       sigma2 / (count * max(eigenvalues[1], 1e-12))])
-    sigma_gg = jacobian @ sigma_s @ jacobian.T                       # eq 12
-    return g, float(u @ sigma_gg @ u)                                # eq 13
+    n_i = eigenvectors[:, :, 2]
+    cross = np.cross(n_s, n_i)
+    length = np.linalg.norm(cross, axis=1)
+    g = cross / length[:, None]
+    u = np.cross(n_s, g)
+    # n_i = n_hat + M s (eq 11) with M = [e1 e2] and Sigma_s = diag(sigma2 / (N lambda_k));
+    # dg/ds = (I - g g^T) [n_s]x M / |n_s x n_hat|, and u is orthogonal to g, so
+    # u^T dg/ds = u^T [n_s]x M / |n_s x n_hat| = g^T M / |n_s x n_hat|, since
+    # u^T (n_s x v) = v . (u x n_s) = v . g  (eq 12 projected as eq 13 needs it).
+    u_jacobian = np.einsum("pc,pck->pk", g, eigenvectors[:, :, :2]) / length[:, None]
+    sigma_s = sigma2[:, None] / (count[:, None] * np.maximum(eigenvalues[:, :2], 1e-12))
+    return g, np.einsum("pk,pk->p", u_jacobian**2, sigma_s)               # eq 13
 
 
-def _extent(values: np.ndarray, trim: float) -> tuple[float, float]:
-    """(low, high) of ``values`` ignoring a fraction ``trim`` at each end."""
-    k = int(trim * len(values))
-    if k == 0:
-        return float(values.min()), float(values.max())
-    part = np.partition(values, (k, len(values) - 1 - k))
-    return float(part[k]), float(part[len(values) - 1 - k])
+def _extents(values: np.ndarray, trim: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-column (low, high) of ``values`` (N, K), ignoring a fraction ``trim`` at each end."""
+    n = len(values)
+    k = int(trim * n)
+    part = np.partition(values, (k, n - 1 - k), axis=0)
+    return part[k].astype(float), part[n - 1 - k].astype(float)
 
 
 def box_along(points: np.ndarray, plane: Plane, g: np.ndarray,
               params: GraspParams) -> Box:
     """The box of ``points`` (N, 3) with axes g, n_s x g, n_s, standing on the plane if near it."""
     n_s = plane.normal
-    u = cross3(n_s, g)
-    lo_g, hi_g = _extent(points @ g, params.trim_fraction)
-    lo_u, hi_u = _extent(points @ u, params.trim_fraction)
-    heights = points @ n_s + plane.offset
-    lo_h, hi_h = _extent(heights, params.trim_fraction)
-    if lo_h < params.base_snap:
-        lo_h = 0.0
-    center = ((lo_g + hi_g) / 2) * g + ((lo_u + hi_u) / 2) * u + \
-        ((lo_h + hi_h) / 2 - plane.offset) * n_s
-    return Box(center, np.array([hi_g - lo_g, hi_u - lo_u, hi_h - lo_h]),
-               np.stack([g, u, n_s], axis=1))
+    rotation = np.stack([g, cross3(n_s, g), n_s], axis=1)
+    low, high = _extents(points @ rotation, params.trim_fraction)
+    low[2] += plane.offset                # heights above the plane
+    high[2] += plane.offset
+    if low[2] < params.base_snap:
+        low[2] = 0.0
+    middle = (low + high) / 2
+    middle[2] -= plane.offset
+    return Box(rotation @ middle, high - low, rotation)
 
 
-def fit_circle(xy: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, float, float]:
+def fit_circle(xy: np.ndarray, iterations: int = 5,
+               give_up_rms: float = np.inf) -> tuple[np.ndarray, float, float]:
     """Geometric least-squares circle through 2-D points.
 
     An algebraic (Kasa) fit starts Gauss-Newton on the radial residuals
@@ -165,6 +164,10 @@ def fit_circle(xy: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, float,
     ----------
     xy : ndarray, shape (N, 2)
         Points (m), N >= 3.
+    iterations : int
+        Gauss-Newton steps at most (it converges in two or three).
+    give_up_rms : float
+        Return the algebraic fit when its residual exceeds this (m): no circle.
 
     Returns
     -------
@@ -178,12 +181,15 @@ def fit_circle(xy: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, float,
     (a, b, c), *_ = np.linalg.lstsq(design, -(xy**2).sum(axis=1), rcond=None)
     center = np.array([-a / 2, -b / 2])
     radius = float(np.sqrt(max(center @ center - c, 0.0)))
+    kasa_rms = float(np.sqrt(np.mean((np.hypot(*(xy - center).T) - radius) ** 2)))
+    if kasa_rms > give_up_rms:
+        return center, radius, kasa_rms
     for _ in range(iterations):
         offset = xy - center
         distance = np.maximum(np.hypot(offset[:, 0], offset[:, 1]), 1e-12)
         residual = distance - radius
         jacobian = np.column_stack([-offset / distance[:, None], -np.ones(len(xy))])
-        step, *_ = np.linalg.lstsq(jacobian, -residual, rcond=None)
+        step = np.linalg.solve(jacobian.T @ jacobian + 1e-12 * np.eye(3), -jacobian.T @ residual)
         center, radius = center + step[:2], radius + step[2]
         if np.abs(step).max() < 1e-7:
             break
@@ -191,8 +197,8 @@ def fit_circle(xy: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, float,
     return center, float(radius), float(np.sqrt(np.mean(residual**2)))
 
 
-def _cylinder_footprint(obj: SegmentedObject, patches: Patches, plane: Plane,
-                        params: GraspParams):
+def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps,
+                        plane: Plane, params: GraspParams):
     """Circle of an upright cylinder, in plane coordinates, or None.
 
     An object is taken for a cylinder when its side faces (steep patches)
@@ -205,31 +211,48 @@ def _cylinder_footprint(obj: SegmentedObject, patches: Patches, plane: Plane,
     (basis, center, radius) or None
         ``basis`` (3, 2) spans the plane; ``center`` (2,) in its coordinates (m).
     """
-    n_s = plane.normal
-    basis = plane_basis(n_s)
-    steep = [p for p in obj.patch_ids if abs(patches.normal[p] @ n_s) < params.steep_cos]
+    n_s, basis = plane.normal, plane.basis
+    steep = [p for p in obj.patch_ids if grasps.steep[p]]
     if len(steep) >= 2:
-        azimuth = np.unwrap(np.sort(np.arctan2(*(patches.normal[steep] @ basis)[:, ::-1].T)))
-        if np.degrees(np.ptp(azimuth)) >= params.circle_min_arc_deg:
+        # Side facets of a cylinder turn in small steps; a box's faces jump by 90 degrees.
+        gaps = np.degrees(_angular_gaps(patches.normal[steep] @ basis))
+        if 360 - gaps.max() >= params.circle_min_arc_deg and \
+                np.sort(gaps)[:-1].max() <= params.circle_max_step_deg:
             top = [p for p in obj.patch_ids if p not in steep]
-            center, radius, rms = fit_circle(obj.points[~np.isin(obj.patch_labels, top)] @ basis)
+            sides = obj.points[~np.isin(obj.patch_labels, top)]
+            sides = sides[::max(1, len(sides) // 200)]
+            center, radius, rms = fit_circle(sides @ basis, give_up_rms=3 * params.circle_rms)
             if radius <= params.circle_max_radius and rms <= params.circle_rms:
                 return basis, center, radius
-    # Seen from above (no side faces): the footprint's outline may still be a circle.
-    footprint = obj.points @ basis
+        return None
+    if steep:
+        return None
+    # Seen from above (no side faces): the footprint's outline may still be a circle,
+    # which needs isotropic footprint moments first (cheap; rules out most boxes).
+    footprint = obj.points[::max(1, len(obj.points) // 800)] @ basis
+    centered = footprint - footprint.mean(axis=0)
+    sxx, syy = centered[:, 0] @ centered[:, 0], centered[:, 1] @ centered[:, 1]
+    sxy = centered[:, 0] @ centered[:, 1]
+    spread = np.hypot(sxx - syy, 2 * sxy)           # difference of the two eigenvalues
+    if sxx + syy - spread < 0.6 * (sxx + syy + spread):
+        return None
     try:
         outline = footprint[ConvexHull(footprint).vertices]
     except QhullError:
         return None
     if len(outline) < 8:
         return None
-    center, radius, rms = fit_circle(outline)
-    angles = np.sort(np.arctan2(outline[:, 1] - center[1], outline[:, 0] - center[0]))
-    largest_gap = np.max(np.diff(np.append(angles, angles[0] + 2 * np.pi)))
+    center, radius, rms = fit_circle(outline, give_up_rms=3 * params.circle_rms)
     if radius <= params.circle_max_radius and rms <= params.circle_rms and \
-            largest_gap < np.radians(90):
+            _angular_gaps(outline - center).max() < np.radians(90):
         return basis, center, radius
     return None
+
+
+def _angular_gaps(xy: np.ndarray) -> np.ndarray:
+    """Gaps (rad) between the sorted directions of 2-D vectors, the wrap-around included."""
+    angles = np.sort(np.arctan2(xy[:, 1], xy[:, 0]))
+    return np.diff(np.append(angles, angles[0] + 2 * np.pi))
 
 
 def _outline_candidates(points: np.ndarray, plane: Plane, spacing: float):
@@ -239,7 +262,7 @@ def _outline_candidates(points: np.ndarray, plane: Plane, spacing: float):
     outline edge of length L traced by points ``spacing`` apart is uncertain by
     about ``spacing / L`` rad, so ``sigma_g = (spacing / L)^2``.
     """
-    basis = plane_basis(plane.normal)
+    basis = plane.basis
     uv = (points @ basis).astype(np.float32)
     (_, _), (w, h), angle = cv2.minAreaRect(uv)
     theta = np.radians(angle)
@@ -248,14 +271,49 @@ def _outline_candidates(points: np.ndarray, plane: Plane, spacing: float):
         yield unit(basis @ np.asarray(direction_2d)), (spacing / max(length, 1e-6)) ** 2
 
 
-def plan_grasp(obj: SegmentedObject, patches: Patches, plane: Plane, spacing: float,
-               params: GraspParams = GraspParams()) -> tuple[Box, Grasp]:
+@dataclass(frozen=True)
+class PatchGrasps:
+    """Grasp vector and uncertainty of every patch of a frame (eqs 10-13).
+
+    Attributes
+    ----------
+    steep : ndarray, shape (P,), bool
+        Side faces: ``|n_i . n_s|`` below ``steep_cos``; only they give grasps.
+    g : ndarray, shape (P, 3)
+    sigma_g : ndarray, shape (P,)
+        rad^2; meaningful where ``steep``.
+    """
+
+    steep: np.ndarray
+    g: np.ndarray
+    sigma_g: np.ndarray
+
+
+def patch_grasps(patches: Patches, plane: Plane, params: GraspParams = GraspParams()
+                 ) -> PatchGrasps:
+    """Eqs 10-13 for all patches at once."""
+    steep = np.abs(patches.normal @ plane.normal) < params.steep_cos
+    if not np.any(steep):
+        return PatchGrasps(steep, np.zeros((len(steep), 3)), np.zeros(len(steep)))
+    g = np.zeros((len(steep), 3))
+    sigma_g = np.full(len(steep), np.inf)
+    sigma2 = np.maximum(patches.eigenvalues[steep, 2], params.min_sigma2)
+    g[steep], sigma_g[steep] = grasp_uncertainty(
+        plane.normal, patches.eigenvalues[steep], patches.eigenvectors[steep],
+        patches.count[steep], sigma2)
+    return PatchGrasps(steep, g, sigma_g)
+
+
+def plan_grasp(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps, plane: Plane,
+               spacing: float, params: GraspParams = GraspParams()) -> tuple[Box, Grasp]:
     """The box and grasp of one object.
 
     Parameters
     ----------
     obj : SegmentedObject
     patches : Patches
+    grasps : PatchGrasps
+        From :func:`patch_grasps` of the same patches.
     plane : Plane
         Supporting plane; ``n_s`` is its normal.
     spacing : float
@@ -267,28 +325,31 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, plane: Plane, spacing: fl
     Box, Grasp
     """
     n_s = plane.normal
-    candidates = []                    # (feasible, sigma_g, patch, box)
-    for patch in obj.patch_ids:
-        eigenvectors = patches.eigenvectors[patch]
-        if abs(eigenvectors[:, 2] @ n_s) >= params.steep_cos:
-            continue
-        sigma2 = max(float(patches.eigenvalues[patch, 2]), params.min_sigma2)
-        g, sigma_g = grasp_uncertainty(n_s, patches.eigenvalues[patch], eigenvectors,
-                                       int(patches.count[patch]), sigma2)
-        candidates.append((g, sigma_g, patch))
-    if not candidates:
-        candidates = [(g, s, -1) for g, s in _outline_candidates(obj.points, plane, spacing)]
-    # A patch fixes both box axes: the fingers may close onto it (along its normal) or,
-    # turned 90 degrees, across it. Width feasibility first, then the least uncertainty.
-    scored = []
-    for g, sigma_g, patch in candidates:
-        for turned, direction in enumerate((g, cross3(n_s, g))):
-            low, high = _extent(obj.points @ cross3(n_s, direction), params.trim_fraction)
-            feasible = params.min_width <= high - low <= params.max_width
-            scored.append((not feasible, sigma_g, turned, patch, direction, feasible))
-    _, sigma_g, _, patch, g, feasible = min(scored, key=lambda item: item[:3])
+    patch_ids = np.asarray(obj.patch_ids)
+    steep = patch_ids[grasps.steep[patch_ids]]
+    if len(steep):
+        directions, sigmas, sources = grasps.g[steep], grasps.sigma_g[steep], steep
+    else:
+        outline = list(_outline_candidates(obj.points, plane, spacing))
+        directions = np.array([g for g, _ in outline])
+        sigmas = np.array([s for _, s in outline])
+        sources = np.full(len(outline), -1)
+    # A patch fixes both box axes: the fingers may close onto it (along u = n_s x g) or,
+    # turned 90 degrees, across it (along g). Width feasibility first, then the least
+    # uncertainty, then the unturned grasp.
+    closing = cross_rows(n_s, directions)
+    low, high = _extents(obj.points @ np.concatenate([closing, directions]).T,
+                         params.trim_fraction)
+    widths = high - low
+    feasible = (widths >= params.min_width) & (widths <= params.max_width)
+    count = len(directions)
+    turned = np.repeat([0, 1], count)
+    best = np.lexsort((turned, np.tile(sigmas, 2), ~feasible))[0]
+    g = directions[best % count] if best < count else closing[best % count]
+    sigma_g, patch, feasible = float(sigmas[best % count]), int(sources[best % count]), \
+        bool(feasible[best])
     box = box_along(obj.points, plane, g, params)
-    cylinder = _cylinder_footprint(obj, patches, plane, params)
+    cylinder = _cylinder_footprint(obj, patches, grasps, plane, params)
     if cylinder is not None:
         # The back of a cylinder is never seen: its circle gives the true width and centre.
         basis, center, radius = cylinder

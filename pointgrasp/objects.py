@@ -16,8 +16,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError
 
-from pointgrasp.geometry import plane_basis
-from pointgrasp.patches import _NEIGHBOURS, Patches, _shifted
+from pointgrasp.patches import Patches, _shifted
 from pointgrasp.plane import Plane
 
 
@@ -164,7 +163,7 @@ def table_outline(points: np.ndarray, plane: Plane, rng: np.random.Generator,
     """
     if len(points) < 3:
         return None
-    uv = points[rng.integers(0, len(points), size=sample)] @ plane_basis(plane.normal)
+    uv = points[rng.integers(0, len(points), size=sample)] @ plane.basis
     try:
         return ConvexHull(uv).equations
     except QhullError:                 # collinear inliers: no area to test against
@@ -196,21 +195,35 @@ class SegmentedObject:
 def _attach(labels: np.ndarray, candidates: np.ndarray, z: np.ndarray,
             jump_tolerance: np.ndarray, reach: int) -> np.ndarray:
     """Grow labels into free ``candidates``, one pixel per pass for ``reach`` passes,
-    only between 4-neighbours without a depth jump (so never across a gap)."""
-    labels = labels.copy()
+    only between 4-neighbours without a depth jump (so never across a gap).
+
+    Works on the free pixels alone, through flat indices into arrays padded by
+    one pixel, since they are a small part of the window.
+    """
+    h, w = labels.shape
+    padded = np.full((h + 2, w + 2), -1, np.int32)
+    padded[1:-1, 1:-1] = labels
+    depth = np.zeros((h + 2, w + 2), np.float32)
+    depth[1:-1, 1:-1] = z
+    flat_labels, flat_depth = padded.ravel(), depth.ravel()
+    ys, xs = np.nonzero(candidates & (labels < 0))
+    free = (ys + 1) * (w + 2) + xs + 1
+    tolerance = jump_tolerance[ys, xs]
     for _ in range(reach):
-        free = candidates & (labels < 0)
-        grown = False
-        for dy, dx in _NEIGHBOURS:
-            other = _shifted(labels, dy, dx, -1)
-            take = free & (other >= 0) & (np.abs(_shifted(z, dy, dx, 0) - z) < jump_tolerance)
-            if np.any(take):
-                labels[take] = other[take]
-                free &= ~take
-                grown = True
-        if not grown:
+        if len(free) == 0:
             break
-    return labels
+        taken = np.full(len(free), -1, np.int32)
+        for step in (1, -1, w + 2, -(w + 2)):
+            neighbour = flat_labels[free + step]
+            ok = (taken < 0) & (neighbour >= 0) & \
+                (np.abs(flat_depth[free + step] - flat_depth[free]) < tolerance)
+            taken[ok] = neighbour[ok]
+        grown = taken >= 0
+        if not np.any(grown):
+            break
+        flat_labels[free[grown]] = taken[grown]
+        free, tolerance = free[~grown], tolerance[~grown]
+    return padded[1:-1, 1:-1].copy()
 
 
 def segment_objects(points: np.ndarray, plane: Plane, plane_points: np.ndarray,
@@ -266,7 +279,7 @@ def segment_objects(points: np.ndarray, plane: Plane, plane_points: np.ndarray,
     if len(keep) == 0:
         return []
     # Footprints in plane coordinates: extent and centre of every object at once.
-    footprint = object_points @ plane_basis(plane.normal)
+    footprint = object_points @ plane.basis
     extent = np.maximum.reduceat(footprint, starts[keep], axis=0) - \
         np.minimum.reduceat(footprint, starts[keep], axis=0)
     center = np.add.reduceat(footprint, starts[keep], axis=0) / sizes[keep, None]

@@ -34,7 +34,7 @@ class PatchParams:
     min_patch_pixels: int = 25
     fit_tolerance: float = 0.006
     grow_reach: int = 6
-    max_clusters: int = 40
+    max_clusters: int = 28
 
 
 @dataclass(frozen=True)
@@ -202,21 +202,26 @@ def _cluster_normals(normals: np.ndarray, ok: np.ndarray, params: PatchParams) -
     cluster = np.full(len(n), -1, np.int32)
     cos_cone = np.cos(np.radians(params.cone_deg))
     cos_seed = np.cos(np.radians(params.cone_deg * 0.75))
-    # Directions are sought on an even subsample, claimed on all normals.
-    step = max(1, len(n) // 3000)
+    # Directions are sought greedily on an even subsample; then every normal goes to the
+    # first direction (in the greedy order) within the cone, as if it had been claimed.
+    step = max(1, len(n) // 2000)
     sample_n, sample_keys = n[::step], keys[::step]
     sample_free = np.ones(len(sample_n), np.float32)
-    for index in range(params.max_clusters):
+    directions = []
+    for _ in range(params.max_clusters):
         if sample_free.sum() * step < params.min_patch_pixels:
             break
         mode = int(np.argmax(np.bincount(sample_keys, weights=sample_free, minlength=bins**3)))
         direction = ((sample_keys == mode) * sample_free) @ sample_n
         for _ in range(2):
-            direction /= np.linalg.norm(direction)
+            direction /= np.sqrt(direction @ direction)
             direction = ((sample_n @ direction > cos_seed) * sample_free) @ sample_n
-        direction /= np.linalg.norm(direction)
-        cluster[(n @ direction > cos_cone) & (cluster < 0)] = index
+        direction /= np.sqrt(direction @ direction)
+        directions.append(direction)
         sample_free[sample_n @ direction > cos_cone] = 0
+    if directions:
+        within = n @ np.array(directions, dtype=np.float32).T > cos_cone
+        cluster = np.where(within.any(axis=1), within.argmax(axis=1), -1).astype(np.int32)
     image = np.full(ok.shape, -1, np.int32)
     image[ys, xs] = cluster
     clustered = image >= 0

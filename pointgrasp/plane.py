@@ -9,10 +9,12 @@ a random subset, runs in about 2 ms on 70 000 points, where Open3D's tensor
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from pointgrasp.errors import NoPlaneError
+from pointgrasp.geometry import plane_basis
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,12 @@ class Plane:
     def normal_sigma_deg(self) -> float:
         """Largest standard deviation of the normal's direction (degrees)."""
         return float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(self.normal_covariance)[-1], 0))))
+
+    @cached_property
+    def basis(self) -> np.ndarray:
+        """Two orthonormal in-plane directions, shape (3, 2): plane coordinates are
+        ``points @ basis``."""
+        return plane_basis(self.normal)
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distances (m) of ``points`` (..., 3); positive on the camera's side."""

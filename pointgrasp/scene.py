@@ -9,7 +9,7 @@ import numpy as np
 
 from drivers.frames import RGBDFrame
 from pointgrasp.cloud import OrganizedCloud, organized_cloud, to_open3d
-from pointgrasp.grasp import Box, Grasp, GraspParams, plan_grasp
+from pointgrasp.grasp import Box, Grasp, GraspParams, patch_grasps, plan_grasp
 from pointgrasp.objects import ObjectParams, SegmentedObject, segment_objects
 from pointgrasp.patches import Patches, PatchParams, segment_patches
 from pointgrasp.plane import Plane, segment_plane
@@ -181,10 +181,11 @@ def perceive(frame: RGBDFrame, params: PerceptionParams | None = None,
     segments = segment_objects(cloud.points, plane, valid_points[plane.inliers], patches,
                                params.objects, rng)
     lap("objects")
+    grasps = patch_grasps(patches, plane, params.grasp)
     objects = []
     for segment in segments:
         depth = float(np.median(segment.points[:, 2]))
-        box, grasp = plan_grasp(segment, patches, plane, depth * params.stride / focal,
+        box, grasp = plan_grasp(segment, patches, grasps, plane, depth * params.stride / focal,
                                 params.grasp)
         objects.append(DetectedObject(segment, box, grasp))
     lap("grasps")

@@ -18,7 +18,9 @@ def test_sigma_g_is_the_propagated_covariance():
     eigenvectors[:, 1] = np.cross(eigenvectors[:, 2], eigenvectors[:, 0])
     eigenvalues = np.array([4e-3, 1e-3, 1e-6])
     count, sigma2 = 500, 1e-6
-    g, sigma_g = grasp_uncertainty(n_s, eigenvalues, eigenvectors, count, sigma2)
+    g, sigma_g = grasp_uncertainty(n_s, eigenvalues[None], eigenvectors[None],
+                                   np.array([count]), np.array([sigma2]))
+    g, sigma_g = g[0], sigma_g[0]
     assert g @ n_s == pytest.approx(0) and g @ eigenvectors[:, 2] == pytest.approx(0)
     std = np.sqrt(sigma2 / (count * eigenvalues[:2]))
     samples = []
