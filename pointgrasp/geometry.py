@@ -11,12 +11,6 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[0] * b[1] - a[1] * b[0]])
 
 
-def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of the 3-vector ``a`` with every row of ``b`` (K, 3), shape (K, 3)."""
-    return np.stack([a[1] * b[:, 2] - a[2] * b[:, 1], a[2] * b[:, 0] - a[0] * b[:, 2],
-                     a[0] * b[:, 1] - a[1] * b[:, 0]], axis=1)
-
-
 def unit(v: np.ndarray) -> np.ndarray:
     """``v`` scaled to unit length."""
     return v / np.sqrt(v @ v)

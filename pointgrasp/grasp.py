@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from pointgrasp.geometry import cross3, cross_rows, unit
+from pointgrasp.geometry import cross3, unit
 from pointgrasp.objects import SegmentedObject
 from pointgrasp.patches import Patches
 from pointgrasp.plane import Plane
@@ -119,7 +119,6 @@ def grasp_uncertainty(n_s: np.ndarray, eigenvalues: np.ndarray, eigenvectors: np
     cross = np.cross(n_s, n_i)
     length = np.linalg.norm(cross, axis=1)
     g = cross / length[:, None]
-    u = np.cross(n_s, g)
     # n_i = n_hat + M s (eq 11) with M = [e1 e2] and Sigma_s = diag(sigma2 / (N lambda_k));
     # dg/ds = (I - g g^T) [n_s]x M / |n_s x n_hat|, and u is orthogonal to g, so
     # u^T dg/ds = u^T [n_s]x M / |n_s x n_hat| = g^T M / |n_s x n_hat|, since
@@ -152,7 +151,7 @@ def box_along(points: np.ndarray, plane: Plane, g: np.ndarray,
     return Box(rotation @ middle, high - low, rotation)
 
 
-def fit_circle(xy: np.ndarray, iterations: int = 5,
+def fit_circle(xy: np.ndarray, iterations: int = 4,
                give_up_rms: float = np.inf) -> tuple[np.ndarray, float, float]:
     """Geometric least-squares circle through 2-D points.
 
@@ -211,7 +210,7 @@ def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGra
     (basis, center, radius) or None
         ``basis`` (3, 2) spans the plane; ``center`` (2,) in its coordinates (m).
     """
-    n_s, basis = plane.normal, plane.basis
+    basis = plane.basis
     steep = [p for p in obj.patch_ids if grasps.steep[p]]
     if len(steep) >= 2:
         # Side facets of a cylinder turn in small steps; a box's faces jump by 90 degrees.
@@ -280,12 +279,15 @@ class PatchGrasps:
     steep : ndarray, shape (P,), bool
         Side faces: ``|n_i . n_s|`` below ``steep_cos``; only they give grasps.
     g : ndarray, shape (P, 3)
+    closing : ndarray, shape (P, 3)
+        ``u = n_s x g``, the direction the fingers close along.
     sigma_g : ndarray, shape (P,)
         rad^2; meaningful where ``steep``.
     """
 
     steep: np.ndarray
     g: np.ndarray
+    closing: np.ndarray
     sigma_g: np.ndarray
 
 
@@ -293,15 +295,14 @@ def patch_grasps(patches: Patches, plane: Plane, params: GraspParams = GraspPara
                  ) -> PatchGrasps:
     """Eqs 10-13 for all patches at once."""
     steep = np.abs(patches.normal @ plane.normal) < params.steep_cos
-    if not np.any(steep):
-        return PatchGrasps(steep, np.zeros((len(steep), 3)), np.zeros(len(steep)))
     g = np.zeros((len(steep), 3))
     sigma_g = np.full(len(steep), np.inf)
-    sigma2 = np.maximum(patches.eigenvalues[steep, 2], params.min_sigma2)
-    g[steep], sigma_g[steep] = grasp_uncertainty(
-        plane.normal, patches.eigenvalues[steep], patches.eigenvectors[steep],
-        patches.count[steep], sigma2)
-    return PatchGrasps(steep, g, sigma_g)
+    if np.any(steep):
+        sigma2 = np.maximum(patches.eigenvalues[steep, 2], params.min_sigma2)
+        g[steep], sigma_g[steep] = grasp_uncertainty(
+            plane.normal, patches.eigenvalues[steep], patches.eigenvectors[steep],
+            patches.count[steep], sigma2)
+    return PatchGrasps(steep, g, np.cross(plane.normal, g), sigma_g)
 
 
 def plan_grasp(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps, plane: Plane,
@@ -328,26 +329,28 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps, plan
     patch_ids = np.asarray(obj.patch_ids)
     steep = patch_ids[grasps.steep[patch_ids]]
     if len(steep):
-        directions, sigmas, sources = grasps.g[steep], grasps.sigma_g[steep], steep
+        directions, closing = grasps.g[steep], grasps.closing[steep]
+        sigmas, sources = grasps.sigma_g[steep], steep
     else:
         outline = list(_outline_candidates(obj.points, plane, spacing))
         directions = np.array([g for g, _ in outline])
+        closing = np.cross(n_s, directions)
         sigmas = np.array([s for _, s in outline])
         sources = np.full(len(outline), -1)
     # A patch fixes both box axes: the fingers may close onto it (along u = n_s x g) or,
     # turned 90 degrees, across it (along g). Width feasibility first, then the least
     # uncertainty, then the unturned grasp.
-    closing = cross_rows(n_s, directions)
     low, high = _extents(obj.points @ np.concatenate([closing, directions]).T,
                          params.trim_fraction)
-    widths = high - low
-    feasible = (widths >= params.min_width) & (widths <= params.max_width)
+    widths = (high - low).tolist()
     count = len(directions)
-    turned = np.repeat([0, 1], count)
-    best = np.lexsort((turned, np.tile(sigmas, 2), ~feasible))[0]
-    g = directions[best % count] if best < count else closing[best % count]
-    sigma_g, patch, feasible = float(sigmas[best % count]), int(sources[best % count]), \
-        bool(feasible[best])
+    options = []
+    for index, width in enumerate(widths):
+        feasible = params.min_width <= width <= params.max_width
+        options.append((not feasible, float(sigmas[index % count]), index >= count, index))
+    infeasible, sigma_g, turned, index = min(options)
+    g = closing[index % count] if turned else directions[index % count]
+    patch, feasible = int(sources[index % count]), not infeasible
     box = box_along(obj.points, plane, g, params)
     cylinder = _cylinder_footprint(obj, patches, grasps, plane, params)
     if cylinder is not None:

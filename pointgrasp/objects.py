@@ -14,9 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import ConvexHull, QhullError
 
-from pointgrasp.patches import Patches, _shifted
+from pointgrasp.patches import Patches, _shifted, grow_labels
 from pointgrasp.plane import Plane
 
 
@@ -146,30 +145,6 @@ def aggregate(pairs: set[tuple[int, int]], compatible: np.ndarray,
     return objects
 
 
-def table_outline(points: np.ndarray, plane: Plane, rng: np.random.Generator,
-                  sample: int = 400) -> np.ndarray | None:
-    """Convex outline of the plane's inliers as half-planes in plane coordinates.
-
-    Parameters
-    ----------
-    points : ndarray, shape (M, 3)
-        Inlier points of the plane (m).
-
-    Returns
-    -------
-    ndarray, shape (K, 3) or None
-        Rows (a, b, c): a point (x, y) of :func:`plane_basis` coordinates is
-        inside when ``a x + b y + c <= 0`` for every row; None when degenerate.
-    """
-    if len(points) < 3:
-        return None
-    uv = points[rng.integers(0, len(points), size=sample)] @ plane.basis
-    try:
-        return ConvexHull(uv).equations
-    except QhullError:                 # collinear inliers: no area to test against
-        return None
-
-
 @dataclass(frozen=True)
 class SegmentedObject:
     """Points of one convex object.
@@ -192,43 +167,8 @@ class SegmentedObject:
     patch_labels: np.ndarray
 
 
-def _attach(labels: np.ndarray, candidates: np.ndarray, z: np.ndarray,
-            jump_tolerance: np.ndarray, reach: int) -> np.ndarray:
-    """Grow labels into free ``candidates``, one pixel per pass for ``reach`` passes,
-    only between 4-neighbours without a depth jump (so never across a gap).
-
-    Works on the free pixels alone, through flat indices into arrays padded by
-    one pixel, since they are a small part of the window.
-    """
-    h, w = labels.shape
-    padded = np.full((h + 2, w + 2), -1, np.int32)
-    padded[1:-1, 1:-1] = labels
-    depth = np.zeros((h + 2, w + 2), np.float32)
-    depth[1:-1, 1:-1] = z
-    flat_labels, flat_depth = padded.ravel(), depth.ravel()
-    ys, xs = np.nonzero(candidates & (labels < 0))
-    free = (ys + 1) * (w + 2) + xs + 1
-    tolerance = jump_tolerance[ys, xs]
-    for _ in range(reach):
-        if len(free) == 0:
-            break
-        taken = np.full(len(free), -1, np.int32)
-        for step in (1, -1, w + 2, -(w + 2)):
-            neighbour = flat_labels[free + step]
-            ok = (taken < 0) & (neighbour >= 0) & \
-                (np.abs(flat_depth[free + step] - flat_depth[free]) < tolerance)
-            taken[ok] = neighbour[ok]
-        grown = taken >= 0
-        if not np.any(grown):
-            break
-        flat_labels[free[grown]] = taken[grown]
-        free, tolerance = free[~grown], tolerance[~grown]
-    return padded[1:-1, 1:-1].copy()
-
-
-def segment_objects(points: np.ndarray, plane: Plane, plane_points: np.ndarray,
-                    patches: Patches, params: ObjectParams = ObjectParams(),
-                    rng: np.random.Generator | None = None) -> list[SegmentedObject]:
+def segment_objects(points: np.ndarray, plane: Plane, patches: Patches,
+                    params: ObjectParams = ObjectParams()) -> list[SegmentedObject]:
     """Convex objects standing on (or above) the supporting plane.
 
     Parameters
@@ -237,21 +177,17 @@ def segment_objects(points: np.ndarray, plane: Plane, plane_points: np.ndarray,
         The whole organised cloud, camera frame (m).
     plane : Plane
         Supporting plane.
-    plane_points : ndarray, shape (M, 3)
-        The plane's inlier points, for the table's extent.
     patches : Patches
+        Patches of the points over the table (see :func:`segment_patches`).
     params : ObjectParams
-    rng : Generator, optional
-        For sub-sampling the table outline.
 
     Returns
     -------
     list of SegmentedObject
-        Objects above the table's extent, largest first.
+        Largest first.
     """
     if len(patches) == 0:
         return []
-    rng = np.random.default_rng(0) if rng is None else rng
     points = points[patches.window]
     pairs = adjacent_pairs(points, patches, params.adjacency_radius)
     compatible = convex_compatibility(points, patches, pairs, params.convex_tolerance,
@@ -264,10 +200,9 @@ def segment_objects(points: np.ndarray, plane: Plane, plane_points: np.ndarray,
     for index, group in enumerate(groups):
         object_of_patch[group] = index
     labels = np.where(patches.labels >= 0, object_of_patch[np.maximum(patches.labels, 0)], -1)
-    labels = _attach(labels, patches.above, points[..., 2], patches.jump_tolerance,
-                     params.attach_reach)
+    labels = grow_labels(labels, patches.above, points[..., 2], patches.jump_tolerance,
+                         params.attach_reach)
 
-    outline = table_outline(plane_points, plane, rng)
     ys, xs = np.nonzero(labels >= 0)
     lab = labels[ys, xs]
     sort = np.argsort(lab, kind="stable")
@@ -278,14 +213,11 @@ def segment_objects(points: np.ndarray, plane: Plane, plane_points: np.ndarray,
     keep = np.nonzero(sizes >= params.min_object_points)[0]
     if len(keep) == 0:
         return []
-    # Footprints in plane coordinates: extent and centre of every object at once.
+    # Footprint extents in plane coordinates, of every object at once.
     footprint = object_points @ plane.basis
     extent = np.maximum.reduceat(footprint, starts[keep], axis=0) - \
         np.minimum.reduceat(footprint, starts[keep], axis=0)
-    center = np.add.reduceat(footprint, starts[keep], axis=0) / sizes[keep, None]
     keep_mask = np.all(extent >= params.min_extent, axis=1)
-    if outline is not None:                   # the centre must lie above the table
-        keep_mask &= np.all(center @ outline[:, :2].T + outline[:, 2] <= 0.01, axis=1)
     origin = np.array([patches.window[0].start, patches.window[1].start])
     objects = []
     for index in keep[keep_mask]:

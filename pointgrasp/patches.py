@@ -28,6 +28,7 @@ class PatchParams:
     """Segmentation parameters (lengths in m, angles in degrees, sizes in grid pixels)."""
 
     min_height: float = 0.01
+    table_margin: float = 0.01
     max_height: float = 0.5
     smoothing_radius: int = 2
     cone_deg: float = 12.0
@@ -84,10 +85,6 @@ class Patches:
 
     def __len__(self) -> int:
         return len(self.count)
-
-
-# 4-neighbour shifts (dy, dx) used by the image-space operations.
-_NEIGHBOURS = ((0, 1), (0, -1), (1, 0), (-1, 0))
 
 
 def _shifted(image: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
@@ -263,6 +260,50 @@ def _plane_of_labels(points: np.ndarray, labels: np.ndarray, count: int):
         eigenvectors
 
 
+def grow_labels(labels: np.ndarray, candidates: np.ndarray, z: np.ndarray,
+                jump_tolerance: np.ndarray, passes: int) -> np.ndarray:
+    """Grow labels into free ``candidates``, one pixel per pass, for ``passes`` passes.
+
+    A free pixel takes the label of a 4-neighbour on the same surface (depth
+    step below the jump tolerance), so labels never cross a gap. Works on the
+    free pixels alone, through flat indices into one-pixel padded arrays.
+
+    Parameters
+    ----------
+    labels : ndarray, shape (h, w), int
+        -1 for none.
+    candidates : ndarray, shape (h, w), bool
+    z, jump_tolerance : ndarray, shape (h, w)
+        Depth and the largest depth step between neighbours on one surface (m).
+    passes : int
+        Pixels farther than this from a label stay free.
+    """
+    h, w = labels.shape
+    padded = np.full((h + 2, w + 2), -1, np.int32)
+    padded[1:-1, 1:-1] = labels
+    depth = np.zeros((h + 2, w + 2), np.float32)
+    depth[1:-1, 1:-1] = z
+    flat_labels, flat_depth = padded.ravel(), depth.ravel()
+    ys, xs = np.nonzero(candidates & (labels < 0))
+    free = (ys + 1) * (w + 2) + xs + 1
+    limit = jump_tolerance[ys, xs]
+    for _ in range(passes):
+        if len(free) == 0:
+            break
+        taken = np.full(len(free), -1, np.int32)
+        for step in (1, -1, w + 2, -(w + 2)):
+            neighbour = flat_labels[free + step]
+            ok = (taken < 0) & (neighbour >= 0) & \
+                (np.abs(flat_depth[free + step] - flat_depth[free]) < limit)
+            taken[ok] = neighbour[ok]
+        grown = taken >= 0
+        if not np.any(grown):
+            break
+        flat_labels[free[grown]] = taken[grown]
+        free, limit = free[~grown], limit[~grown]
+    return padded[1:-1, 1:-1].copy()
+
+
 def _grow(points, labels, candidates, normal, offset, tolerance, jump_tolerance, reach):
     """Give unlabelled ``candidates`` the label of the nearest patch pixel, if they fit its plane.
 
@@ -287,7 +328,7 @@ def _grow(points, labels, candidates, normal, offset, tolerance, jump_tolerance,
 
 def segment_patches(cloud: OrganizedCloud, plane: Plane, focal_px: float,
                     params: PatchParams = PatchParams()) -> Patches:
-    """Segment the points above ``plane`` into planar patches.
+    """Segment the points above ``plane``, and over its extent, into planar patches.
 
     The work is done on the smallest grid window holding every point above
     the plane (plus a margin), which is usually a fraction of the frame.
@@ -304,6 +345,8 @@ def segment_patches(cloud: OrganizedCloud, plane: Plane, focal_px: float,
     height_full = plane.signed_distance(cloud.points).astype(np.float32)
     above_full = cloud.valid & (height_full > params.min_height) & \
         (height_full < params.max_height)
+    # Only what stands over the table: walls and people beyond its edge are not objects.
+    above_full[above_full] = plane.over(cloud.points[above_full], params.table_margin)
     window = _window(above_full, params.smoothing_radius + 1)
     points = cloud.points[window]
     if points.size == 0:                       # nothing above the plane

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from scipy.spatial import ConvexHull, QhullError
 
 from pointgrasp.errors import NoPlaneError
 from pointgrasp.geometry import plane_basis
@@ -39,6 +40,10 @@ class Plane:
         Standard deviation of the plane's position at the inlier centroid (m).
     centroid : ndarray, shape (3,)
         Centroid of the inliers (m).
+    outline : ndarray, shape (K, 3) or None
+        The inliers' convex outline as half-planes in :attr:`basis`
+        coordinates: (x, y) is inside when ``a x + b y + c <= 0`` for every
+        row (a, b, c); None when the inliers span no area.
     """
 
     normal: np.ndarray
@@ -49,6 +54,7 @@ class Plane:
     normal_covariance: np.ndarray
     offset_sigma: float
     centroid: np.ndarray
+    outline: np.ndarray | None = None
 
     @property
     def normal_sigma_deg(self) -> float:
@@ -60,6 +66,14 @@ class Plane:
         """Two orthonormal in-plane directions, shape (3, 2): plane coordinates are
         ``points @ basis``."""
         return plane_basis(self.normal)
+
+    def over(self, points: np.ndarray, margin: float = 0.01) -> np.ndarray:
+        """Which ``points`` (N, 3) lie over the plane's extent (within ``margin`` m of it),
+        shape (N,), bool; all when the outline is unknown."""
+        if self.outline is None:
+            return np.ones(len(points), bool)
+        uv = points @ self.basis
+        return np.all(uv @ self.outline[:, :2].T + self.outline[:, 2] <= margin, axis=1)
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distances (m) of ``points`` (..., 3); positive on the camera's side."""
@@ -184,4 +198,13 @@ def segment_plane(points: np.ndarray, threshold: float = 0.01, iterations: int =
                  rms=float(np.sqrt(sigma2)),
                  normal_covariance=normal_covariance(eigenvalues, eigenvectors, fitted, sigma2),
                  offset_sigma=float(np.sqrt(sigma2 / fitted)),
-                 centroid=consensus.mean(axis=0, dtype=np.float64))
+                 centroid=consensus.mean(axis=0, dtype=np.float64),
+                 outline=_outline(consensus[rng.integers(0, fitted, size=400)], normal))
+
+
+def _outline(points: np.ndarray, normal: np.ndarray) -> np.ndarray | None:
+    """Half-plane equations of the convex hull of ``points`` in plane coordinates."""
+    try:
+        return ConvexHull(points @ plane_basis(normal)).equations
+    except QhullError:                 # collinear: no area to test against
+        return None

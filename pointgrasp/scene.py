@@ -178,13 +178,12 @@ def perceive(frame: RGBDFrame, params: PerceptionParams | None = None,
     focal = 0.5 * (frame.intrinsics.fx + frame.intrinsics.fy)
     patches = segment_patches(cloud, plane, focal, params.patches)
     lap("patches")
-    segments = segment_objects(cloud.points, plane, valid_points[plane.inliers], patches,
-                               params.objects, rng)
+    segments = segment_objects(cloud.points, plane, patches, params.objects)
     lap("objects")
     grasps = patch_grasps(patches, plane, params.grasp)
     objects = []
     for segment in segments:
-        depth = float(np.median(segment.points[:, 2]))
+        depth = float(segment.points[:, 2].mean())
         box, grasp = plan_grasp(segment, patches, grasps, plane, depth * params.stride / focal,
                                 params.grasp)
         objects.append(DetectedObject(segment, box, grasp))
