@@ -140,7 +140,8 @@ def box_along(points: np.ndarray, plane: Plane, g: np.ndarray,
               params: GraspParams) -> Box:
     """The box of ``points`` (N, 3) with axes g, n_s x g, n_s, standing on the plane if near it."""
     n_s = plane.normal
-    rotation = np.stack([g, cross3(n_s, g), n_s], axis=1)
+    rotation = np.empty((3, 3))
+    rotation[:, 0], rotation[:, 1], rotation[:, 2] = g, cross3(n_s, g), n_s
     low, high = _extents(points @ rotation, params.trim_fraction)
     low[2] += plane.offset                # heights above the plane
     high[2] += plane.offset
@@ -149,6 +150,15 @@ def box_along(points: np.ndarray, plane: Plane, g: np.ndarray,
     middle = (low + high) / 2
     middle[2] -= plane.offset
     return Box(rotation @ middle, high - low, rotation)
+
+
+def _solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve a 3x3 system by Cramer's rule (numpy's solver costs ~50 us per call)."""
+    c0, c1, c2 = A[:, 0], A[:, 1], A[:, 2]
+    det = c0 @ cross3(c1, c2)
+    if abs(det) < 1e-300:
+        return np.zeros(3)
+    return np.array([b @ cross3(c1, c2), c0 @ cross3(b, c2), c0 @ cross3(c1, b)]) / det
 
 
 def fit_circle(xy: np.ndarray, iterations: int = 4,
@@ -177,7 +187,7 @@ def fit_circle(xy: np.ndarray, iterations: int = 4,
     """
     xy = np.asarray(xy, dtype=float)
     design = np.column_stack([xy, np.ones(len(xy))])
-    (a, b, c), *_ = np.linalg.lstsq(design, -(xy**2).sum(axis=1), rcond=None)
+    a, b, c = _solve3(design.T @ design, design.T @ -(xy**2).sum(axis=1))
     center = np.array([-a / 2, -b / 2])
     radius = float(np.sqrt(max(center @ center - c, 0.0)))
     kasa_rms = float(np.sqrt(np.mean((np.hypot(*(xy - center).T) - radius) ** 2)))
@@ -188,7 +198,7 @@ def fit_circle(xy: np.ndarray, iterations: int = 4,
         distance = np.maximum(np.hypot(offset[:, 0], offset[:, 1]), 1e-12)
         residual = distance - radius
         jacobian = np.column_stack([-offset / distance[:, None], -np.ones(len(xy))])
-        step = np.linalg.solve(jacobian.T @ jacobian + 1e-12 * np.eye(3), -jacobian.T @ residual)
+        step = _solve3(jacobian.T @ jacobian, -jacobian.T @ residual)
         center, radius = center + step[:2], radius + step[2]
         if np.abs(step).max() < 1e-7:
             break

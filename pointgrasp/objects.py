@@ -25,7 +25,7 @@ class ObjectParams:
 
     convex_tolerance: float = 0.008
     max_front_fraction: float = 0.03
-    adjacency_radius: int = 2
+    adjacency_radius: int = 1
     attach_reach: int = 8
     min_object_points: int = 60
     min_extent: float = 0.015

@@ -104,17 +104,14 @@ def nearest_labelled(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     -------
     near_y, near_x : ndarray, shape (h, w), int
     distance : ndarray, shape (h, w), float32
-        Euclidean distance (px); 0 on labelled pixels.
+        Euclidean distance (px, OpenCV's 5x5 approximation); 0 on labelled pixels.
     """
     unlabelled = (labels < 0).astype(np.uint8)
-    _, index = cv2.distanceTransformWithLabels(unlabelled, cv2.DIST_L2, 5,
-                                               labelType=cv2.DIST_LABEL_PIXEL)
+    distance, index = cv2.distanceTransformWithLabels(unlabelled, cv2.DIST_L2, 5,
+                                                      labelType=cv2.DIST_LABEL_PIXEL)
     # DIST_LABEL_PIXEL numbers the zero (labelled) pixels from 1 in raster order.
     zy, zx = np.nonzero(unlabelled == 0)
-    near_y, near_x = zy[index - 1], zx[index - 1]
-    rows, cols = np.indices(labels.shape)
-    distance = np.hypot(near_y - rows, near_x - cols).astype(np.float32)
-    return near_y, near_x, distance
+    return zy[index - 1], zx[index - 1], distance
 
 
 def depth_jumps(z: np.ndarray, mask: np.ndarray, tolerance: np.ndarray) -> np.ndarray:
@@ -238,8 +235,8 @@ def _plane_of_labels(points: np.ndarray, labels: np.ndarray, count: int):
     """Least-squares planes of labelled points: (count, centroid, normal, offset, evals, evecs)."""
     flat = labels >= 0
     lab = labels[flat]
-    p = points[flat].astype(np.float64)
-    reference = p.mean(axis=0) if len(p) else np.zeros(3)
+    p = points[flat]
+    reference = p[len(p) // 2] if len(p) else np.zeros(3, np.float32)
     p = p - reference                          # keeps the moments well conditioned
     counts = np.bincount(lab, minlength=count).astype(np.float64)
     safe = np.maximum(counts, 1.0)

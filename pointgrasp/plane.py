@@ -93,8 +93,9 @@ def fit_plane_lsq(points: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, np
     eigenvectors : ndarray, shape (3, 3)
         Matching columns; the last one is the normal (unoriented).
     """
-    centroid = points.mean(axis=0, dtype=np.float64)
-    centered = (points - centroid.astype(points.dtype)).astype(np.float32, copy=False)
+    points = np.asarray(points, dtype=np.float32)
+    centroid = (np.ones(len(points), np.float32) @ points).astype(np.float64) / len(points)
+    centered = points - centroid.astype(np.float32)
     covariance = (centered.T @ centered).astype(np.float64) / len(points)
     eigenvalues, eigenvectors = np.linalg.eigh(covariance)
     eigenvalues, eigenvectors = eigenvalues[::-1], eigenvectors[:, ::-1]
@@ -128,7 +129,7 @@ def normal_covariance(eigenvalues: np.ndarray, eigenvectors: np.ndarray, count: 
 def segment_plane(points: np.ndarray, threshold: float = 0.01, iterations: int = 200,
                   rng: np.random.Generator | int | None = 0, score_sample: int = 800,
                   min_inliers: int = 500, min_inlier_ratio: float = 0.1,
-                  refits: int = 2) -> Plane:
+                  refits: int = 1) -> Plane:
     """Find the dominant plane in ``points`` by RANSAC and refine it by least squares.
 
     Parameters
