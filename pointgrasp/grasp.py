@@ -129,11 +129,11 @@ def grasp_uncertainty(n_s: np.ndarray, eigenvalues: np.ndarray, eigenvectors: np
 
 
 def _extents(values: np.ndarray, trim: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per-column (low, high) of ``values`` (N, K), ignoring a fraction ``trim`` at each end."""
-    n = len(values)
+    """Per-row (low, high) of ``values`` (K, N), ignoring a fraction ``trim`` at each end."""
+    n = values.shape[1]
     k = int(trim * n)
-    part = np.partition(values, (k, n - 1 - k), axis=0)
-    return part[k].astype(float), part[n - 1 - k].astype(float)
+    part = np.partition(values, (k, n - 1 - k), axis=1)
+    return part[:, k].astype(float), part[:, n - 1 - k].astype(float)
 
 
 def box_along(points: np.ndarray, plane: Plane, g: np.ndarray,
@@ -142,7 +142,7 @@ def box_along(points: np.ndarray, plane: Plane, g: np.ndarray,
     n_s = plane.normal
     rotation = np.empty((3, 3))
     rotation[:, 0], rotation[:, 1], rotation[:, 2] = g, cross3(n_s, g), n_s
-    low, high = _extents(points @ rotation, params.trim_fraction)
+    low, high = _extents(rotation.T @ points.T, params.trim_fraction)
     low[2] += plane.offset                # heights above the plane
     high[2] += plane.offset
     if low[2] < params.base_snap:
@@ -239,7 +239,7 @@ def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGra
     # Seen from above (no side faces): the footprint's outline may still be a circle,
     # which needs isotropic footprint moments first (cheap; rules out most boxes).
     footprint = obj.points[::max(1, len(obj.points) // 800)] @ basis
-    centered = footprint - footprint.mean(axis=0)
+    centered = footprint - np.ones(len(footprint)) @ footprint / len(footprint)
     sxx, syy = centered[:, 0] @ centered[:, 0], centered[:, 1] @ centered[:, 1]
     sxy = centered[:, 0] @ centered[:, 1]
     spread = np.hypot(sxx - syy, 2 * sxy)           # difference of the two eigenvalues
@@ -344,13 +344,13 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps, plan
     else:
         outline = list(_outline_candidates(obj.points, plane, spacing))
         directions = np.array([g for g, _ in outline])
-        closing = np.cross(n_s, directions)
+        closing = np.array([cross3(n_s, d) for d in directions])
         sigmas = np.array([s for _, s in outline])
         sources = np.full(len(outline), -1)
     # A patch fixes both box axes: the fingers may close onto it (along u = n_s x g) or,
     # turned 90 degrees, across it (along g). Width feasibility first, then the least
     # uncertainty, then the unturned grasp.
-    low, high = _extents(obj.points @ np.concatenate([closing, directions]).T,
+    low, high = _extents(np.concatenate([closing, directions]) @ obj.points.T,
                          params.trim_fraction)
     widths = (high - low).tolist()
     count = len(directions)

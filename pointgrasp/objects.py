@@ -12,8 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from pointgrasp.patches import Patches, _shifted, grow_labels
 from pointgrasp.plane import Plane
@@ -52,6 +50,21 @@ def adjacent_pairs(points: np.ndarray, patches: Patches, radius: int) -> set[tup
     return {(int(key // count), int(key % count)) for key in unique}
 
 
+def _components(count: int, pairs: set[tuple[int, int]]) -> np.ndarray:
+    """Connected-component index of each of ``count`` nodes joined by ``pairs`` (union-find)."""
+    parent = list(range(count))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, j in pairs:
+        parent[root(i)] = root(j)
+    return np.array([root(i) for i in range(count)])
+
+
 def convex_compatibility(points: np.ndarray, patches: Patches, pairs: set[tuple[int, int]],
                          tolerance: float, max_fraction: float) -> np.ndarray:
     """Pairwise convexity test of patches that may end up in one object.
@@ -78,9 +91,7 @@ def convex_compatibility(points: np.ndarray, patches: Patches, pairs: set[tuple[
     compatible = np.zeros((count, count), bool)
     if not pairs:
         return compatible
-    edges = np.array(sorted(pairs))
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(count, count))
-    _, component = connected_components(graph, directed=False)
+    component = _components(count, pairs)
     labels = patches.labels
     ys, xs = np.nonzero(labels >= 0)
     lab = labels[ys, xs]
@@ -214,16 +225,15 @@ def segment_objects(points: np.ndarray, plane: Plane, patches: Patches,
     if len(keep) == 0:
         return []
     # Footprint extents in plane coordinates, of every object at once.
-    footprint = object_points @ plane.basis
-    extent = np.maximum.reduceat(footprint, starts[keep], axis=0) - \
-        np.minimum.reduceat(footprint, starts[keep], axis=0)
-    keep_mask = np.all(extent >= params.min_extent, axis=1)
-    origin = np.array([patches.window[0].start, patches.window[1].start])
+    footprint = plane.basis.T @ object_points.T                 # (2, N): reduces fast
+    extent = np.maximum.reduceat(footprint, starts[keep], axis=1) - \
+        np.minimum.reduceat(footprint, starts[keep], axis=1)
+    keep_mask = np.all(extent >= params.min_extent, axis=0)
+    pixels = np.stack([ys + patches.window[0].start, xs + patches.window[1].start], axis=1)
     objects = []
     for index in keep[keep_mask]:
         rows = slice(starts[index], starts[index + 1])
-        pixels = np.stack([ys[rows], xs[rows]], axis=1) + origin
-        objects.append(SegmentedObject(sorted(groups[index]), pixels, object_points[rows],
+        objects.append(SegmentedObject(sorted(groups[index]), pixels[rows], object_points[rows],
                                        patches.labels[ys[rows], xs[rows]]))
     objects.sort(key=lambda o: -len(o.points))
     return objects

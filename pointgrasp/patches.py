@@ -214,8 +214,8 @@ def _cluster_normals(normals: np.ndarray, ok: np.ndarray, params: PatchParams) -
         directions.append(direction)
         sample_free[sample_n @ direction > cos_cone] = 0
     if directions:
-        within = n @ np.array(directions, dtype=np.float32).T > cos_cone
-        cluster = np.where(within.any(axis=1), within.argmax(axis=1), -1).astype(np.int32)
+        within = np.array(directions, dtype=np.float32) @ n.T > cos_cone     # (K, N)
+        cluster = np.where(within.any(axis=0), within.argmax(axis=0), -1).astype(np.int32)
     image = np.full(ok.shape, -1, np.int32)
     image[ys, xs] = cluster
     clustered = image >= 0

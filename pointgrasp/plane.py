@@ -72,8 +72,11 @@ class Plane:
         shape (N,), bool; all when the outline is unknown."""
         if self.outline is None:
             return np.ones(len(points), bool)
-        uv = points @ self.basis
-        return np.all(uv @ self.outline[:, :2].T + self.outline[:, 2] <= margin, axis=1)
+        # (K, 3) edge normals in camera coordinates; (K, N) products reduce fast over K.
+        edges = (self.basis @ self.outline[:, :2].T).T.astype(np.float32)
+        signed = edges @ np.asarray(points, np.float32).T + \
+            self.outline[:, 2:].astype(np.float32)
+        return signed.max(axis=0) <= margin
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distances (m) of ``points`` (..., 3); positive on the camera's side."""
@@ -172,11 +175,11 @@ def segment_plane(points: np.ndarray, threshold: float = 0.01, iterations: int =
     offsets = -np.einsum("ij,ij->i", normals, samples[good, 0])
     # Score every hypothesis on a small random subset, the best few on many points.
     subset = points[rng.integers(0, n, size=min(score_sample, n))]
-    scores = np.count_nonzero(np.abs(subset @ normals.T + offsets) < threshold, axis=0)
+    scores = np.count_nonzero(np.abs(normals @ subset.T + offsets[:, None]) < threshold, axis=1)
     finalists = np.argsort(-scores, kind="stable")[:8]
     thinned = points[::max(1, n // 10000)]
     scores = np.count_nonzero(
-        np.abs(thinned @ normals[finalists].T + offsets[finalists]) < threshold, axis=0)
+        np.abs(normals[finalists] @ thinned.T + offsets[finalists, None]) < threshold, axis=1)
     best = int(finalists[np.argmax(scores)])
     normal, offset = normals[best], float(offsets[best])
     for _ in range(refits + 1):
@@ -199,7 +202,7 @@ def segment_plane(points: np.ndarray, threshold: float = 0.01, iterations: int =
                  rms=float(np.sqrt(sigma2)),
                  normal_covariance=normal_covariance(eigenvalues, eigenvectors, fitted, sigma2),
                  offset_sigma=float(np.sqrt(sigma2 / fitted)),
-                 centroid=consensus.mean(axis=0, dtype=np.float64),
+                 centroid=(np.ones(fitted) @ consensus) / fitted,
                  outline=_outline(consensus[rng.integers(0, fitted, size=400)], normal))
 
 
