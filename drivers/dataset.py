@@ -190,9 +190,11 @@ def _project_pairs(root: Path) -> dict[str, tuple[Path | None, Path | None]]:
     color_dir, depth_dir = root / "color", root / "depth"
     if not color_dir.is_dir() and not depth_dir.is_dir():
         raise DatasetError(f"{root}: neither color/ nor depth/ exists")
-    colors = {p.stem: p for p in sorted(color_dir.glob("*"))
+    # Hidden files are temporary files of an interrupted writer.
+    colors = {p.stem: p for p in sorted(color_dir.glob("[!.]*"))
               if p.suffix.lower() in COLOR_SUFFIXES} if color_dir.is_dir() else {}
-    depths = {p.stem: p for p in sorted(depth_dir.glob("*.png"))} if depth_dir.is_dir() else {}
+    depths = {p.stem: p for p in sorted(depth_dir.glob("[!.]*.png"))} \
+        if depth_dir.is_dir() else {}
     return {i: (colors.get(i), depths.get(i)) for i in sorted(set(colors) | set(depths))}
 
 
@@ -236,7 +238,9 @@ def _tum_camera_info(root: Path) -> CameraInfo:
     return CameraInfo(Intrinsics(fx, fy, cx, cy, 640, 480), TUM_DEPTH_SCALE)
 
 
-def _write_atomically(path: Path, data: bytes) -> None:
+def write_atomically(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename,
+    so that readers (and a run killed midway) see the whole file or none of it."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
     try:
@@ -265,7 +269,7 @@ class DatasetWriter:
                  depth_scale: float = 1000.0) -> None:
         self.root = Path(root)
         self.info = CameraInfo(intrinsics, float(depth_scale))
-        _write_atomically(self.root / "camera.json",
+        write_atomically(self.root / "camera.json",
                           (json.dumps(self.info.to_json(), indent=2) + "\n").encode())
 
     def write(self, frame: RGBDFrame) -> None:
@@ -278,5 +282,5 @@ class DatasetWriter:
         ok_c, color_png = cv2.imencode(".png", cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR))
         if not (ok_c and ok_d):
             raise FrameError(f"frame {frame.id}: PNG encoding failed")
-        _write_atomically(self.root / "depth" / f"{frame.id}.png", depth_png.tobytes())
-        _write_atomically(self.root / "color" / f"{frame.id}.png", color_png.tobytes())
+        write_atomically(self.root / "depth" / f"{frame.id}.png", depth_png.tobytes())
+        write_atomically(self.root / "color" / f"{frame.id}.png", color_png.tobytes())

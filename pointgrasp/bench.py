@@ -94,7 +94,31 @@ def run_benchmark(datasets: list[Path], repeat: int = 5, seed: int = 0) -> dict:
     }
 
 
+def run_batch_benchmark(datasets: list[Path], passes: int = 5) -> dict:
+    """Steady-state batch frames per second at 1 and 2 workers, and the scaling efficiency
+    ``fps(2) / (2 fps(1))``."""
+    import tempfile
+
+    from pointgrasp.batch import measure_throughput
+
+    rates = {}
+    for workers in (1, 2):
+        with tempfile.TemporaryDirectory() as out:
+            rates[workers] = measure_throughput(datasets, workers, passes, Path(out))
+    return {"frames_per_pass": sum(len(DatasetCamera(d)) for d in datasets), "passes": passes,
+            "cpus": os.cpu_count(), "fps_1_worker": round(rates[1], 2),
+            "fps_2_workers": round(rates[2], 2),
+            "scaling_efficiency": round(rates[2] / (2 * rates[1]), 3)}
+
+
 def format_report(report: dict) -> str:
+    if "scaling_efficiency" in report:
+        return "\n".join([
+            f"batch: {report['frames_per_pass']} frames x {report['passes']} passes on "
+            f"{report['cpus']} CPUs",
+            f"1 worker: {report['fps_1_worker']:.1f} frames/s, 2 workers: "
+            f"{report['fps_2_workers']:.1f} frames/s",
+            f"scaling efficiency at 2 workers: {report['scaling_efficiency']:.2f}"])
     stages = ", ".join(f"{k} {v:.1f}" for k, v in report["stage_median_ms"].items()
                        if k != "total")
     return "\n".join([

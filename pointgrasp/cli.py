@@ -115,12 +115,46 @@ def cmd_synth(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from pointgrasp.bench import format_report, run_benchmark
+    from pointgrasp.bench import format_report, run_batch_benchmark, run_benchmark
 
-    report = run_benchmark([Path(d) for d in args.datasets], repeat=args.repeat,
-                           seed=args.seed)
+    datasets = [Path(d) for d in args.datasets]
+    if args.batch:
+        report = run_batch_benchmark(datasets, passes=args.repeat)
+    else:
+        report = run_benchmark(datasets, repeat=args.repeat, seed=args.seed)
     print(json.dumps(report, indent=2) if args.json else format_report(report))
     return EXIT_OK
+
+
+EXIT_SOME_FAILED = 1
+
+
+def cmd_batch(args) -> int:
+    from pointgrasp.batch import run_batch
+
+    report = run_batch([Path(d) for d in args.datasets], Path(args.out), args.workers,
+                       args.executor, args.address, _perception_params(args), args.seed,
+                       args.overlay)
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        summary = report.to_dict()
+        print(f"{summary['frames']} frames: {summary['processed']} processed, "
+              f"{summary['skipped']} already done, {summary['failed']} failed "
+              f"({summary['frames_per_second']} frames/s); results in {args.out}")
+    for failure in report.failures:
+        print(f"pointgrasp: frame {failure['id']} failed: {failure['reason']}", file=sys.stderr)
+    return EXIT_SOME_FAILED if report.failures else EXIT_OK
+
+
+def _add_perception_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seed", type=int, default=0, help="RANSAC seed (default 0)")
+    parser.add_argument("--stride", type=_positive_int, default=2,
+                        help="pixel step of the point grid (default 2)")
+    parser.add_argument("--z-min", type=float, default=0.3, help="near limit, m (0.3)")
+    parser.add_argument("--z-max", type=float, default=2.0, help="far limit, m (2.0)")
+    parser.add_argument("--gripper-width", type=float, default=0.15,
+                        help="largest gripper opening, m (0.15)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -136,14 +170,26 @@ def build_parser() -> argparse.ArgumentParser:
     perceive.add_argument("dataset", help="dataset folder")
     perceive.add_argument("--json", action="store_true", help="print one JSON document")
     perceive.add_argument("--overlay", metavar="DIR", help="write an overlay PNG per frame")
-    perceive.add_argument("--seed", type=int, default=0, help="RANSAC seed (default 0)")
-    perceive.add_argument("--stride", type=_positive_int, default=2,
-                          help="pixel step of the point grid (default 2)")
-    perceive.add_argument("--z-min", type=float, default=0.3, help="near limit, m (0.3)")
-    perceive.add_argument("--z-max", type=float, default=2.0, help="far limit, m (2.0)")
-    perceive.add_argument("--gripper-width", type=float, default=0.15,
-                          help="largest gripper opening, m (0.15)")
+    _add_perception_options(perceive)
     perceive.set_defaults(handler=cmd_perceive)
+
+    batch = commands.add_parser(
+        "batch", help="perceive every frame of datasets into files, resumably, in parallel",
+        description="Writes DIR/frames/ID.json per frame (the frame objects of perceive "
+                    "--json), DIR/summary.csv and DIR/summary.parquet, and DIR/failures.jsonl. "
+                    "A rerun skips the frames already done. Exit 0 when every frame "
+                    "succeeded, 1 when some failed, 2 for bad arguments.")
+    batch.add_argument("datasets", nargs="+", help="dataset folders")
+    batch.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    batch.add_argument("--workers", type=_positive_int, default=None,
+                       help="worker processes (default: all cores)")
+    batch.add_argument("--executor", choices=("local", "ray"), default="local",
+                       help="local processes (default) or Ray")
+    batch.add_argument("--address", help="Ray cluster address (default: a local Ray)")
+    batch.add_argument("--overlay", action="store_true", help="write DIR/overlays/ID.png")
+    batch.add_argument("--json", action="store_true", help="print the run's counts as JSON")
+    _add_perception_options(batch)
+    batch.set_defaults(handler=cmd_batch)
 
     synth = commands.add_parser(
         "synth", help="generate a synthetic tabletop dataset with ground truth",
@@ -163,7 +209,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "detect_planar_patches, cluster_dbscan, get_oriented_bounding_box) "
                     "on the same frames, in one run.")
     bench.add_argument("datasets", nargs="+", help="dataset folders")
-    bench.add_argument("--repeat", type=_positive_int, default=5)
+    bench.add_argument("--repeat", type=_positive_int, default=5,
+                       help="runs per frame (passes over the frames with --batch)")
+    bench.add_argument("--batch", action="store_true",
+                       help="instead: batch frames per second at 1 and 2 workers")
     bench.add_argument("--seed", type=int, default=0)
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(handler=cmd_bench)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from drivers.dataset import DatasetWriter
+from drivers.frames import Intrinsics
 from drivers.synthetic import ASTRA_INTRINSICS, random_tabletop, render
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
@@ -22,15 +23,16 @@ def realdata(name: str) -> Path:
     return path
 
 
-def write_synthetic_dataset(root: Path, frames: int, seed: int = 0, objects: int = 4) -> dict:
+def write_synthetic_dataset(root: Path, frames: int, seed: int = 0, objects: int = 4,
+                            intrinsics: Intrinsics = ASTRA_INTRINSICS) -> dict:
     """A synthetic dataset in the project layout; returns its truth per frame id."""
-    writer = DatasetWriter(root, ASTRA_INTRINSICS)
+    writer = DatasetWriter(root, intrinsics)
     truth = {}
     for index in range(frames):
         rng = np.random.default_rng([seed, index])
         scene = random_tabletop(rng, objects)
         frame_id = f"{index:06d}"
-        writer.write(render(scene, rng=rng, frame_id=frame_id))
+        writer.write(render(scene, intrinsics, rng=rng, frame_id=frame_id))
         truth[frame_id] = scene.truth()
     (root / "truth.json").write_text(json.dumps({"frames": truth}))
     return truth

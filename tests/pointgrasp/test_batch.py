@@ -1,0 +1,140 @@
+"""Batch processing: outputs, failures, resuming after kill -9, the Ray executor."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from drivers.frames import Intrinsics
+from pointgrasp.batch import run_batch
+from tests.conftest import write_synthetic_dataset
+
+SMALL = Intrinsics.from_fov(320, 240, 60.0)
+
+
+def batch(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "pointgrasp.cli", "batch", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def frame_docs(out):
+    return {p.stem: json.loads(p.read_text()) for p in (out / "frames").glob("*.json")}
+
+
+@pytest.fixture(scope="module")
+def damaged(tmp_path_factory):
+    """Six frames, three of them broken in different ways."""
+    root = tmp_path_factory.mktemp("damaged")
+    write_synthetic_dataset(root, frames=6, seed=11, objects=3, intrinsics=SMALL)
+    color = root / "color" / "000001.png"
+    color.write_bytes(color.read_bytes()[:500])                       # truncated PNG
+    cv2.imwrite(str(root / "depth" / "000003.png"), np.ones((100, 100), np.uint16))
+    (root / "color" / "000004.png").unlink()                          # no colour file
+    return root
+
+
+def test_bad_frames_are_reported_and_the_others_processed(damaged, tmp_path):
+    out = tmp_path / "out"
+    result = batch(damaged, "--out", out, "--workers", "2", "--json")
+    assert result.returncode == 1, result.stderr
+    assert "Traceback" not in result.stderr
+    report = json.loads(result.stdout)
+    assert report == {**report, "frames": 6, "processed": 3, "failed": 3, "skipped": 0}
+    docs = frame_docs(out)
+    assert sorted(docs) == ["000000", "000002", "000005"]
+    for key, doc in docs.items():
+        assert doc["id"] == key and set(doc) == {"id", "plane", "objects", "timing_ms"}
+    failures = [json.loads(line) for line in (out / "failures.jsonl").read_text().splitlines()]
+    reasons = {f["id"]: f["reason"] for f in failures}
+    assert set(reasons) == {"000001", "000003", "000004"}
+    assert "truncated" in reasons["000001"] and "differ in size" in reasons["000003"]
+    assert "no colour" in reasons["000004"]
+    with open(out / "summary.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [r["id"] for r in rows] == ["000000", "000002", "000005"]
+    table = pq.read_table(out / "summary.parquet")
+    assert table.column("id").to_pylist() == ["000000", "000002", "000005"]
+    assert table.column("objects").to_pylist() == [int(r["objects"]) for r in rows]
+
+
+def test_second_run_skips_what_is_done(damaged, tmp_path):
+    out = tmp_path / "out"
+    first = run_batch([damaged], out, workers=1, progress=False)
+    stamps = {p.name: p.stat().st_mtime_ns for p in (out / "frames").glob("*.json")}
+    second = run_batch([damaged], out, workers=1, progress=False)
+    assert (first.processed, second.processed, second.skipped) == (3, 0, 3)
+    assert len(second.failures) == 3                        # failures are retried
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "frames").glob("*.json")} == stamps
+
+
+def test_bad_arguments_exit_2(tmp_path):
+    for args in ([tmp_path / "missing", "--out", tmp_path / "o"],
+                 [tmp_path, "--out", tmp_path / "o"],                # no camera.json
+                 [tmp_path, "--out", tmp_path / "o", "--workers", "0"],
+                 [tmp_path, "--out", tmp_path / "o", "--executor", "spark"]):
+        result = batch(*args)
+        assert result.returncode == 2, (args, result.stderr)
+        assert "Traceback" not in result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_kill_9_midway_then_resume_gives_every_frame_once(tmp_path):
+    data = tmp_path / "data"
+    write_synthetic_dataset(data, frames=24, seed=5, objects=3, intrinsics=SMALL)
+    out = tmp_path / "out"
+    process = subprocess.Popen([sys.executable, "-m", "pointgrasp.cli", "batch", str(data),
+                                "--out", str(out), "--workers", "2"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "frames").glob("*.json"))) < 4:
+        time.sleep(0.05)
+    os.killpg(process.pid, signal.SIGKILL)                 # the run and its workers
+    process.wait()
+    done_before = {p.stem for p in (out / "frames").glob("*.json")}
+    assert 4 <= len(done_before) < 24
+    for doc in frame_docs(out).values():                   # nothing half-written
+        assert set(doc) == {"id", "plane", "objects", "timing_ms"}
+    result = batch(data, "--out", out, "--workers", "2", "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["skipped"] >= len(done_before)
+    assert report["skipped"] + report["processed"] == 24
+    docs = frame_docs(out)
+    assert sorted(docs) == [f"{i:06d}" for i in range(24)]
+    assert not [p for p in (out / "frames").iterdir() if p.name.startswith(".")]
+    with open(out / "summary.csv") as handle:
+        assert sorted(r["id"] for r in csv.DictReader(handle)) == sorted(docs)
+
+
+def test_ray_executor_matches_the_local_one(tmp_path):
+    pytest.importorskip("ray")
+    data = tmp_path / "data"
+    write_synthetic_dataset(data, frames=3, seed=2, objects=3, intrinsics=SMALL)
+    local = run_batch([data], tmp_path / "local", workers=2, progress=False)
+    remote = run_batch([data], tmp_path / "ray", workers=2, executor="ray", progress=False)
+    assert local.processed == remote.processed == 3
+    a, b = frame_docs(tmp_path / "local"), frame_docs(tmp_path / "ray")
+    for key in a:
+        a[key].pop("timing_ms")
+        b[key].pop("timing_ms")
+    assert a == b
+
+
+def test_several_datasets_are_kept_apart(tmp_path):
+    for name in ("left", "right"):
+        write_synthetic_dataset(tmp_path / name, frames=1, seed=3, objects=2, intrinsics=SMALL)
+    report = run_batch([tmp_path / "left", tmp_path / "right"], tmp_path / "out", workers=1,
+                       progress=False)
+    assert report.processed == 2
+    assert (tmp_path / "out" / "frames" / "left" / "000000.json").is_file()
+    assert json.loads((tmp_path / "out" / "frames" / "right" / "000000.json").read_text())[
+        "id"] == "right/000000"
