@@ -69,9 +69,12 @@ def read_camera_json(path: Path) -> CameraInfo:
     if missing:
         raise DatasetError(f"{path}: camera.json lacks {', '.join(missing)}")
     try:
+        if any(isinstance(doc[k], bool) or not isinstance(doc[k], (int, float))
+               for k in ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")):
+            raise ValueError("width, height, fx, fy, cx, cy and depth_scale must be numbers")
         values = {k: float(doc[k]) for k in ("fx", "fy", "cx", "cy", "depth_scale")}
         width, height = doc["width"], doc["height"]
-        if isinstance(width, bool) or isinstance(height, bool) or \
+        if not (math.isfinite(width) and math.isfinite(height)) or \
                 int(width) != width or int(height) != height:
             raise ValueError("width and height must be integers")
         scale = values.pop("depth_scale")
@@ -191,16 +194,25 @@ def _project_pairs(root: Path) -> dict[str, tuple[Path | None, Path | None]]:
     if not color_dir.is_dir() and not depth_dir.is_dir():
         raise DatasetError(f"{root}: neither color/ nor depth/ exists")
     # Hidden files are temporary files of an interrupted writer.
-    colors = {p.stem: p for p in sorted(color_dir.glob("[!.]*"))
-              if p.suffix.lower() in COLOR_SUFFIXES} if color_dir.is_dir() else {}
+    colors: dict[str, Path] = {}
+    for p in sorted(color_dir.glob("[!.]*")) if color_dir.is_dir() else []:
+        if p.suffix.lower() in COLOR_SUFFIXES:
+            if p.stem in colors:
+                raise DatasetError(f"{color_dir}: {colors[p.stem].name} and {p.name} are both "
+                                   f"frame {p.stem}")
+            colors[p.stem] = p
     depths = {p.stem: p for p in sorted(depth_dir.glob("[!.]*.png"))} \
         if depth_dir.is_dir() else {}
     return {i: (colors.get(i), depths.get(i)) for i in sorted(set(colors) | set(depths))}
 
 
 def _read_tum_list(path: Path) -> list[tuple[float, str]]:
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{path}: unreadable ({exc})") from None
     entries = []
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in enumerate(text.splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -225,6 +237,8 @@ def _tum_pairs(root: Path):
         if abs(depth_times[nearest] - t) > TUM_MAX_TIME_DIFFERENCE_S:
             continue
         frame_id = f"{t:.6f}"
+        if frame_id in pairs:
+            raise DatasetError(f"{root / 'rgb.txt'}: time stamp {frame_id} appears twice")
         pairs[frame_id] = (root / name, root / depth[nearest][1])
         stamps[frame_id] = t
     return pairs, stamps

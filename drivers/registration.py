@@ -39,10 +39,12 @@ def register_depth_to_color(depth: np.ndarray, depth_intrinsics: Intrinsics,
     """
     depth = np.asarray(depth)
     if depth.shape != (depth_intrinsics.height, depth_intrinsics.width):
-        raise FrameError(f"depth image is {depth.shape[1]}x{depth.shape[0]}, the depth "
-                         f"intrinsics say {depth_intrinsics.width}x{depth_intrinsics.height}")
+        raise FrameError(f"depth image has shape {depth.shape}, the depth intrinsics say "
+                         f"{depth_intrinsics.width}x{depth_intrinsics.height}")
     T = np.asarray(T_color_depth, dtype=float)
-    if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
+    if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]) or \
+            not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) or \
+            np.linalg.det(T[:3, :3]) < 0:
         raise FrameError("T_color_depth must be a 4x4 rigid transform")
     v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
     z = depth[v, u].astype(float)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -36,18 +37,29 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must not be negative, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
 def _perception_params(args):
     from dataclasses import replace
 
     from pointgrasp.scene import PerceptionParams
 
     params = PerceptionParams(stride=args.stride, z_range=(args.z_min, args.z_max))
-    if args.z_min <= 0 or args.z_max <= args.z_min:
-        raise UsageError(f"--z-min and --z-max must satisfy 0 < min < max, got "
-                         f"{args.z_min} and {args.z_max}")
-    if args.gripper_width <= 0:
-        raise UsageError("--gripper-width must be positive")
-    return replace(params, grasp=replace(params.grasp, max_width=args.gripper_width))
+    params = replace(params, grasp=replace(params.grasp, max_width=args.gripper_width))
+    params.validate()
+    return params
 
 
 def _format_scene(scene) -> str:
@@ -70,6 +82,8 @@ def cmd_perceive(args) -> int:
 
     params = _perception_params(args)
     camera = DatasetCamera(args.dataset)
+    if args.overlay:
+        Path(args.overlay).mkdir(parents=True, exist_ok=True)    # fail before any work
     frames, failures = [], 0
     for frame_id in tqdm(camera.ids, desc="perceive", unit="frame", disable=None,
                          file=sys.stderr):
@@ -148,12 +162,14 @@ def cmd_batch(args) -> int:
 
 
 def _add_perception_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seed", type=int, default=0, help="RANSAC seed (default 0)")
+    parser.add_argument("--seed", type=_seed, default=0, help="RANSAC seed (default 0)")
     parser.add_argument("--stride", type=_positive_int, default=2,
                         help="pixel step of the point grid (default 2)")
-    parser.add_argument("--z-min", type=float, default=0.3, help="near limit, m (0.3)")
-    parser.add_argument("--z-max", type=float, default=2.0, help="far limit, m (2.0)")
-    parser.add_argument("--gripper-width", type=float, default=0.15,
+    parser.add_argument("--z-min", type=_positive_float, default=0.3,
+                        help="near limit, m (0.3)")
+    parser.add_argument("--z-max", type=_positive_float, default=2.0,
+                        help="far limit, m (2.0)")
+    parser.add_argument("--gripper-width", type=_positive_float, default=0.15,
                         help="largest gripper opening, m (0.15)")
 
 
@@ -198,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("out", help="dataset folder to write")
     synth.add_argument("--frames", type=_positive_int, default=4)
     synth.add_argument("--objects", type=_positive_int, default=4)
-    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--seed", type=_seed, default=0)
     synth.add_argument("--json", action="store_true")
     synth.set_defaults(handler=cmd_synth)
 
@@ -213,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="runs per frame (passes over the frames with --batch)")
     bench.add_argument("--batch", action="store_true",
                        help="instead: batch frames per second at 1 and 2 workers")
-    bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--seed", type=_seed, default=0)
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(handler=cmd_bench)
     return parser
@@ -227,8 +243,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pointgrasp: error: {exc}", file=sys.stderr)
     except (DriverError, PointgraspError) as exc:
         print(f"pointgrasp: {exc}", file=sys.stderr)
+    except BrokenPipeError:            # the reader (e.g. `head`) has gone: not our error
+        sys.stderr.close()
+        return EXIT_OK
     except OSError as exc:
-        print(f"pointgrasp: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"pointgrasp: {where}{exc.strerror or exc}", file=sys.stderr)
     except KeyboardInterrupt:
         print("pointgrasp: interrupted", file=sys.stderr)
         return 130

@@ -60,11 +60,9 @@ def organized_cloud(frame: RGBDFrame, stride: int = 2,
     NoDepthError
         When fewer than 100 grid points have depth inside ``z_range``.
     """
-    if stride < 1:
-        raise ValueError("stride must be at least 1")
     k = frame.intrinsics
     z = frame.depth[::stride, ::stride]
-    valid = np.isfinite(z) & (z >= z_range[0]) & (z <= z_range[1])
+    valid = np.isfinite(z) & (z > 0) & (z >= z_range[0]) & (z <= z_range[1])
     if np.count_nonzero(valid) < 100:
         raise NoDepthError(f"frame {frame.id}: no valid depth between {z_range[0]:g} and "
                            f"{z_range[1]:g} m")

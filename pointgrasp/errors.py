@@ -5,6 +5,10 @@ class PointgraspError(Exception):
     """Base class of every error raised by :mod:`pointgrasp`."""
 
 
+class ParameterError(PointgraspError, ValueError):
+    """A parameter is out of its range."""
+
+
 class PerceptionError(PointgraspError):
     """A frame could not be interpreted."""
 

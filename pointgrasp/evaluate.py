@@ -58,7 +58,7 @@ def score_scene(scene: Scene, truth: dict, match_distance: float = 0.03) -> list
             continue
         grasp = scene.objects[best].grasp
         rotation = np.asarray(true["rotation"])          # columns: object x, y, z
-        closing = np.cross(scene.plane.normal, grasp.direction)
+        closing = grasp.closing
         if true["kind"] == "cylinder":
             true_width, yaw_error = true["size"][0], np.nan
         else:

@@ -72,7 +72,9 @@ class Grasp:
     position : ndarray, shape (3,)
         Midpoint between the fingers: the box centroid (m).
     direction : ndarray, shape (3,)
-        Grasp vector g (unit); the fingers close along ``n_s x g``.
+        Grasp vector g (unit).
+    closing : ndarray, shape (3,)
+        ``n_s x g``: the fingers close along it, one ``width / 2`` each side.
     width : float
         Distance between the box faces parallel to g (m).
     sigma_g : float
@@ -80,11 +82,13 @@ class Grasp:
     feasible : bool
         Whether ``width`` fits the gripper's opening.
     patch_id : int
-        The patch g came from; -1 when g came from the footprint outline.
+        The patch whose normal fixed the box axes (the fingers close onto it, or
+        across it when turned 90 degrees to fit); -1 when the footprint outline did.
     """
 
     position: np.ndarray
     direction: np.ndarray
+    closing: np.ndarray
     width: float
     sigma_g: float
     feasible: bool
@@ -156,7 +160,8 @@ def _solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Solve a 3x3 system by Cramer's rule (numpy's solver costs ~50 us per call)."""
     c0, c1, c2 = A[:, 0], A[:, 1], A[:, 2]
     det = c0 @ cross3(c1, c2)
-    if abs(det) < 1e-300:
+    # Hadamard's bound |det| <= |c0||c1||c2| makes the singularity test scale-free.
+    if abs(det) <= 1e-15 * np.sqrt((c0 @ c0) * (c1 @ c1) * (c2 @ c2)):
         return np.zeros(3)
     return np.array([b @ cross3(c1, c2), c0 @ cross3(b, c2), c0 @ cross3(c1, b)]) / det
 
@@ -371,5 +376,6 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps, plan
                   np.array([2 * radius, 2 * radius, box.size[2]]), box.rotation)
         feasible = params.min_width <= 2 * radius <= params.max_width
     width = float(box.size[1])
-    return box, Grasp(box.center.copy(), g, width, sigma_g, feasible, patch)
+    return box, Grasp(box.center.copy(), g, box.rotation[:, 1].copy(), width, sigma_g, feasible,
+                      patch)
 

@@ -9,17 +9,21 @@ objects whose union is not convex come out separate.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pointgrasp.patches import Patches, _shifted, grow_labels
+from pointgrasp.patches import Patches, grow_labels, scale_to_stride, shifted
 from pointgrasp.plane import Plane
 
 
 @dataclass(frozen=True)
 class ObjectParams:
-    """Aggregation parameters (m, grid pixels)."""
+    """Aggregation parameters (m).
+
+    Sizes in grid pixels (``adjacency_radius``, ``attach_reach``,
+    ``min_object_points``) are for a stride of 2 and are scaled to the stride.
+    """
 
     convex_tolerance: float = 0.008
     max_front_fraction: float = 0.03
@@ -41,9 +45,9 @@ def adjacent_pairs(points: np.ndarray, patches: Patches, radius: int) -> set[tup
     keys = []
     for k in range(1, radius + 1):
         for dy, dx in ((0, k), (k, 0), (k, k), (k, -k)):
-            other = _shifted(labels, dy, dx, -1)
+            other = shifted(labels, dy, dx, -1)
             touch = (labels >= 0) & (other >= 0) & (labels != other)
-            touch &= np.abs(_shifted(z, dy, dx, 0) - z) < patches.jump_tolerance * k
+            touch &= np.abs(shifted(z, dy, dx, 0) - z) < patches.jump_tolerance * k
             a, b = labels[touch].astype(np.int64), other[touch].astype(np.int64)
             keys.append(np.minimum(a, b) * count + np.maximum(a, b))
     unique = np.unique(np.concatenate(keys)) if keys else np.empty(0, np.int64)
@@ -179,7 +183,8 @@ class SegmentedObject:
 
 
 def segment_objects(points: np.ndarray, plane: Plane, patches: Patches,
-                    params: ObjectParams = ObjectParams()) -> list[SegmentedObject]:
+                    params: ObjectParams = ObjectParams(),
+                    stride: int = 2) -> list[SegmentedObject]:
     """Convex objects standing on (or above) the supporting plane.
 
     Parameters
@@ -191,6 +196,8 @@ def segment_objects(points: np.ndarray, plane: Plane, patches: Patches,
     patches : Patches
         Patches of the points over the table (see :func:`segment_patches`).
     params : ObjectParams
+    stride : int
+        Grid step of the organised cloud (px).
 
     Returns
     -------
@@ -199,6 +206,10 @@ def segment_objects(points: np.ndarray, plane: Plane, patches: Patches,
     """
     if len(patches) == 0:
         return []
+    params = replace(
+        params, adjacency_radius=scale_to_stride(params.adjacency_radius, stride),
+        attach_reach=scale_to_stride(params.attach_reach, stride),
+        min_object_points=scale_to_stride(params.min_object_points, stride, 2, 8))
     points = points[patches.window]
     pairs = adjacent_pairs(points, patches, params.adjacency_radius)
     compatible = convex_compatibility(points, patches, pairs, params.convex_tolerance,
@@ -226,14 +237,20 @@ def segment_objects(points: np.ndarray, plane: Plane, patches: Patches,
         return []
     # Footprint extents in plane coordinates, of every object at once.
     footprint = plane.basis.T @ object_points.T                 # (2, N): reduces fast
-    extent = np.maximum.reduceat(footprint, starts[keep], axis=1) - \
-        np.minimum.reduceat(footprint, starts[keep], axis=1)
+    footprint = np.concatenate([footprint, footprint[:, :1]], axis=1)  # room for the last end
+    bounds = np.stack([starts[keep], starts[keep + 1]], axis=1).ravel()
+    # reduceat over [start, end) pairs; every other result spans the gap between objects.
+    extent = np.maximum.reduceat(footprint, bounds, axis=1)[:, ::2] - \
+        np.minimum.reduceat(footprint, bounds, axis=1)[:, ::2]
     keep_mask = np.all(extent >= params.min_extent, axis=0)
     pixels = np.stack([ys + patches.window[0].start, xs + patches.window[1].start], axis=1)
     objects = []
     for index in keep[keep_mask]:
         rows = slice(starts[index], starts[index + 1])
+        patch_labels = patches.labels[ys[rows], xs[rows]]
+        # Points attached from patches of dropped groups belong to no patch of this object.
+        patch_labels[~np.isin(patch_labels, groups[index])] = -1
         objects.append(SegmentedObject(sorted(groups[index]), pixels[rows], object_points[rows],
-                                       patches.labels[ys[rows], xs[rows]]))
+                                       patch_labels))
     objects.sort(key=lambda o: -len(o.points))
     return objects

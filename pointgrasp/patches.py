@@ -14,7 +14,7 @@ operation on a 320x240 grid rather than a nearest-neighbour search:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -23,9 +23,19 @@ from pointgrasp.cloud import OrganizedCloud
 from pointgrasp.plane import Plane
 
 
+def scale_to_stride(value: int, stride: int, power: int = 1, least: int = 1) -> int:
+    """A size in grid pixels tuned at stride 2, for the grid of ``stride``: lengths
+    (``power`` 1) scale with ``2 / stride``, areas (``power`` 2) with its square."""
+    return max(least, round(value * (2.0 / stride) ** power))
+
+
 @dataclass(frozen=True)
 class PatchParams:
-    """Segmentation parameters (lengths in m, angles in degrees, sizes in grid pixels)."""
+    """Segmentation parameters (lengths in m, angles in degrees).
+
+    Sizes in grid pixels (``smoothing_radius``, ``min_patch_pixels``,
+    ``grow_reach``) are for a stride of 2 and are scaled to the cloud's stride.
+    """
 
     min_height: float = 0.01
     table_margin: float = 0.01
@@ -87,7 +97,7 @@ class Patches:
         return len(self.count)
 
 
-def _shifted(image: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
+def shifted(image: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
     """``image`` moved so that out[y, x] = image[y + dy, x + dx] (``fill`` outside)."""
     out = np.full_like(image, fill)
     h, w = image.shape[:2]
@@ -159,11 +169,11 @@ def estimate_normals(points: np.ndarray, mask: np.ndarray, jump: np.ndarray,
     full = total >= 0.5 * size * size
     smooth = sums / np.maximum(total, 1.0)[..., None]
     r = radius
-    du = _shifted(smooth, 0, r, 0) - _shifted(smooth, 0, -r, 0)
-    dv = _shifted(smooth, r, 0, 0) - _shifted(smooth, -r, 0, 0)
+    du = shifted(smooth, 0, r, 0) - shifted(smooth, 0, -r, 0)
+    dv = shifted(smooth, r, 0, 0) - shifted(smooth, -r, 0, 0)
     ok = full & mask
     for dy, dx in ((0, r), (0, -r), (r, 0), (-r, 0)):
-        ok &= _shifted(full, dy, dx, False)
+        ok &= shifted(full, dy, dx, False)
     near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((size, size), np.uint8)).astype(bool)
     ok &= ~near_jump
     normals = np.empty_like(du)
@@ -209,7 +219,10 @@ def _cluster_normals(normals: np.ndarray, ok: np.ndarray, params: PatchParams) -
         direction = ((sample_keys == mode) * sample_free) @ sample_n
         for _ in range(2):
             direction /= np.sqrt(direction @ direction)
-            direction = ((sample_n @ direction > cos_seed) * sample_free) @ sample_n
+            shifted_mean = ((sample_n @ direction > cos_seed) * sample_free) @ sample_n
+            if shifted_mean @ shifted_mean == 0:       # nothing near the mean: keep it
+                break
+            direction = shifted_mean
         direction /= np.sqrt(direction @ direction)
         directions.append(direction)
         sample_free[sample_n @ direction > cos_cone] = 0
@@ -344,6 +357,10 @@ def segment_patches(cloud: OrganizedCloud, plane: Plane, focal_px: float,
         (height_full < params.max_height)
     # Only what stands over the table: walls and people beyond its edge are not objects.
     above_full[above_full] = plane.over(cloud.points[above_full], params.table_margin)
+    params = replace(
+        params, smoothing_radius=scale_to_stride(params.smoothing_radius, cloud.stride),
+        min_patch_pixels=scale_to_stride(params.min_patch_pixels, cloud.stride, 2, 4),
+        grow_reach=scale_to_stride(params.grow_reach, cloud.stride))
     window = _window(above_full, params.smoothing_radius + 1)
     points = cloud.points[window]
     if points.size == 0:                       # nothing above the plane

@@ -11,8 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 
+import cv2
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
 
 from pointgrasp.errors import NoPlaneError
 from pointgrasp.geometry import plane_basis
@@ -203,12 +203,21 @@ def segment_plane(points: np.ndarray, threshold: float = 0.01, iterations: int =
                  normal_covariance=normal_covariance(eigenvalues, eigenvectors, fitted, sigma2),
                  offset_sigma=float(np.sqrt(sigma2 / fitted)),
                  centroid=(np.ones(fitted) @ consensus) / fitted,
-                 outline=_outline(consensus[rng.integers(0, fitted, size=400)], normal))
+                 outline=_outline(consensus, normal))
 
 
 def _outline(points: np.ndarray, normal: np.ndarray) -> np.ndarray | None:
-    """Half-plane equations of the convex hull of ``points`` in plane coordinates."""
-    try:
-        return ConvexHull(points @ plane_basis(normal)).equations
-    except QhullError:                 # collinear: no area to test against
+    """Half-plane equations (K, 3) of the convex hull of ``points`` in plane coordinates."""
+    uv = (points @ plane_basis(normal)).astype(np.float32)
+    hull = cv2.convexHull(uv).reshape(-1, 2).astype(np.float64)
+    if len(hull) < 3:
         return None
+    edges = np.roll(hull, -1, axis=0) - hull
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+    length = np.linalg.norm(normals, axis=1)
+    if np.any(length == 0):
+        return None
+    normals /= length[:, None]
+    inside = hull.mean(axis=0)
+    normals *= np.where(np.einsum("kc,kc->k", normals, inside - hull) > 0, -1.0, 1.0)[:, None]
+    return np.column_stack([normals, -np.einsum("kc,kc->k", normals, hull)])

@@ -9,6 +9,7 @@ import numpy as np
 
 from drivers.frames import RGBDFrame
 from pointgrasp.cloud import OrganizedCloud, organized_cloud, to_open3d
+from pointgrasp.errors import ParameterError
 from pointgrasp.grasp import Box, Grasp, GraspParams, patch_grasps, plan_grasp
 from pointgrasp.objects import ObjectParams, SegmentedObject, segment_objects
 from pointgrasp.patches import Patches, PatchParams, segment_patches
@@ -29,6 +30,12 @@ class PerceptionParams:
         RANSAC inlier distance (m).
     plane_iterations : int
         RANSAC hypotheses.
+    patches : PatchParams
+        Normals, patch segmentation and growth.
+    objects : ObjectParams
+        Convex aggregation.
+    grasp : GraspParams
+        Gripper range and box fitting.
     """
 
     stride: int = 2
@@ -38,6 +45,19 @@ class PerceptionParams:
     patches: PatchParams = field(default_factory=PatchParams)
     objects: ObjectParams = field(default_factory=ObjectParams)
     grasp: GraspParams = field(default_factory=GraspParams)
+
+    def validate(self) -> None:
+        """Raise :class:`ParameterError` naming the first parameter out of range."""
+        near, far = self.z_range
+        if not (isinstance(self.stride, int) and self.stride >= 1):
+            raise ParameterError(f"stride must be a positive integer, got {self.stride}")
+        if not (np.isfinite(near) and np.isfinite(far) and 0 < near < far):
+            raise ParameterError(f"z_range must satisfy 0 < near < far, got {self.z_range}")
+        if not (self.plane_threshold > 0 and self.plane_iterations >= 1):
+            raise ParameterError("plane_threshold and plane_iterations must be positive")
+        if not (0 <= self.grasp.min_width < self.grasp.max_width):
+            raise ParameterError(f"gripper widths must satisfy 0 <= min < max, got "
+                                 f"{self.grasp.min_width} and {self.grasp.max_width}")
 
 
 @dataclass(frozen=True)
@@ -154,12 +174,15 @@ def perceive(frame: RGBDFrame, params: PerceptionParams | None = None,
 
     Raises
     ------
+    ParameterError
+        When a parameter is out of range.
     NoDepthError
         When the frame has no valid depth in the working range.
     NoPlaneError
         When no supporting plane is found.
     """
     params = params or PerceptionParams()
+    params.validate()
     rng = np.random.default_rng(seed)
     timing: dict[str, float] = {}
     start = clock = time.perf_counter()
@@ -178,7 +201,7 @@ def perceive(frame: RGBDFrame, params: PerceptionParams | None = None,
     focal = 0.5 * (frame.intrinsics.fx + frame.intrinsics.fy)
     patches = segment_patches(cloud, plane, focal, params.patches)
     lap("patches")
-    segments = segment_objects(cloud.points, plane, patches, params.objects)
+    segments = segment_objects(cloud.points, plane, patches, params.objects, params.stride)
     lap("objects")
     grasps = patch_grasps(patches, plane, params.grasp)
     objects = []

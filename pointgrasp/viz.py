@@ -23,6 +23,11 @@ def _pixels(points: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     return np.rint(intrinsics.project(points)).astype(np.int32)
 
 
+def _upsample(grid: np.ndarray, stride: int, shape: tuple[int, int]) -> np.ndarray:
+    """A grid image (every ``stride``-th pixel) blown up to the full image ``shape``."""
+    return np.repeat(np.repeat(grid, stride, axis=0), stride, axis=1)[:shape[0], :shape[1]]
+
+
 def draw_overlay(frame: RGBDFrame, scene: Scene) -> np.ndarray:
     """The colour image with the table tinted, objects coloured, boxes and grasps drawn.
 
@@ -36,12 +41,10 @@ def draw_overlay(frame: RGBDFrame, scene: Scene) -> np.ndarray:
     stride = scene.cloud.stride
     tint = np.zeros_like(image)
     weight = np.zeros(image.shape[:2], np.float32)
-    table = cv2.resize(scene.plane_mask().astype(np.uint8), (k.width, k.height),
-                       interpolation=cv2.INTER_NEAREST).astype(bool)
+    table = _upsample(scene.plane_mask(), stride, image.shape[:2])
     tint[table] = (40, 90, 255)
     weight[table] = 0.25
-    labels = np.kron(scene.object_labels(), np.ones((stride, stride), np.int32))
-    labels = labels[:k.height, :k.width]
+    labels = _upsample(scene.object_labels(), stride, image.shape[:2])
     for index in range(len(scene.objects)):
         mask = labels == index
         tint[mask] = _PALETTE[index % len(_PALETTE)]
@@ -53,9 +56,8 @@ def draw_overlay(frame: RGBDFrame, scene: Scene) -> np.ndarray:
         for a, b in _BOX_EDGES:
             cv2.line(image, tuple(corners[a]), tuple(corners[b]), color, 2, cv2.LINE_AA)
         grasp = obj.grasp
-        u = np.cross(scene.plane.normal, grasp.direction)
-        fingers = _pixels(np.stack([grasp.position - u * grasp.width / 2,
-                                    grasp.position + u * grasp.width / 2]), k)
+        half = grasp.closing * grasp.width / 2
+        fingers = _pixels(np.stack([grasp.position - half, grasp.position + half]), k)
         finger_color = (255, 255, 255) if grasp.feasible else (255, 0, 0)
         cv2.line(image, tuple(fingers[0]), tuple(fingers[1]), finger_color, 2, cv2.LINE_AA)
         for point in fingers:

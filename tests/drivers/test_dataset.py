@@ -50,6 +50,8 @@ def write_camera(root, doc):
     ({**CAMERA, "depth_scale": 0}, "depth_scale"),
     ({**CAMERA, "width": 64.5}, "integers"),
     ({**CAMERA, "fy": -1}, "positive"),
+    ({**CAMERA, "width": 1e999}, "integers"),
+    ({**CAMERA, "depth_scale": True}, "numbers"),
 ])
 def test_malformed_camera_json(tmp_path, doc, message):
     write_camera(tmp_path, doc)
@@ -146,6 +148,20 @@ def test_tum_folder_pairs_by_time(tmp_path):
     assert frame.depth[10, 10] == pytest.approx(2.0)
     assert frame.timestamp == pytest.approx(1.1)
     assert frame.intrinsics.fx == 525.0
+
+
+def test_tum_lists_that_are_not_text(tmp_path):
+    (tmp_path / "rgb.txt").write_bytes(b"\xff\xfe\x00garbage")
+    (tmp_path / "depth.txt").write_text("")
+    with pytest.raises(DatasetError, match="unreadable"):
+        DatasetCamera(tmp_path)
+
+
+def test_two_colour_files_for_one_frame(tmp_path):
+    DatasetWriter(tmp_path, K).write(make_frame("a"))
+    cv2.imwrite(str(tmp_path / "color" / "a.jpg"), np.zeros((48, 64, 3), np.uint8))
+    with pytest.raises(DatasetError, match="both frame a"):
+        DatasetCamera(tmp_path)
 
 
 def test_tum_bad_line(tmp_path):

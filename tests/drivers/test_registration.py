@@ -44,3 +44,7 @@ def test_registration_rejects_bad_input():
         register_depth_to_color(np.zeros((10, 10)), DEPTH_K, COLOR_K, np.eye(4))
     with pytest.raises(FrameError, match="rigid"):
         register_depth_to_color(np.zeros((480, 640)), DEPTH_K, COLOR_K, np.zeros((4, 4)))
+    with pytest.raises(FrameError, match="rigid"):
+        register_depth_to_color(np.zeros((480, 640)), DEPTH_K, COLOR_K, 2 * np.eye(4))
+    with pytest.raises(FrameError, match="shape"):
+        register_depth_to_color(np.zeros(10), DEPTH_K, COLOR_K, np.eye(4))

@@ -50,6 +50,23 @@ def test_help_and_usage_errors():
     assert_one_line_error(run())
     assert_one_line_error(run("perceive", "x", "--stride", "0"))
     assert_one_line_error(run("synth", "x", "--frames", "many"))
+    assert_one_line_error(run("perceive", "x", "--seed", "-1"))
+    assert_one_line_error(run("perceive", "x", "--gripper-width", "nan"))
+    assert_one_line_error(run("perceive", "x", "--z-min", "inf"))
+
+
+def test_unwritable_overlay_folder_fails_before_any_work(synthetic_dataset, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    line = assert_one_line_error(run("perceive", synthetic_dataset, "--overlay", blocker))
+    assert "a-file" in line
+
+
+def test_a_closed_pipe_is_not_an_error(synthetic_dataset):
+    command = f"{sys.executable} -m pointgrasp.cli perceive {synthetic_dataset} | head -c 10"
+    result = subprocess.run(["bash", "-o", "pipefail", "-c", command], capture_output=True,
+                            text=True, timeout=120)
+    assert "Traceback" not in result.stderr and "Broken pipe" not in result.stderr
 
 
 @pytest.fixture

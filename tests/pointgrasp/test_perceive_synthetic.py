@@ -5,9 +5,12 @@ import json
 import numpy as np
 import pytest
 
+from drivers.frames import Intrinsics, RGBDFrame
 from drivers.synthetic import SceneObject, TabletopScene, look_at, random_tabletop, render
+from pointgrasp.errors import ParameterError
 from pointgrasp.evaluate import score_scene
-from pointgrasp.scene import perceive
+from pointgrasp.grasp import GraspParams
+from pointgrasp.scene import PerceptionParams, perceive
 
 SEEDS = range(10)
 
@@ -95,6 +98,30 @@ def test_json_frame_follows_the_contract(scored):
         np.testing.assert_allclose(rotation[:, 2], frame["plane"]["normal"], atol=1e-9)
         assert set(obj["grasp"]) == {"position", "direction", "width", "sigma_g", "feasible"}
     json.dumps(frame)
+
+
+@pytest.mark.parametrize("stride", [1, 3])
+def test_other_strides_find_every_object(stride):
+    """Sizes in grid pixels scale with the stride, so the result does not depend on it."""
+    for seed in (1, 4):
+        rng = np.random.default_rng(seed)
+        scene = random_tabletop(rng, n_objects=5)
+        frame = render(scene, rng=rng)
+        perceived = perceive(frame, PerceptionParams(stride=stride), seed=seed)
+        scores = score_scene(perceived, scene.truth())
+        assert all(s.found for s in scores) and len(perceived.objects) == 5
+
+
+@pytest.mark.parametrize("params", [PerceptionParams(stride=0),
+                                    PerceptionParams(z_range=(0.0, 2.0)),
+                                    PerceptionParams(z_range=(2.0, 1.0)),
+                                    PerceptionParams(grasp=GraspParams(max_width=-1))])
+def test_parameters_out_of_range_are_typed_errors(scored, params):
+    frame_scene = scored[0][1]
+    frame = RGBDFrame(frame_scene.cloud.colors, frame_scene.cloud.points[..., 2].copy(),
+                      Intrinsics(300, 300, 160, 120, 320, 240))
+    with pytest.raises(ParameterError):
+        perceive(frame, params)
 
 
 def test_open3d_cloud_carries_object_labels(scored):
