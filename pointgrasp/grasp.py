@@ -12,6 +12,7 @@ the box is aligned with ``n_s``, ``g`` and ``u``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -226,14 +227,15 @@ def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGra
         ``basis`` (3, 2) spans the plane; ``center`` (2,) in its coordinates (m).
     """
     basis = plane.basis
-    steep = [p for p in obj.patch_ids if grasps.steep[p]]
+    steep = [p for p in obj.patch_ids if p in grasps.steep_ids]
     if len(steep) >= 2:
         # Side facets of a cylinder turn in small steps; a box's faces jump by 90 degrees.
         gaps = np.degrees(_angular_gaps(patches.normal[steep] @ basis))
         if 360 - gaps.max() >= params.circle_min_arc_deg and \
                 np.sort(gaps)[:-1].max() <= params.circle_max_step_deg:
-            top = [p for p in obj.patch_ids if p not in steep]
-            sides = obj.points[~np.isin(obj.patch_labels, top)]
+            labels = obj.patch_labels
+            on_top = (labels >= 0) & ~grasps.steep[np.maximum(labels, 0)]
+            sides = obj.points[~on_top]
             sides = sides[::max(1, len(sides) // 200)]
             center, radius, rms = fit_circle(sides @ basis, give_up_rms=3 * params.circle_rms)
             if radius <= params.circle_max_radius and rms <= params.circle_rms:
@@ -304,6 +306,11 @@ class PatchGrasps:
     g: np.ndarray
     closing: np.ndarray
     sigma_g: np.ndarray
+
+    @cached_property
+    def steep_ids(self) -> frozenset[int]:
+        """Indices of the steep patches, for fast membership tests."""
+        return frozenset(np.flatnonzero(self.steep).tolist())
 
 
 def patch_grasps(patches: Patches, plane: Plane, params: GraspParams = GraspParams()

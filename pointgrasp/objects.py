@@ -141,6 +141,8 @@ def aggregate(pairs: set[tuple[int, int]], compatible: np.ndarray,
         neighbours.setdefault(j, set()).add(i)
     rank = np.empty(len(order), np.int64)
     rank[order] = np.arange(len(order))
+    rank = rank.tolist()
+    compatible = compatible.tolist()          # Python lists: fast scalar look-ups
     assigned = np.zeros(len(order), bool)
     objects = []
     for seed in order:
@@ -151,7 +153,7 @@ def aggregate(pairs: set[tuple[int, int]], compatible: np.ndarray,
         frontier = sorted(neighbours.get(int(seed), ()), key=rank.__getitem__)
         while frontier:
             candidate = frontier.pop(0)
-            if assigned[candidate] or not all(compatible[candidate, m] for m in members):
+            if assigned[candidate] or not all(compatible[candidate][m] for m in members):
                 continue
             members.append(candidate)
             assigned[candidate] = True
@@ -244,13 +246,13 @@ def segment_objects(points: np.ndarray, plane: Plane, patches: Patches,
         np.minimum.reduceat(footprint, bounds, axis=1)[:, ::2]
     keep_mask = np.all(extent >= params.min_extent, axis=0)
     pixels = np.stack([ys + patches.window[0].start, xs + patches.window[1].start], axis=1)
+    patch_labels = patches.labels[ys, xs]
+    # Points attached from patches of dropped groups belong to no patch of their object.
+    patch_labels[object_of_patch[np.maximum(patch_labels, 0)] != lab] = -1
     objects = []
     for index in keep[keep_mask]:
         rows = slice(starts[index], starts[index + 1])
-        patch_labels = patches.labels[ys[rows], xs[rows]]
-        # Points attached from patches of dropped groups belong to no patch of this object.
-        patch_labels[~np.isin(patch_labels, groups[index])] = -1
         objects.append(SegmentedObject(sorted(groups[index]), pixels[rows], object_points[rows],
-                                       patch_labels))
+                                       patch_labels[rows]))
     objects.sort(key=lambda o: -len(o.points))
     return objects

@@ -141,7 +141,7 @@ def depth_jumps(z: np.ndarray, mask: np.ndarray, tolerance: np.ndarray) -> np.nd
 
 
 def estimate_normals(points: np.ndarray, mask: np.ndarray, jump: np.ndarray,
-                     radius: int) -> tuple[np.ndarray, np.ndarray]:
+                     radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normals of an organised cloud from box-filtered 3-D gradients.
 
     Parameters
@@ -156,9 +156,11 @@ def estimate_normals(points: np.ndarray, mask: np.ndarray, jump: np.ndarray,
 
     Returns
     -------
-    normals : ndarray, shape (h, w, 3), float32
-        Unit normals toward the camera where ``ok``.
-    ok : ndarray, shape (h, w), bool
+    ys, xs : ndarray, shape (N,), int
+        Pixels that have a normal: their windows are at least half full, hold
+        no depth jump, and so do those of the four pixels ``radius`` away.
+    normals : ndarray, shape (N, 3), float32
+        Unit normals there, toward the camera.
     """
     size = 2 * radius + 1
     weight = (mask & ~jump).astype(np.float32)
@@ -167,29 +169,27 @@ def estimate_normals(points: np.ndarray, mask: np.ndarray, jump: np.ndarray,
     sums = cv2.boxFilter(points * weight[..., None], -1, (size, size), normalize=False,
                          borderType=cv2.BORDER_CONSTANT)
     full = total >= 0.5 * size * size
-    smooth = sums / np.maximum(total, 1.0)[..., None]
     r = radius
-    du = shifted(smooth, 0, r, 0) - shifted(smooth, 0, -r, 0)
-    dv = shifted(smooth, r, 0, 0) - shifted(smooth, -r, 0, 0)
     ok = full & mask
     for dy, dx in ((0, r), (0, -r), (r, 0), (-r, 0)):
         ok &= shifted(full, dy, dx, False)
-    near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((size, size), np.uint8)).astype(bool)
-    ok &= ~near_jump
-    normals = np.empty_like(du)
-    normals[..., 0] = du[..., 1] * dv[..., 2] - du[..., 2] * dv[..., 1]
-    normals[..., 1] = du[..., 2] * dv[..., 0] - du[..., 0] * dv[..., 2]
-    normals[..., 2] = du[..., 0] * dv[..., 1] - du[..., 1] * dv[..., 0]
-    length = np.sqrt(np.einsum("hwc,hwc->hw", normals, normals))
-    ok &= length > 0
-    normals /= np.maximum(length, 1e-12)[..., None]
+    ok &= ~cv2.dilate(jump.astype(np.uint8), np.ones((size, size), np.uint8)).astype(bool)
+    # Only the pixels that get a normal from here on; their +-r neighbours are inside.
+    ys, xs = np.nonzero(ok)
+    smooth = sums / np.maximum(total, 1.0)[..., None]
+    du = smooth[ys, xs + r] - smooth[ys, xs - r]
+    dv = smooth[ys + r, xs] - smooth[ys - r, xs]
+    normals = np.cross(du, dv)
+    length = np.sqrt(np.einsum("nc,nc->n", normals, normals))
+    good = length > 0
+    ys, xs, normals, length = ys[good], xs[good], normals[good], length[good]
     # Orient toward the camera at the origin: n . p < 0.
-    toward = np.where(np.einsum("hwc,hwc->hw", normals, points) > 0, -1.0, 1.0)
-    normals *= toward.astype(np.float32)[..., None]
-    return normals, ok
+    toward = np.where(np.einsum("nc,nc->n", normals, points[ys, xs]) > 0, -1.0, 1.0)
+    return ys, xs, (normals * (toward / length)[:, None]).astype(np.float32)
 
 
-def _cluster_normals(normals: np.ndarray, ok: np.ndarray, params: PatchParams) -> np.ndarray:
+def _cluster_normals(ys: np.ndarray, xs: np.ndarray, n: np.ndarray, shape: tuple[int, int],
+                     params: PatchParams) -> np.ndarray:
     """Greedy clustering of normal directions, then connected regions of each cluster.
 
     Each round takes the most populated cell of a coarse normal histogram,
@@ -197,9 +197,12 @@ def _cluster_normals(normals: np.ndarray, ok: np.ndarray, params: PatchParams) -
     normal within ``cone_deg`` of it. One connected-components pass then
     splits the clusters into regions: a pixel whose right or lower neighbour
     belongs to another cluster is left out, so no region spans two clusters.
+
+    Returns
+    -------
+    ndarray, shape ``shape``, int32
+        Region (patch) index of every pixel, -1 for none.
     """
-    ys, xs = np.nonzero(ok)
-    n = normals[ys, xs]
     bins = 12
     cells = np.clip(((n + 1.0) * (bins / 2)).astype(np.int32), 0, bins - 1)
     keys = (cells[:, 0] * bins + cells[:, 1]) * bins + cells[:, 2]
@@ -211,12 +214,13 @@ def _cluster_normals(normals: np.ndarray, ok: np.ndarray, params: PatchParams) -
     step = max(1, len(n) // 2000)
     sample_n, sample_keys = n[::step], keys[::step]
     sample_free = np.ones(len(sample_n), np.float32)
+    counts = np.bincount(sample_keys, minlength=bins**3)   # unclaimed normals per cell
+    unclaimed = len(sample_n)
     directions = []
     for _ in range(params.max_clusters):
-        if sample_free.sum() * step < params.min_patch_pixels:
+        if unclaimed * step < params.min_patch_pixels:
             break
-        mode = int(np.argmax(np.bincount(sample_keys, weights=sample_free, minlength=bins**3)))
-        direction = ((sample_keys == mode) * sample_free) @ sample_n
+        direction = ((sample_keys == int(np.argmax(counts))) * sample_free) @ sample_n
         for _ in range(2):
             direction /= np.sqrt(direction @ direction)
             shifted_mean = ((sample_n @ direction > cos_seed) * sample_free) @ sample_n
@@ -225,14 +229,17 @@ def _cluster_normals(normals: np.ndarray, ok: np.ndarray, params: PatchParams) -
             direction = shifted_mean
         direction /= np.sqrt(direction @ direction)
         directions.append(direction)
-        sample_free[sample_n @ direction > cos_cone] = 0
+        claimed = np.flatnonzero((sample_n @ direction > cos_cone) & (sample_free > 0))
+        sample_free[claimed] = 0
+        np.subtract.at(counts, sample_keys[claimed], 1)
+        unclaimed -= len(claimed)
     if directions:
         within = np.array(directions, dtype=np.float32) @ n.T > cos_cone     # (K, N)
         cluster = np.where(within.any(axis=0), within.argmax(axis=0), -1).astype(np.int32)
-    image = np.full(ok.shape, -1, np.int32)
+    image = np.full(shape, -1, np.int32)
     image[ys, xs] = cluster
     clustered = image >= 0
-    border = np.zeros(ok.shape, bool)
+    border = np.zeros(shape, bool)
     border[:, :-1] |= clustered[:, 1:] & (image[:, 1:] != image[:, :-1])
     border[:-1, :] |= clustered[1:, :] & (image[1:, :] != image[:-1, :])
     inner = (clustered & ~border).astype(np.uint8)
@@ -373,8 +380,8 @@ def segment_patches(cloud: OrganizedCloud, plane: Plane, focal_px: float,
     # A surface inclined 75 degrees to the view ray steps ~4 grid spacings in depth.
     jump_tolerance = (0.005 + 4.0 * z * cloud.stride / focal_px).astype(np.float32)
     jump = depth_jumps(z, above, jump_tolerance)
-    normals, ok = estimate_normals(points, above, jump, params.smoothing_radius)
-    labels = _cluster_normals(normals, ok, params)
+    ys, xs, normals = estimate_normals(points, above, jump, params.smoothing_radius)
+    labels = _cluster_normals(ys, xs, normals, above.shape, params)
     count = int(labels.max()) + 1
     if count:
         _, _, normal, offset, _, _ = _plane_of_labels(points, labels, count)

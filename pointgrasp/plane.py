@@ -209,7 +209,8 @@ def segment_plane(points: np.ndarray, threshold: float = 0.01, iterations: int =
 def _outline(points: np.ndarray, normal: np.ndarray) -> np.ndarray | None:
     """Half-plane equations (K, 3) of the convex hull of ``points`` in plane coordinates."""
     uv = (points @ plane_basis(normal)).astype(np.float32)
-    hull = cv2.convexHull(uv).reshape(-1, 2).astype(np.float64)
+    # A 2 mm simplification keeps the outline convex and cuts its edges several-fold.
+    hull = cv2.approxPolyDP(cv2.convexHull(uv), 0.002, True).reshape(-1, 2).astype(np.float64)
     if len(hull) < 3:
         return None
     edges = np.roll(hull, -1, axis=0) - hull
