@@ -191,14 +191,15 @@ def fit_circle(xy: np.ndarray, iterations: int = 4,
     rms : float
         Root-mean-square radial residual (m).
     """
-    xy = np.asarray(xy, dtype=float)
+    origin = np.ones(len(xy)) @ np.asarray(xy, dtype=float) / len(xy)
+    xy = np.asarray(xy, dtype=float) - origin       # centred: well-conditioned equations
     design = np.column_stack([xy, np.ones(len(xy))])
     a, b, c = _solve3(design.T @ design, design.T @ -(xy**2).sum(axis=1))
     center = np.array([-a / 2, -b / 2])
     radius = float(np.sqrt(max(center @ center - c, 0.0)))
     kasa_rms = float(np.sqrt(np.mean((np.hypot(*(xy - center).T) - radius) ** 2)))
     if kasa_rms > give_up_rms:
-        return center, radius, kasa_rms
+        return center + origin, radius, kasa_rms
     for _ in range(iterations):
         offset = xy - center
         distance = np.maximum(np.hypot(offset[:, 0], offset[:, 1]), 1e-12)
@@ -209,7 +210,7 @@ def fit_circle(xy: np.ndarray, iterations: int = 4,
         if np.abs(step).max() < 1e-7:
             break
     residual = np.hypot(*(xy - center).T) - radius
-    return center, float(radius), float(np.sqrt(np.mean(residual**2)))
+    return center + origin, float(radius), float(np.sqrt(np.mean(residual**2)))
 
 
 def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps,
