@@ -23,11 +23,11 @@ test: $(STAMP)
 
 bench: $(STAMP) $(SAMPLE)/truth.json
 	@if [ -d $(REALDATA)/realsense-tabletop ]; then \
-		$(BIN)/pointgrasp bench $(REALDATA)/realsense-tabletop $(REALDATA)/osd-tabletop; \
+		data="$(REALDATA)/realsense-tabletop $(REALDATA)/osd-tabletop"; \
 	else \
-		echo "$(REALDATA) is absent: benchmarking on the generated sample"; \
-		$(BIN)/pointgrasp bench $(SAMPLE); \
-	fi
+		echo "$(REALDATA) is absent: benchmarking on the generated sample"; data=$(SAMPLE); \
+	fi; \
+	$(BIN)/pointgrasp bench $$data && $(BIN)/pointgrasp bench --batch --repeat 8 $$data
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
