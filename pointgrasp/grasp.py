@@ -219,8 +219,8 @@ def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGra
 
     An object is taken for a cylinder when its side faces (steep patches)
     turn through at least ``circle_min_arc_deg`` about the vertical and a
-    circle fits its non-top points within ``circle_rms``; or, with no side
-    faces in view, when a circle fits its footprint's convex outline all round.
+    circle fits its non-top points within ``circle_rms``; or, with too few side
+    facets to tell, when a circle fits its footprint's convex outline all round.
 
     Returns
     -------
@@ -241,11 +241,10 @@ def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGra
             center, radius, rms = fit_circle(sides @ basis, give_up_rms=3 * params.circle_rms)
             if radius <= params.circle_max_radius and rms <= params.circle_rms:
                 return basis, center, radius
-        return None
-    if steep:
-        return None
-    # Seen from above (no side faces): the footprint's outline may still be a circle,
-    # which needs isotropic footprint moments first (cheap; rules out most boxes).
+            return None
+    # Too few side facets to tell (seen from above, or far away): the footprint's outline
+    # may still be a circle, which needs isotropic footprint moments first (cheap; rules
+    # out most boxes).
     footprint = obj.points[::max(1, len(obj.points) // 800)] @ basis
     centered = footprint - np.ones(len(footprint)) @ footprint / len(footprint)
     sxx, syy = centered[:, 0] @ centered[:, 0], centered[:, 1] @ centered[:, 1]
