@@ -143,14 +143,14 @@ def aggregate(pairs: set[tuple[int, int]], compatible: np.ndarray,
     rank[order] = np.arange(len(order))
     rank = rank.tolist()
     compatible = compatible.tolist()          # Python lists: fast scalar look-ups
-    assigned = np.zeros(len(order), bool)
+    assigned = [False] * len(order)
     objects = []
-    for seed in order:
+    for seed in np.asarray(order).tolist():
         if assigned[seed]:
             continue
-        members = [int(seed)]
+        members = [seed]
         assigned[seed] = True
-        frontier = sorted(neighbours.get(int(seed), ()), key=rank.__getitem__)
+        frontier = sorted(neighbours.get(seed, ()), key=rank.__getitem__)
         while frontier:
             candidate = frontier.pop(0)
             if assigned[candidate] or not all(compatible[candidate][m] for m in members):

@@ -5,8 +5,9 @@ operation on a 320x240 grid rather than a nearest-neighbour search:
 
 1. normals from a box-filtered point image (average 3-D gradient), never
    across a depth jump;
-2. greedy normal clustering: the most common normal direction, the pixels
-   within ``cone_deg`` of it, their connected components; repeated;
+2. greedy normal clustering: the most common remaining normal direction
+   claims the normals within ``cone_deg`` of it, repeated; then connected
+   regions of each cluster;
 3. growing of the remaining pixels (creases, jump borders) into the
    nearest patch whose plane they fit;
 4. per-patch statistics: centroid, point covariance, eigen-decomposition.
@@ -62,7 +63,8 @@ class Patches:
     labels : ndarray, shape (h, w), int32
         Patch index of each window pixel, -1 for none.
     above : ndarray, shape (h, w), bool
-        Window pixels between ``min_height`` and ``max_height`` above the plane.
+        Window pixels between ``min_height`` and ``max_height`` above the plane
+        and over its extent (within ``table_margin``).
     height : ndarray, shape (h, w), float32
         Signed distance of every window point from the supporting plane (m).
     jump_tolerance : ndarray, shape (h, w), float32
@@ -192,9 +194,10 @@ def _cluster_normals(ys: np.ndarray, xs: np.ndarray, n: np.ndarray, shape: tuple
                      params: PatchParams) -> np.ndarray:
     """Greedy clustering of normal directions, then connected regions of each cluster.
 
-    Each round takes the most populated cell of a coarse normal histogram,
-    refines its direction by two mean-shift steps and claims every remaining
-    normal within ``cone_deg`` of it. One connected-components pass then
+    Each round takes the most populated cell of a coarse histogram of the
+    unclaimed normals, refines its direction by two mean-shift steps and
+    claims every unclaimed normal within ``cone_deg`` of it (on a subsample,
+    then on all normals in the same order). One connected-components pass then
     splits the clusters into regions: a pixel whose right or lower neighbour
     belongs to another cluster is left out, so no region spans two clusters.
 
