@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from drivers.dataset import DatasetCamera
 from drivers.frames import RGBDFrame
-from pointgrasp.scene import perceive
+from pointgrasp.scene import PerceptionParams, perceive
 
 
 def plain_open3d_pipeline(frame: RGBDFrame, z_range=(0.3, 2.0)) -> int:
@@ -55,7 +55,8 @@ def plain_open3d_pipeline(frame: RGBDFrame, z_range=(0.3, 2.0)) -> int:
     return boxes
 
 
-def run_benchmark(datasets: list[Path], repeat: int = 5, seed: int = 0) -> dict:
+def run_benchmark(datasets: list[Path], repeat: int = 5, seed: int = 0,
+                  params: PerceptionParams | None = None) -> dict:
     """Time both pipelines on every frame of ``datasets``.
 
     Returns
@@ -70,10 +71,10 @@ def run_benchmark(datasets: list[Path], repeat: int = 5, seed: int = 0) -> dict:
         frames.extend(camera.load(i) for i in camera.ids)
     ours, plain, stages, objects, boxes = [], [], {}, [], []
     for frame in tqdm(frames, desc="bench", unit="frame", disable=None, file=sys.stderr):
-        perceive(frame, seed=seed)              # warm caches once per frame
+        perceive(frame, params, seed=seed)      # warm caches once per frame
         for _ in range(repeat):
             start = time.perf_counter()
-            scene = perceive(frame, seed=seed)
+            scene = perceive(frame, params, seed=seed)
             ours.append((time.perf_counter() - start) * 1e3)
             for name, value in scene.timing_ms.items():
                 stages.setdefault(name, []).append(value)
@@ -84,6 +85,7 @@ def run_benchmark(datasets: list[Path], repeat: int = 5, seed: int = 0) -> dict:
     ours_median, plain_median = statistics.median(ours), statistics.median(plain)
     return {
         "frames": len(frames), "repeat": repeat, "cpus": os.cpu_count(),
+        "stride": (params or PerceptionParams()).stride,
         "pointgrasp_median_ms": round(ours_median, 2),
         "open3d_median_ms": round(plain_median, 2),
         "speedup": round(plain_median / ours_median, 2),
@@ -94,7 +96,8 @@ def run_benchmark(datasets: list[Path], repeat: int = 5, seed: int = 0) -> dict:
     }
 
 
-def run_batch_benchmark(datasets: list[Path], passes: int = 5) -> dict:
+def run_batch_benchmark(datasets: list[Path], passes: int = 5,
+                        params: PerceptionParams | None = None) -> dict:
     """Steady-state batch frames per second at 1 and 2 workers, and the scaling efficiency
     ``fps(2) / (2 fps(1))``."""
     import tempfile
@@ -104,7 +107,7 @@ def run_batch_benchmark(datasets: list[Path], passes: int = 5) -> dict:
     rates = {}
     for workers in (1, 2):
         with tempfile.TemporaryDirectory() as out:
-            rates[workers] = measure_throughput(datasets, workers, passes, Path(out))
+            rates[workers] = measure_throughput(datasets, workers, passes, Path(out), params)
     return {"frames_per_pass": sum(len(DatasetCamera(d)) for d in datasets), "passes": passes,
             "cpus": os.cpu_count(), "fps_1_worker": round(rates[1], 2),
             "fps_2_workers": round(rates[2], 2),
@@ -122,7 +125,8 @@ def format_report(report: dict) -> str:
     stages = ", ".join(f"{k} {v:.1f}" for k, v in report["stage_median_ms"].items()
                        if k != "total")
     return "\n".join([
-        f"frames: {report['frames']} x {report['repeat']} runs on {report['cpus']} CPUs",
+        f"frames: {report['frames']} x {report['repeat']} runs on {report['cpus']} CPUs, "
+        f"stride {report['stride']}",
         f"pointgrasp median: {report['pointgrasp_median_ms']:.1f} ms per frame "
         f"(p90 {report['pointgrasp_p90_ms']:.1f}; {stages})",
         f"plain Open3D median: {report['open3d_median_ms']:.1f} ms per frame",

@@ -133,9 +133,9 @@ def cmd_bench(args) -> int:
 
     datasets = [Path(d) for d in args.datasets]
     if args.batch:
-        report = run_batch_benchmark(datasets, passes=args.repeat)
+        report = run_batch_benchmark(datasets, args.repeat, _perception_params(args))
     else:
-        report = run_benchmark(datasets, repeat=args.repeat, seed=args.seed)
+        report = run_benchmark(datasets, args.repeat, args.seed, _perception_params(args))
     print(json.dumps(report, indent=2) if args.json else format_report(report))
     return EXIT_OK
 
@@ -229,8 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="runs per frame (passes over the frames with --batch)")
     bench.add_argument("--batch", action="store_true",
                        help="instead: batch frames per second at 1 and 2 workers")
-    bench.add_argument("--seed", type=_seed, default=0)
     bench.add_argument("--json", action="store_true")
+    _add_perception_options(bench)
     bench.set_defaults(handler=cmd_bench)
     return parser
 
