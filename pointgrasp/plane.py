@@ -8,7 +8,7 @@ a random subset, runs in about 2 ms on 70 000 points, where Open3D's tensor
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import cv2
@@ -222,3 +222,50 @@ def _outline(points: np.ndarray, normal: np.ndarray) -> np.ndarray | None:
     inside = hull.mean(axis=0)
     normals *= np.where(np.einsum("kc,kc->k", normals, inside - hull) > 0, -1.0, 1.0)[:, None]
     return np.column_stack([normals, -np.einsum("kc,kc->k", normals, hull)])
+
+
+def segment_supporting_plane(points: np.ndarray, threshold: float = 0.01,
+                             iterations: int = 200, rng: np.random.Generator | int | None = 0,
+                             min_inlier_ratio: float = 0.1, max_tilt_deg: float = 10.0,
+                             min_rise: float = 0.15) -> Plane:
+    """The surface objects stand on: the dominant plane, or a parallel one well above it.
+
+    A table seen from high up, with floor all around, can hold fewer points
+    than the floor. So after the dominant plane is found, the points more than
+    ``min_rise`` above it are searched for a plane tilted less than
+    ``max_tilt_deg`` from it that still holds ``min_inlier_ratio`` of all the
+    points; the highest such plane is the supporting one. (The top of a box on
+    the table is never that large.)
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3)
+        Camera-frame points (m).
+    threshold, iterations, rng, min_inlier_ratio
+        As for :func:`segment_plane`.
+
+    Returns
+    -------
+    Plane
+        Its ``inliers`` and ``inlier_ratio`` refer to all of ``points``.
+    """
+    rng = np.random.default_rng(rng)
+    points = np.asarray(points, dtype=np.float32)
+    plane = segment_plane(points, threshold, iterations, rng,
+                          min_inlier_ratio=min_inlier_ratio)
+    needed = max(500, int(min_inlier_ratio * len(points)))
+    for _ in range(3):                     # a floor, a table, a tray at most
+        above = np.flatnonzero(plane.signed_distance(points) > min_rise)
+        if len(above) < needed:
+            break
+        try:
+            higher = segment_plane(points[above], threshold, iterations, rng,
+                                   min_inliers=needed, min_inlier_ratio=0.0)
+        except NoPlaneError:
+            break
+        if abs(higher.normal @ plane.normal) < np.cos(np.radians(max_tilt_deg)):
+            break
+        inliers = np.zeros(len(points), bool)
+        inliers[above[higher.inliers]] = True
+        plane = replace(higher, inliers=inliers, inlier_ratio=float(inliers.mean()))
+    return plane

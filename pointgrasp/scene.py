@@ -13,7 +13,7 @@ from pointgrasp.errors import ParameterError
 from pointgrasp.grasp import Box, Grasp, GraspParams, patch_grasps, plan_grasp
 from pointgrasp.objects import ObjectParams, SegmentedObject, segment_objects
 from pointgrasp.patches import Patches, PatchParams, segment_patches
-from pointgrasp.plane import Plane, segment_plane
+from pointgrasp.plane import Plane, segment_supporting_plane
 
 
 @dataclass(frozen=True)
@@ -196,7 +196,8 @@ def perceive(frame: RGBDFrame, params: PerceptionParams | None = None,
     cloud = organized_cloud(frame, params.stride, params.z_range)
     valid_points = cloud.valid_points()
     lap("cloud")
-    plane = segment_plane(valid_points, params.plane_threshold, params.plane_iterations, rng)
+    plane = segment_supporting_plane(valid_points, params.plane_threshold,
+                                     params.plane_iterations, rng)
     lap("plane")
     focal = 0.5 * (frame.intrinsics.fx + frame.intrinsics.fy)
     patches = segment_patches(cloud, plane, focal, params.patches)

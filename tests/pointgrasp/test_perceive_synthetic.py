@@ -72,6 +72,20 @@ def test_two_boxes_2_mm_apart_are_two_objects():
     assert all(abs(s.width_error) < 0.003 for s in scores)
 
 
+def test_a_small_table_wins_over_a_larger_floor():
+    """Seen from high up, the floor holds more points than the table: objects stand on
+    the table, so that is the supporting plane."""
+    T = look_at([0.0, -0.9, 1.2], [0.0, 0.0, 0.0])
+    box = SceneObject("box", (0.0, 0.0), (0.08, 0.1, 0.07), 0.4)
+    scene = TabletopScene(T, [box], table_size=(0.5, 0.35), floor_depth=0.45)
+    frame = render(scene, rng=np.random.default_rng(0))
+    perceived = perceive(frame)
+    assert perceived.plane.inlier_ratio < 0.5
+    assert perceived.plane.offset == pytest.approx(scene.truth()["plane"]["offset"], abs=0.005)
+    assert len(perceived.objects) == 1
+    assert all(s.found for s in score_scene(perceived, scene.truth()))
+
+
 def test_same_seed_same_result(scored):
     truth, scene, _ = scored[0]
     rng = np.random.default_rng(0)

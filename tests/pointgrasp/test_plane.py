@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pointgrasp.errors import NoPlaneError
-from pointgrasp.plane import segment_plane
+from pointgrasp.plane import segment_plane, segment_supporting_plane
 
 
 def plane_points(normal, offset, count, noise, rng, outliers=0.3):
@@ -73,3 +73,19 @@ def test_any_plane_orientation_is_recovered(nx, ny, offset, seed):
     plane = segment_plane(plane_points(normal, offset, 8000, 0.002, rng), rng=seed)
     assert angle_deg(plane.normal, normal) < 0.5
     assert plane.offset == pytest.approx(offset, abs=3e-3)
+
+
+def test_supporting_plane_is_the_table_not_the_larger_floor():
+    rng = np.random.default_rng(2)
+    normal = np.array([0.0, -0.6, -0.8])
+    floor = plane_points(normal, 1.5, 30000, 0.002, rng, outliers=0.0)
+    table = plane_points(normal, 0.8, 8000, 0.002, rng, outliers=0.0)[:, :] * [0.4, 0.4, 1]
+    table = table - (table @ normal + 0.8)[:, None] * normal       # back onto the plane
+    box_top = plane_points(normal, 0.7, 1500, 0.001, rng, outliers=0.0) * [0.1, 0.1, 1]
+    box_top = box_top - (box_top @ normal + 0.7)[:, None] * normal
+    points = np.concatenate([floor, table, box_top]).astype(np.float32)
+    assert segment_plane(points, rng=0).offset == pytest.approx(1.5, abs=0.01)
+    plane = segment_supporting_plane(points, rng=0)
+    assert plane.offset == pytest.approx(0.8, abs=0.005)           # not the floor, not the box
+    assert plane.inliers.sum() == pytest.approx(8000, rel=0.02)
+    assert plane.inlier_ratio == pytest.approx(8000 / len(points), rel=0.02)

@@ -14,9 +14,10 @@ def test_table_and_objects_in_every_real_frame(name):
     for frame_id in camera.ids:
         scene = perceive(camera.load(frame_id))
         plane = scene.plane
-        # README of the real data: 51-77 % inliers, table 0.38-0.69 m from the camera.
+        # README of the real data: the table is 0.38-0.69 m from the camera (in one frame
+        # the carpet around it holds more points than the table itself).
         assert 0.3 < plane.inlier_ratio < 0.95, frame_id
-        assert 0.3 < plane.offset < 1.0, frame_id
+        assert 0.36 < plane.offset < 0.71, frame_id
         # The table is below the camera (image y points down): the normal points up at it.
         assert plane.normal[1] < -0.3, frame_id
         assert len(scene.objects) >= 1, frame_id
