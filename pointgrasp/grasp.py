@@ -141,13 +141,11 @@ def _extents(values: np.ndarray, trim: float) -> tuple[np.ndarray, np.ndarray]:
     return part[:, k].astype(float), part[:, n - 1 - k].astype(float)
 
 
-def box_along(points: np.ndarray, plane: Plane, g: np.ndarray,
-              params: GraspParams) -> Box:
-    """The box of ``points`` (N, 3) with axes g, n_s x g, n_s, standing on the plane if near it."""
-    n_s = plane.normal
-    rotation = np.empty((3, 3))
-    rotation[:, 0], rotation[:, 1], rotation[:, 2] = g, cross3(n_s, g), n_s
-    low, high = _extents(rotation.T @ points.T, params.trim_fraction)
+def _box(rotation: np.ndarray, low: np.ndarray, high: np.ndarray, plane: Plane,
+         params: GraspParams) -> Box:
+    """The box with axes ``rotation``'s columns and extents ``low``..``high`` along them
+    (the third axis is n_s), reaching down to the plane when it comes near it."""
+    low, high = low.copy(), high.copy()
     low[2] += plane.offset                # heights above the plane
     high[2] += plane.offset
     if low[2] < params.base_snap:
@@ -362,18 +360,30 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps, plan
     # A patch fixes both box axes: the fingers may close onto it (along u = n_s x g) or,
     # turned 90 degrees, across it (along g). Width feasibility first, then the least
     # uncertainty, then the unturned grasp.
-    low, high = _extents(np.concatenate([closing, directions]) @ obj.points.T,
+    # Extents along every closing direction, every grasp vector and n_s, in one pass.
+    low, high = _extents(np.concatenate([closing, directions, n_s[None]]) @ obj.points.T,
                          params.trim_fraction)
-    widths = (high - low).tolist()
     count = len(directions)
+    widths = (high[:2 * count] - low[:2 * count]).tolist()
     options = []
     for index, width in enumerate(widths):
         feasible = params.min_width <= width <= params.max_width
         options.append((not feasible, float(sigmas[index % count]), index >= count, index))
     infeasible, sigma_g, turned, index = min(options)
-    g = closing[index % count] if turned else directions[index % count]
-    patch, feasible = int(sources[index % count]), not infeasible
-    box = box_along(obj.points, plane, g, params)
+    i = index % count
+    patch, feasible = int(sources[i]), not infeasible
+    rotation = np.empty((3, 3))
+    if turned:      # g = u_i, and its closing direction n_s x u_i = -g_i
+        g = closing[i]
+        rotation[:, 0], rotation[:, 1], rotation[:, 2] = g, -directions[i], n_s
+        box_low = np.array([low[i], -high[count + i], low[-1]])
+        box_high = np.array([high[i], -low[count + i], high[-1]])
+    else:
+        g = directions[i]
+        rotation[:, 0], rotation[:, 1], rotation[:, 2] = g, closing[i], n_s
+        box_low = np.array([low[count + i], low[i], low[-1]])
+        box_high = np.array([high[count + i], high[i], high[-1]])
+    box = _box(rotation, box_low, box_high, plane, params)
     cylinder = _cylinder_footprint(obj, patches, grasps, plane, params)
     if cylinder is not None:
         # The back of a cylinder is never seen: its circle gives the true width and centre.
