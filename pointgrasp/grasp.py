@@ -16,7 +16,6 @@ from functools import cached_property
 
 import cv2
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
 
 from pointgrasp.geometry import cross3, unit
 from pointgrasp.objects import SegmentedObject
@@ -250,10 +249,7 @@ def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGra
     spread = np.hypot(sxx - syy, 2 * sxy)           # difference of the two eigenvalues
     if sxx + syy - spread < 0.6 * (sxx + syy + spread):
         return None
-    try:
-        outline = footprint[ConvexHull(footprint).vertices]
-    except QhullError:
-        return None
+    outline = cv2.convexHull(footprint.astype(np.float32)).reshape(-1, 2).astype(float)
     if len(outline) < 8:
         return None
     center, radius, rms = fit_circle(outline, give_up_rms=3 * params.circle_rms)

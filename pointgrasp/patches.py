@@ -233,6 +233,8 @@ def _cluster_normals(ys: np.ndarray, xs: np.ndarray, n: np.ndarray, shape: tuple
         direction /= np.sqrt(direction @ direction)
         directions.append(direction)
         claimed = np.flatnonzero((sample_n @ direction > cos_cone) & (sample_free > 0))
+        if len(claimed) * step < params.min_patch_pixels:
+            break                  # the densest direction left is too rare to make a patch
         sample_free[claimed] = 0
         np.subtract.at(counts, sample_keys[claimed], 1)
         unclaimed -= len(claimed)
