@@ -252,14 +252,25 @@ def _tum_camera_info(root: Path) -> CameraInfo:
     return CameraInfo(Intrinsics(fx, fy, cx, cy, 640, 480), TUM_DEPTH_SCALE)
 
 
+TEMPORARY_PREFIX = "."           # temporary files of write_atomically start with it
+
+
 def write_atomically(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename,
-    so that readers (and a run killed midway) see the whole file or none of it."""
+    """Write ``data`` to ``path`` through a temporary file in the same folder, flushed to
+    disk, and a rename, so that readers (and a run killed midway, or a power cut) see
+    the whole file or none of it."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f"{TEMPORARY_PREFIX}{path.name}.",
+                               suffix=path.suffix)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)       # mkstemp's 0600 would hide results from others
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -1,11 +1,13 @@
 """Batch perception over captured datasets: resumable, on local processes or on Ray.
 
 Every frame becomes ``DIR/frames/ID.json`` (the frame object of
-``pointgrasp perceive --json``), written atomically, so after any interruption a
-frame is either done or absent and a rerun does exactly the rest. Frames that
-fail are listed in ``DIR/failures.jsonl`` and retried by the next run.
-``DIR/summary.csv`` and ``DIR/summary.parquet`` are rebuilt from all the frame
-files at the end of each run.
+``pointgrasp perceive --json``), written atomically and flushed to disk, so after
+any interruption a frame is either done or absent and a rerun does exactly the
+rest. Frames that fail are listed in ``DIR/failures.jsonl`` and retried by the
+next run. ``DIR/summary.csv`` and ``DIR/summary.parquet`` are rebuilt from all
+the frame files at the end of each run, however it ends. ``DIR/batch.json``
+records the datasets and parameters, and a rerun with others is refused, so
+results of different settings never mix.
 """
 
 from __future__ import annotations
@@ -14,17 +16,19 @@ import csv
 import io
 import json
 import os
+import socket
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
 from tqdm import tqdm
 
-from drivers.dataset import DatasetCamera, write_atomically
+from drivers.dataset import TEMPORARY_PREFIX, DatasetCamera, write_atomically
 from drivers.errors import DriverError
 from pointgrasp.errors import PointgraspError
 from pointgrasp.scene import PerceptionParams
@@ -52,12 +56,13 @@ class BatchReport:
     skipped: int = 0
     failures: list[dict] = field(default_factory=list)
     seconds: float = 0.0
+    aborted: str | None = None          # why the run stopped before the end, if it did
 
     def to_dict(self) -> dict:
         return {"frames": self.total, "processed": self.processed, "skipped": self.skipped,
                 "failed": len(self.failures), "seconds": round(self.seconds, 3),
                 "frames_per_second": round(self.processed / self.seconds, 2)
-                if self.seconds > 0 else None}
+                if self.seconds > 0 else None, "aborted": self.aborted}
 
 
 def plan_tasks(datasets: list[Path]) -> list[FrameTask]:
@@ -93,33 +98,55 @@ _CAMERAS: dict[str, DatasetCamera] = {}
 
 
 def _init_worker() -> None:
-    """One thread per worker process: the processes are the parallelism."""
+    """One thread per worker process (the processes are the parallelism), and on Linux
+    death with the parent, so that a killed run leaves no orphaned workers behind."""
     import cv2
 
     cv2.setNumThreads(1)
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            PR_SET_PDEATHSIG = 1
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        except OSError:                 # no libc by that name: workers may outlive a kill
+            pass
 
 
 def process_frame(task: FrameTask, out: str, params: PerceptionParams, seed: int,
                   overlay: bool) -> dict:
-    """Perceive one frame and write its JSON (and overlay); never raises for bad input.
+    """Perceive one frame and write its JSON (and overlay).
+
+    Any error is returned as the frame's failure, so one frame never stops the others.
 
     Returns
     -------
     dict
-        ``{"key", "status": "ok"}`` or ``{"key", "status": "failed", "reason"}``.
+        ``{"key", "dataset", "status": "ok"}`` or the same with ``"status": "failed"``
+        and ``"reason"``.
     """
-    from pointgrasp.scene import perceive
-    from pointgrasp.viz import draw_overlay
-
     try:
-        camera = _CAMERAS.get(task.dataset)
-        if camera is None:
-            camera = _CAMERAS[task.dataset] = DatasetCamera(task.dataset)
-        frame = camera.load(task.frame_id)
-        scene = perceive(frame, params, seed=seed)
+        _process(task, out, params, seed, overlay)
     except (DriverError, PointgraspError) as exc:
         return {"key": task.key, "dataset": task.dataset, "status": "failed",
                 "reason": str(exc)}
+    except Exception as exc:            # a bug or a full disk: report it, do not stop the run
+        return {"key": task.key, "dataset": task.dataset, "status": "failed",
+                "reason": f"{type(exc).__name__}: {exc}"}
+    return {"key": task.key, "dataset": task.dataset, "status": "ok"}
+
+
+def _process(task: FrameTask, out: str, params: PerceptionParams, seed: int,
+             overlay: bool) -> None:
+    from pointgrasp.scene import perceive
+    from pointgrasp.viz import draw_overlay
+
+    camera = _CAMERAS.get(task.dataset)
+    if camera is None:
+        camera = _CAMERAS[task.dataset] = DatasetCamera(task.dataset)
+    frame = camera.load(task.frame_id)
+    scene = perceive(frame, params, seed=seed)
     doc = scene.to_dict()
     doc["id"] = task.key
     if overlay:
@@ -131,7 +158,6 @@ def process_frame(task: FrameTask, out: str, params: PerceptionParams, seed: int
             write_atomically(Path(out) / "overlays" / f"{task.key}.png", png.tobytes())
     # The frame file last: its presence means the frame is done.
     write_atomically(frame_path(Path(out), task.key), (json.dumps(doc) + "\n").encode())
-    return {"key": task.key, "status": "ok"}
 
 
 # --- executors ----------------------------------------------------------------------
@@ -159,19 +185,50 @@ def _worker_pool(workers: int):
 
 
 def _run_local(tasks, out, params, seed, overlay, workers):
+    """Results as they come; at most two tasks per worker are queued, so that an
+    interruption (Ctrl-C, a dead worker) stops the run promptly."""
+    queue = iter(tasks)
     with _worker_pool(workers) as pool:
-        pending = {pool.submit(process_frame, t, str(out), params, seed, overlay) for t in tasks}
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for future in done:
-                yield future.result()
+        try:
+            pending = set()
+            while True:
+                while len(pending) < 2 * workers:
+                    task = next(queue, None)
+                    if task is None:
+                        break
+                    pending.add(pool.submit(process_frame, task, str(out), params, seed,
+                                            overlay))
+                if not pending:
+                    return
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    yield future.result()
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)      # only running frames finish
 
 
-def _run_ray(tasks, out, params, seed, overlay, workers, address):
+def _import_ray():
     try:
         import ray
     except ImportError:
         raise BatchError("the Ray executor needs Ray: pip install 'pointgrasp[ray]'") from None
+    return ray
+
+
+def _check_reachable(address: str, timeout: float = 3.0) -> None:
+    """Fail fast on a Ray address nobody answers at (Ray itself retries for minutes)."""
+    if address == "auto":
+        return
+    host, _, port = address.split("://")[-1].rpartition(":")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
+            pass
+    except (OSError, ValueError) as exc:
+        raise BatchError(f"no Ray cluster answers at {address} ({exc})") from None
+
+
+def _run_ray(tasks, out, params, seed, overlay, workers, address):
+    ray = _import_ray()
     started_here = not ray.is_initialized()
     if started_here:
         try:
@@ -180,22 +237,81 @@ def _run_ray(tasks, out, params, seed, overlay, workers, address):
             else:
                 ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
         except (ConnectionError, RuntimeError, ValueError) as exc:
-            raise BatchError(f"cannot reach the Ray cluster at {address}: {exc}") from None
+            where = f"the Ray cluster at {address}" if address else "a local Ray"
+            raise BatchError(f"cannot start {where}: {exc}") from None
 
     @ray.remote(num_cpus=1)
     def remote(task):
         _init_worker()
         return process_frame(task, str(out), params, seed, overlay)
 
+    queue = iter(tasks)
+    pending = []
     try:
-        pending = [remote.remote(t) for t in tasks]
-        while pending:
+        while True:
+            while len(pending) < 2 * workers:
+                task = next(queue, None)
+                if task is None:
+                    break
+                pending.append(remote.remote(task))
+            if not pending:
+                return
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
                 yield ray.get(ref)
     finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
         if started_here:
             ray.shutdown()
+
+
+def _write_manifest(out: Path, tasks: list[FrameTask], params: PerceptionParams, seed: int,
+                    overlay: bool) -> None:
+    """Record what the results in ``out`` were made from; refuse to mix in other runs."""
+    manifest = {"datasets": sorted({t.dataset for t in tasks}),
+                "params": json.loads(json.dumps(asdict(params))), "seed": seed,
+                "overlay": overlay}
+    path = out / "batch.json"
+    if path.is_file():
+        try:
+            earlier = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            earlier = None
+        if earlier != manifest:
+            differing = [k for k in manifest if not earlier or earlier.get(k) != manifest[k]]
+            raise BatchError(f"{out} holds results of a run with other {', '.join(differing)}"
+                             f": resume with the same arguments or use another --out")
+        return
+    write_atomically(path, (json.dumps(manifest, indent=2) + "\n").encode())
+
+
+def _read_failures(path: Path) -> list[dict]:
+    """The failures a previous run recorded (unreadable lines are dropped)."""
+    failures = []
+    if path.is_file():
+        for line in path.read_text(errors="replace").splitlines():
+            try:
+                failure = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(failure, dict) and "id" in failure:
+                failures.append(failure)
+    return failures
+
+
+def _done(path: Path) -> bool:
+    """Whether a frame file is complete; a damaged one is removed so the frame is redone."""
+    if not path.is_file():
+        return False
+    try:
+        doc = json.loads(path.read_text())
+        if isinstance(doc, dict) and {"id", "plane", "objects", "timing_ms"} <= set(doc):
+            return True
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        pass
+    path.unlink(missing_ok=True)
+    return False
 
 
 def run_batch(datasets: list[Path], out: Path, workers: int | None = None,
@@ -219,35 +335,56 @@ def run_batch(datasets: list[Path], out: Path, workers: int | None = None,
     """
     if executor not in ("local", "ray"):
         raise BatchError(f"unknown executor {executor!r}: use local or ray")
-    workers = workers or os.cpu_count() or 1
+    if workers is None:
+        workers = os.cpu_count() or 1
     if workers < 1:
         raise BatchError("--workers must be at least 1")
+    if executor == "ray":
+        _import_ray()
+        if address:
+            _check_reachable(address)
     params = params or PerceptionParams()
-    out = Path(out)
+    params.validate()
+    out = Path(out).resolve()          # workers (and Ray nodes) write here, not to their cwd
     tasks = plan_tasks(datasets)
+    if out.exists() and not out.is_dir():
+        raise BatchError(f"{out} exists and is not a folder")
     (out / "frames").mkdir(parents=True, exist_ok=True)
-    for stale in (out / "frames").rglob(".*"):     # temporary files of a killed run
-        stale.unlink(missing_ok=True)
-    todo = [t for t in tasks if not frame_path(out, t.key).is_file()]
+    _write_manifest(out, tasks, params, seed, overlay)
+    for folder in (out / "frames", out / "overlays"):    # temporary files of a killed run
+        for stale in folder.rglob(f"{TEMPORARY_PREFIX}*"):
+            if stale.is_file():
+                stale.unlink(missing_ok=True)
+    todo = [t for t in tasks if not _done(frame_path(out, t.key))]
+    earlier_failures = _read_failures(out / "failures.jsonl")
+    attempted: set[str] = set()
     report = BatchReport(total=len(tasks), skipped=len(tasks) - len(todo))
     start = time.perf_counter()
     results = (_run_local(todo, out, params, seed, overlay, workers) if executor == "local"
                else _run_ray(todo, out, params, seed, overlay, workers, address))
-    with open(out / "failures.jsonl", "w") as failures, \
-            tqdm(total=len(todo), desc="batch", unit="frame", disable=None if progress is None
-                 else not progress, file=sys.stderr) as bar:
-        for result in results:
-            if result["status"] == "ok":
-                report.processed += 1
-            else:
-                failure = {"id": result["key"], "dataset": result["dataset"],
-                           "reason": result["reason"]}
-                report.failures.append(failure)
-                failures.write(json.dumps(failure) + "\n")
-                failures.flush()
-            bar.update(1)
-    report.seconds = time.perf_counter() - start
-    write_summaries(out, [t.key for t in tasks])
+    try:
+        with tqdm(total=len(todo), desc="batch", unit="frame", file=sys.stderr,
+                  disable=None if progress is None else not progress) as bar:
+            for result in results:
+                attempted.add(result["key"])
+                if result["status"] == "ok":
+                    report.processed += 1
+                else:
+                    report.failures.append({"id": result["key"], "dataset": result["dataset"],
+                                            "reason": result["reason"]})
+                bar.update(1)
+    except BrokenProcessPool:
+        report.aborted = "a worker process died (out of memory?); rerun to finish the rest"
+    finally:
+        # Whatever happened, what was done is summarised and no failure is forgotten:
+        # earlier ones stand for the frames this run did not get to.
+        report.seconds = time.perf_counter() - start
+        failures = report.failures + [f for f in earlier_failures
+                                      if f.get("id") not in attempted and
+                                      not frame_path(out, str(f.get("id"))).is_file()]
+        write_atomically(out / "failures.jsonl",
+                         "".join(json.dumps(f) + "\n" for f in failures).encode())
+        write_summaries(out, [t.key for t in tasks])
     return report
 
 
@@ -313,7 +450,10 @@ def measure_throughput(datasets: list[Path], workers: int, passes: int, out: Pat
                 for i, t in enumerate(base[:1] * workers)]
         wait(warm)
         start = time.perf_counter()
-        for future in [pool.submit(process_frame, t, str(out), params, 0, False)
-                       for t in tasks]:
-            future.result()
-        return len(tasks) / (time.perf_counter() - start)
+        results = [future.result() for future in
+                   [pool.submit(process_frame, t, str(out), params, 0, False) for t in tasks]]
+        rate = len(tasks) / (time.perf_counter() - start)
+    failed = [r for r in results if r["status"] != "ok"]
+    if failed:
+        raise BatchError(f"{len(failed)} frames failed while timing, e.g. {failed[0]['reason']}")
+    return rate

@@ -1,7 +1,8 @@
 """The ``pointgrasp`` command.
 
 Every sub-command exits 0 on success and 2 on bad input, with a one-line
-reason on stderr and never a traceback for a user's mistake.
+reason on stderr and never a traceback for a user's mistake; ``batch`` exits 1
+when some frames failed (or the run stopped early) and the others are done.
 """
 
 from __future__ import annotations
@@ -158,7 +159,9 @@ def cmd_batch(args) -> int:
               f"({summary['frames_per_second']} frames/s); results in {args.out}")
     for failure in report.failures:
         print(f"pointgrasp: frame {failure['id']} failed: {failure['reason']}", file=sys.stderr)
-    return EXIT_SOME_FAILED if report.failures else EXIT_OK
+    if report.aborted:
+        print(f"pointgrasp: the run stopped early: {report.aborted}", file=sys.stderr)
+    return EXIT_SOME_FAILED if report.failures or report.aborted else EXIT_OK
 
 
 def _add_perception_options(parser: argparse.ArgumentParser) -> None:

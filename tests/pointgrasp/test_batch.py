@@ -25,8 +25,13 @@ def batch(*args, timeout=300):
                           capture_output=True, text=True, timeout=timeout)
 
 
+def frame_files(out):
+    """Finished frame files; hidden ones are temporary files of an interrupted write."""
+    return [p for p in (out / "frames").glob("[!.]*.json")]
+
+
 def frame_docs(out):
-    return {p.stem: json.loads(p.read_text()) for p in (out / "frames").glob("*.json")}
+    return {p.stem: json.loads(p.read_text()) for p in frame_files(out)}
 
 
 @pytest.fixture(scope="module")
@@ -68,11 +73,11 @@ def test_bad_frames_are_reported_and_the_others_processed(damaged, tmp_path):
 def test_second_run_skips_what_is_done(damaged, tmp_path):
     out = tmp_path / "out"
     first = run_batch([damaged], out, workers=1, progress=False)
-    stamps = {p.name: p.stat().st_mtime_ns for p in (out / "frames").glob("*.json")}
+    stamps = {p.name: p.stat().st_mtime_ns for p in frame_files(out)}
     second = run_batch([damaged], out, workers=1, progress=False)
     assert (first.processed, second.processed, second.skipped) == (3, 0, 3)
     assert len(second.failures) == 3                        # failures are retried
-    assert {p.name: p.stat().st_mtime_ns for p in (out / "frames").glob("*.json")} == stamps
+    assert {p.name: p.stat().st_mtime_ns for p in frame_files(out)} == stamps
 
 
 def test_bad_arguments_exit_2(tmp_path):
@@ -95,11 +100,11 @@ def test_kill_9_midway_then_resume_gives_every_frame_once(tmp_path):
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                start_new_session=True)
     deadline = time.time() + 120
-    while time.time() < deadline and len(list((out / "frames").glob("*.json"))) < 4:
+    while time.time() < deadline and len(frame_files(out)) < 4:
         time.sleep(0.05)
     os.killpg(process.pid, signal.SIGKILL)                 # the run and its workers
     process.wait()
-    done_before = {p.stem for p in (out / "frames").glob("*.json")}
+    done_before = {p.stem for p in frame_files(out)}
     assert 4 <= len(done_before) < 24
     for doc in frame_docs(out).values():                   # nothing half-written
         assert set(doc) == {"id", "plane", "objects", "timing_ms"}
@@ -127,6 +132,29 @@ def test_ray_executor_matches_the_local_one(tmp_path):
         a[key].pop("timing_ms")
         b[key].pop("timing_ms")
     assert a == b
+
+
+def test_damaged_frame_files_are_redone_and_other_settings_refused(damaged, tmp_path):
+    out = tmp_path / "out"
+    run_batch([damaged], out, workers=1, progress=False)
+    (out / "frames" / "000002.json").write_text('{"id": "000002", "pla')   # cut short
+    again = run_batch([damaged], out, workers=1, progress=False)
+    assert (again.processed, again.skipped) == (1, 2)
+    assert json.loads((out / "frames" / "000002.json").read_text())["id"] == "000002"
+    result = batch(damaged, "--out", out, "--stride", "3")
+    assert result.returncode == 2 and "other params" in result.stderr
+    failures = (out / "failures.jsonl").read_text().splitlines()
+    assert len(failures) == 3                  # the refused run forgot nothing
+
+
+def test_unreachable_ray_cluster_fails_fast(damaged, tmp_path):
+    pytest.importorskip("ray")
+    start = time.time()
+    result = batch(damaged, "--out", tmp_path / "o", "--executor", "ray",
+                   "--address", "127.0.0.1:1")
+    assert result.returncode == 2 and "no Ray cluster answers" in result.stderr
+    assert time.time() - start < 60
+    assert not (tmp_path / "o").exists()
 
 
 def test_several_datasets_are_kept_apart(tmp_path):
