@@ -91,9 +91,38 @@ def test_bad_arguments_exit_2(tmp_path):
         assert len(result.stderr.strip().splitlines()) == 1
 
 
-def test_kill_9_midway_then_resume_gives_every_frame_once(tmp_path):
-    data = tmp_path / "data"
-    write_synthetic_dataset(data, frames=24, seed=5, objects=3, intrinsics=SMALL)
+@pytest.fixture(scope="module")
+def many(tmp_path_factory):
+    """Enough frames for a run to be caught midway."""
+    root = tmp_path_factory.mktemp("many")
+    write_synthetic_dataset(root, frames=120, seed=5, objects=3, intrinsics=SMALL)
+    return root
+
+
+def test_a_dead_worker_stops_the_run_cleanly(many, tmp_path):
+    out = tmp_path / "out"
+    process = subprocess.Popen([sys.executable, "-m", "pointgrasp.cli", "batch", str(many),
+                                "--out", str(out), "--workers", "2"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(frame_files(out)) < 4:
+        time.sleep(0.02)
+    workers = subprocess.run(["pgrep", "-P", str(process.pid), "-f", "spawn_main"],
+                             capture_output=True, text=True).stdout.split()
+    assert workers, "no worker process found"
+    os.kill(int(workers[0]), signal.SIGKILL)           # as the OOM killer would
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 1, stderr
+    assert "Traceback" not in stderr and "worker process died" in stderr
+    with open(out / "summary.csv") as handle:
+        assert len(list(csv.DictReader(handle))) == len(frame_files(out)) < 120
+    rerun = batch(many, "--out", out, "--workers", "2", "--json")
+    assert rerun.returncode == 0 and json.loads(rerun.stdout)["processed"] > 0
+    assert len(frame_files(out)) == 120
+
+
+def test_kill_9_midway_then_resume_gives_every_frame_once(many, tmp_path):
+    data = many
     out = tmp_path / "out"
     process = subprocess.Popen([sys.executable, "-m", "pointgrasp.cli", "batch", str(data),
                                 "--out", str(out), "--workers", "2"],
@@ -105,16 +134,16 @@ def test_kill_9_midway_then_resume_gives_every_frame_once(tmp_path):
     os.killpg(process.pid, signal.SIGKILL)                 # the run and its workers
     process.wait()
     done_before = {p.stem for p in frame_files(out)}
-    assert 4 <= len(done_before) < 24
+    assert 4 <= len(done_before) < 120
     for doc in frame_docs(out).values():                   # nothing half-written
         assert set(doc) == {"id", "plane", "objects", "timing_ms"}
     result = batch(data, "--out", out, "--workers", "2", "--json")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["skipped"] >= len(done_before)
-    assert report["skipped"] + report["processed"] == 24
+    assert report["skipped"] + report["processed"] == 120
     docs = frame_docs(out)
-    assert sorted(docs) == [f"{i:06d}" for i in range(24)]
+    assert sorted(docs) == [f"{i:06d}" for i in range(120)]
     assert not [p for p in (out / "frames").iterdir() if p.name.startswith(".")]
     with open(out / "summary.csv") as handle:
         assert sorted(r["id"] for r in csv.DictReader(handle)) == sorted(docs)
