@@ -46,7 +46,7 @@ class PatchParams:
     min_patch_pixels: int = 25
     fit_tolerance: float = 0.006
     grow_reach: int = 6
-    max_clusters: int = 28
+    max_clusters: int = 16
 
 
 @dataclass(frozen=True)
