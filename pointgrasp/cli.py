@@ -66,7 +66,8 @@ def _perception_params(args):
 def _format_scene(scene) -> str:
     plane = scene.plane
     lines = [f"frame {scene.frame_id}: plane n=({plane.normal[0]:+.3f}, {plane.normal[1]:+.3f}, "
-             f"{plane.normal[2]:+.3f}) d={plane.offset:.3f} m, {plane.inlier_ratio:.0%} inliers, "
+             f"{plane.normal[2]:+.3f}) ±{plane.normal_sigma_deg:.3f}° d={plane.offset:.3f} m, "
+             f"{plane.inlier_ratio:.0%} inliers, "
              f"{len(scene.objects)} objects, {scene.timing_ms['total']:.1f} ms"]
     for index, obj in enumerate(scene.objects):
         c, s, g = obj.box.center, obj.box.size * 1000, obj.grasp
