@@ -27,8 +27,9 @@ from pointgrasp.plane import Plane
 class GraspParams:
     """Grasp planning parameters (m)."""
 
-    max_width: float = 0.15
+    max_width: float = 0.15          # the gripper's largest opening
     min_width: float = 0.0
+    clearance: float = 0.01          # opening beyond the width needed to pass over the object
     steep_cos: float = 0.5           # |n_i . n_s| below this: the patch is a side face
     base_snap: float = 0.025         # a lowest point this close to the plane: box reaches it
     trim_fraction: float = 0.005
@@ -37,6 +38,11 @@ class GraspParams:
     circle_max_radius: float = 0.15
     circle_min_arc_deg: float = 30.0
     circle_max_step_deg: float = 45.0
+
+    def fits(self, width: float) -> bool:
+        """Whether an object ``width`` (m) across can be grasped: the gripper must open
+        to the width plus the clearance."""
+        return self.min_width <= width and width + self.clearance <= self.max_width
 
 
 @dataclass(frozen=True)
@@ -80,7 +86,7 @@ class Grasp:
     sigma_g : float
         Orientation uncertainty of g, eq 13 (rad^2).
     feasible : bool
-        Whether ``width`` fits the gripper's opening.
+        Whether the gripper opens to ``width`` plus the clearance.
     patch_id : int
         The patch whose normal fixed the box axes (the fingers close onto it, or
         across it when turned 90 degrees to fit); -1 when the footprint outline did.
@@ -363,7 +369,7 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps, plan
     widths = (high[:2 * count] - low[:2 * count]).tolist()
     options = []
     for index, width in enumerate(widths):
-        feasible = params.min_width <= width <= params.max_width
+        feasible = params.fits(width)
         options.append((not feasible, float(sigmas[index % count]), index >= count, index))
     infeasible, sigma_g, turned, index = min(options)
     i = index % count
@@ -387,7 +393,7 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps, plan
         height_center = box.center @ n_s
         box = Box(basis @ center + height_center * n_s,
                   np.array([2 * radius, 2 * radius, box.size[2]]), box.rotation)
-        feasible = params.min_width <= 2 * radius <= params.max_width
+        feasible = params.fits(2 * radius)
     width = float(box.size[1])
     return box, Grasp(box.center.copy(), g, box.rotation[:, 1].copy(), width, sigma_g, feasible,
                       patch)
