@@ -437,8 +437,8 @@ def measure_throughput(datasets: list[Path], workers: int, passes: int, out: Pat
                        params: PerceptionParams | None = None) -> float:
     """Frames per second of the local executor on ``passes`` copies of every frame.
 
-    The pool is warmed up first (one frame per worker), so process start-up and
-    imports are not counted: this is the steady-state rate.
+    The pool is warmed up first (a few frames per worker, so that every worker has
+    started and imported), so start-up is not counted: this is the steady-state rate.
     """
     params = params or PerceptionParams()
     base = plan_tasks(datasets)
@@ -447,7 +447,7 @@ def measure_throughput(datasets: list[Path], workers: int, passes: int, out: Pat
     with _worker_pool(workers) as pool:
         warm = [pool.submit(process_frame, FrameTask(t.dataset, t.frame_id, f"warm{i}"),
                             str(out), params, 0, False)
-                for i, t in enumerate(base[:1] * workers)]
+                for i, t in enumerate(base[:1] * (4 * workers))]
         wait(warm)
         start = time.perf_counter()
         results = [future.result() for future in
