@@ -12,7 +12,6 @@ the box is aligned with ``n_s``, ``g`` and ``u``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 
 import cv2
 import numpy as np
@@ -216,8 +215,8 @@ def fit_circle(xy: np.ndarray, iterations: int = 4,
     return center + origin, float(radius), float(np.sqrt(np.mean(residual**2)))
 
 
-def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps,
-                        plane: Plane, params: GraspParams):
+def _cylinder_footprint(obj: SegmentedObject, steep: np.ndarray, patches: Patches,
+                        grasps: PatchGrasps, plane: Plane, params: GraspParams):
     """Circle of an upright cylinder, in plane coordinates, or None.
 
     An object is taken for a cylinder when its side faces (steep patches)
@@ -225,13 +224,17 @@ def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGra
     circle fits its non-top points within ``circle_rms``; or, with too few side
     facets to tell, when a circle fits its footprint's convex outline all round.
 
+    Parameters
+    ----------
+    steep : ndarray, shape (S,), int
+        The object's steep patches.
+
     Returns
     -------
-    (basis, center, radius) or None
-        ``basis`` (3, 2) spans the plane; ``center`` (2,) in its coordinates (m).
+    (center, radius) or None
+        ``center`` (2,) in :attr:`Plane.basis` coordinates, ``radius`` (m).
     """
     basis = plane.basis
-    steep = [p for p in obj.patch_ids if p in grasps.steep_ids]
     if len(steep) >= 2:
         # Side facets of a cylinder turn in small steps; a box's faces jump by 90 degrees.
         gaps = np.degrees(_angular_gaps(patches.normal[steep] @ basis))
@@ -243,7 +246,7 @@ def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGra
             sides = sides[::max(1, len(sides) // 200)]
             center, radius, rms = fit_circle(sides @ basis, give_up_rms=3 * params.circle_rms)
             if radius <= params.circle_max_radius and rms <= params.circle_rms:
-                return basis, center, radius
+                return center, radius
             return None
     # Too few side facets to tell (seen from above, or far away): the footprint's outline
     # may still be a circle, which needs isotropic footprint moments first (cheap; rules
@@ -261,7 +264,7 @@ def _cylinder_footprint(obj: SegmentedObject, patches: Patches, grasps: PatchGra
     center, radius, rms = fit_circle(outline, give_up_rms=3 * params.circle_rms)
     if radius <= params.circle_max_radius and rms <= params.circle_rms and \
             _angular_gaps(outline - center).max() < np.radians(90):
-        return basis, center, radius
+        return center, radius
     return None
 
 
@@ -307,11 +310,6 @@ class PatchGrasps:
     closing: np.ndarray
     sigma_g: np.ndarray
 
-    @cached_property
-    def steep_ids(self) -> frozenset[int]:
-        """Indices of the steep patches, for fast membership tests."""
-        return frozenset(np.flatnonzero(self.steep).tolist())
-
 
 def patch_grasps(patches: Patches, plane: Plane, params: GraspParams = GraspParams()
                  ) -> PatchGrasps:
@@ -348,7 +346,7 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps, plan
     Box, Grasp
     """
     n_s = plane.normal
-    patch_ids = np.asarray(obj.patch_ids)
+    patch_ids = np.asarray(obj.patch_ids, dtype=np.int64)
     steep = patch_ids[grasps.steep[patch_ids]]
     if len(steep):
         directions, closing = grasps.g[steep], grasps.closing[steep]
@@ -361,8 +359,8 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps, plan
         sources = np.full(len(outline), -1)
     # A patch fixes both box axes: the fingers may close onto it (along u = n_s x g) or,
     # turned 90 degrees, across it (along g). Width feasibility first, then the least
-    # uncertainty, then the unturned grasp.
-    # Extents along every closing direction, every grasp vector and n_s, in one pass.
+    # uncertainty, then the unturned grasp. One pass gives the extents along every
+    # closing direction, every grasp vector and n_s.
     low, high = _extents(np.concatenate([closing, directions, n_s[None]]) @ obj.points.T,
                          params.trim_fraction)
     count = len(directions)
@@ -386,12 +384,12 @@ def plan_grasp(obj: SegmentedObject, patches: Patches, grasps: PatchGrasps, plan
         box_low = np.array([low[count + i], low[i], low[-1]])
         box_high = np.array([high[count + i], high[i], high[-1]])
     box = _box(rotation, box_low, box_high, plane, params)
-    cylinder = _cylinder_footprint(obj, patches, grasps, plane, params)
+    cylinder = _cylinder_footprint(obj, steep, patches, grasps, plane, params)
     if cylinder is not None:
         # The back of a cylinder is never seen: its circle gives the true width and centre.
-        basis, center, radius = cylinder
+        center, radius = cylinder
         height_center = box.center @ n_s
-        box = Box(basis @ center + height_center * n_s,
+        box = Box(plane.basis @ center + height_center * n_s,
                   np.array([2 * radius, 2 * radius, box.size[2]]), box.rotation)
         feasible = params.fits(2 * radius)
     width = float(box.size[1])
