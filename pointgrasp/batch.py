@@ -184,25 +184,39 @@ def _worker_pool(workers: int):
                 os.environ[name] = value
 
 
-def _run_local(tasks, out, params, seed, overlay, workers):
-    """Results as they come; at most two tasks per worker are queued, so that an
-    interruption (Ctrl-C, a dead worker) stops the run promptly."""
+def _bounded(tasks, limit, submit, wait_some, pending):
+    """Results as they come, with at most ``limit`` tasks submitted and unfinished, so
+    that an interruption (Ctrl-C, a dead worker) stops the run promptly.
+
+    ``submit(task)`` returns a handle; ``wait_some(handles)`` returns the results of
+    the finished ones and the handles still pending. ``pending`` (a list the caller
+    owns) holds the unfinished handles, for the caller to cancel.
+    """
     queue = iter(tasks)
+    while True:
+        while len(pending) < limit:
+            task = next(queue, None)
+            if task is None:
+                break
+            pending.append(submit(task))
+        if not pending:
+            return
+        results, still = wait_some(pending)
+        pending[:] = still
+        yield from results
+
+
+def _run_local(tasks, out, params, seed, overlay, workers):
+    def wait_some(futures):
+        done, rest = wait(futures, return_when=FIRST_COMPLETED)
+        return [f.result() for f in done], list(rest)
+
     with _worker_pool(workers) as pool:
         try:
-            pending = set()
-            while True:
-                while len(pending) < 2 * workers:
-                    task = next(queue, None)
-                    if task is None:
-                        break
-                    pending.add(pool.submit(process_frame, task, str(out), params, seed,
-                                            overlay))
-                if not pending:
-                    return
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for future in done:
-                    yield future.result()
+            yield from _bounded(
+                tasks, 2 * workers,
+                lambda task: pool.submit(process_frame, task, str(out), params, seed, overlay),
+                wait_some, [])
         finally:
             pool.shutdown(wait=True, cancel_futures=True)      # only running frames finish
 
@@ -245,20 +259,13 @@ def _run_ray(tasks, out, params, seed, overlay, workers, address):
         _init_worker()
         return process_frame(task, str(out), params, seed, overlay)
 
-    queue = iter(tasks)
-    pending = []
+    def wait_some(refs):
+        done, rest = ray.wait(refs, num_returns=1)
+        return ray.get(done), rest
+
+    pending: list = []
     try:
-        while True:
-            while len(pending) < 2 * workers:
-                task = next(queue, None)
-                if task is None:
-                    break
-                pending.append(remote.remote(task))
-            if not pending:
-                return
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                yield ray.get(ref)
+        yield from _bounded(tasks, 2 * workers, remote.remote, wait_some, pending)
     finally:
         for ref in pending:
             ray.cancel(ref, force=True)
