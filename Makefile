@@ -1,6 +1,7 @@
 # pointgrasp: `make demo`, `make test`, `make bench`. Each sets up .venv first when
 # it is missing or older than pyproject.toml, installing the Debian packages that a
-# fresh machine lacks (Open3D needs libusb, libGL, libEGL, libX11 and libgomp).
+# fresh machine lacks (Open3D needs libusb, libGL, libEGL, libX11 and libgomp; MuJoCo's
+# headless rendering needs Mesa's EGL and its CPU renderer, llvmpipe).
 
 PYTHON ?= python3
 VENV := .venv
@@ -8,7 +9,7 @@ STAMP := $(VENV)/.installed
 BIN := $(VENV)/bin
 SAMPLE := data/sample
 DEBIAN_PACKAGES := python3 python3-venv python3-pip libusb-1.0-0 libgl1 libegl1 libx11-6 \
-	libgomp1 libudev1
+	libgomp1 libudev1 libegl-mesa0 libgl1-mesa-dri libgbm1
 REALDATA := ../shared/realdata
 
 .PHONY: demo test bench lint system-packages clean

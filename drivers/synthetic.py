@@ -257,7 +257,7 @@ def render(scene: TabletopScene, intrinsics: Intrinsics = ASTRA_INTRINSICS,
 
     depth_true = np.where(np.isfinite(t_best), t_best, 0.0).reshape(k.height, k.width)
     color = _shade(scene, label, normals, d, k, rng)
-    depth = _noisy_depth(depth_true, noise, k, rng)
+    depth = apply_depth_noise(depth_true, noise, k, rng)
     return RGBDFrame(color, depth, k, timestamp, frame_id)
 
 
@@ -275,8 +275,13 @@ def _shade(scene, label, normals, d, k, rng) -> np.ndarray:
     return np.clip(np.rint(color), 0, 255).astype(np.uint8)
 
 
-def _noisy_depth(depth_true: np.ndarray, noise: DepthNoise, k: Intrinsics,
-                 rng: np.random.Generator) -> np.ndarray:
+def apply_depth_noise(depth_true: np.ndarray, noise: DepthNoise, k: Intrinsics,
+                      rng: np.random.Generator) -> np.ndarray:
+    """A depth sensor's reading of the true depth ``depth_true`` (H, W) float32 m.
+
+    Noise growing with depth, disparity quantisation, holes at depth edges and
+    dropouts, readings outside the range removed (0), then the misregistration shift.
+    """
     z = depth_true.copy()
     valid = (z >= noise.z_range[0]) & (z <= noise.z_range[1])
     z = z + rng.normal(size=z.shape) * noise.sigma(z)

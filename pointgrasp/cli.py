@@ -130,6 +130,26 @@ def cmd_synth(args) -> int:
     return EXIT_OK
 
 
+def cmd_record(args) -> int:
+    from drivers.sim import load_rig
+    from drivers.sim.record import record_sim
+
+    rig = load_rig(args.rig)
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.overwrite:
+        raise UsageError(f"{out} is not empty (pass --overwrite to record into it anyway)")
+    with tqdm(total=args.frames, desc="record", unit="frame", disable=None,
+              file=sys.stderr) as bar:
+        truth = record_sim(out, rig, args.seed, args.frames, profile=args.profile,
+                           objects=args.objects, targets=args.targets, progress=bar.update)
+    if args.json:
+        print(json.dumps({"dataset": str(out), "camera": args.camera, "rig": rig.name,
+                          "frames": len(truth["frames"]), "truth": str(out / "truth.json")}))
+    else:
+        print(f"wrote {len(truth['frames'])} frames of the simulated {rig.name} rig to {out}")
+    return EXIT_OK
+
+
 def cmd_bench(args) -> int:
     from pointgrasp.bench import format_report, run_batch_benchmark, run_benchmark
 
@@ -221,6 +241,29 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--seed", type=_seed, default=0)
     synth.add_argument("--json", action="store_true")
     synth.set_defaults(handler=cmd_synth)
+
+    record = commands.add_parser(
+        "record", help="record RGB-D frames into a dataset folder",
+        description="Record frames in the dataset layout. With --camera sim each frame is a "
+                    "new seeded scene of the simulated rig, and DATASET/truth.json holds its "
+                    "ground truth (camera frame, metres).")
+    record.add_argument("--camera", choices=("sim",), default="sim",
+                        help="camera to record from (default sim)")
+    record.add_argument("--out", required=True, metavar="DATASET", help="dataset folder")
+    record.add_argument("--frames", type=_positive_int, default=10)
+    record.add_argument("--seed", type=_seed, default=0)
+    record.add_argument("--rig", default="vicra",
+                        help="simulated rig: vicra, dobot or a rig YAML file (default vicra)")
+    record.add_argument("--profile", choices=("realistic", "ideal"), default="realistic",
+                        help="simulated error sources (default realistic)")
+    record.add_argument("--objects", type=_positive_int, default=3,
+                        help="objects per simulated scene (default 3)")
+    record.add_argument("--targets", type=int, default=1, choices=range(0, 6),
+                        metavar="{0..5}", help="target markers on the table (default 1)")
+    record.add_argument("--overwrite", action="store_true",
+                        help="record into a folder that is not empty")
+    record.add_argument("--json", action="store_true")
+    record.set_defaults(handler=cmd_record)
 
     bench = commands.add_parser(
         "bench", help="time the pipeline against a plain Open3D pipeline",

@@ -224,18 +224,28 @@ def _outline(points: np.ndarray, normal: np.ndarray) -> np.ndarray | None:
     return np.column_stack([normals, -np.einsum("kc,kc->k", normals, hull)])
 
 
+def _narrow_width(points: np.ndarray) -> float:
+    """Extent (m) of planar points (N, 3) across their narrower in-plane axis, 5-95 %."""
+    sample = points[::max(1, len(points) // 2000)]
+    centered = sample - sample.mean(axis=0)
+    narrow_axis = np.linalg.svd(centered, full_matrices=False)[2][1]
+    across = centered @ narrow_axis
+    return float(np.percentile(across, 95) - np.percentile(across, 5))
+
+
 def segment_supporting_plane(points: np.ndarray, threshold: float = 0.01,
                              iterations: int = 200, rng: np.random.Generator | int | None = 0,
-                             min_inlier_ratio: float = 0.1, max_tilt_deg: float = 10.0,
-                             min_rise: float = 0.15) -> Plane:
+                             min_inlier_ratio: float = 0.1, max_tilt_deg: float = 5.0,
+                             min_rise: float = 0.15, min_width: float = 0.2) -> Plane:
     """The surface objects stand on: the dominant plane, or a parallel one well above it.
 
     A table seen from high up, with floor all around, can hold fewer points
     than the floor. So after the dominant plane is found, the points more than
     ``min_rise`` above it are searched for a plane tilted less than
     ``max_tilt_deg`` from it that still holds ``min_inlier_ratio`` of all the
-    points; the highest such plane is the supporting one. (The top of a box on
-    the table is never that large.)
+    points and spans ``min_width`` (m) across its narrow side; the highest such
+    plane is the supporting one. (The top of a box on the table is never that
+    large, and a robot link close to the camera is never that wide.)
 
     Parameters
     ----------
@@ -264,6 +274,8 @@ def segment_supporting_plane(points: np.ndarray, threshold: float = 0.01,
         except NoPlaneError:
             break
         if abs(higher.normal @ plane.normal) < np.cos(np.radians(max_tilt_deg)):
+            break
+        if _narrow_width(points[above[higher.inliers]]) < min_width:
             break
         inliers = np.zeros(len(points), bool)
         inliers[above[higher.inliers]] = True

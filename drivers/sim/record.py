@@ -1,0 +1,103 @@
+"""Simulated captures: frames of random rig scenes in the dataset layout, with truth.json.
+
+Each frame is a fresh scene (seeded by the run's seed and the frame index): a few
+objects and target markers on the table and the arm in a random pose whose
+marker the camera sees, so perception and batch processing run on simulated
+captures with known truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from drivers.dataset import DatasetWriter, write_atomically
+from drivers.frames import Intrinsics
+from drivers.sim.arm import SimRig
+from drivers.sim.profile import ErrorProfile
+from drivers.sim.rig import RigSpec
+
+POSE_TRIES = 50
+
+
+def random_pose(sim: SimRig, rng: np.random.Generator) -> dict[str, float]:
+    """A relative move to a random pose that keeps the marker in view and the tool up high.
+
+    Drawn in the firmware's logical joint space (within the soft limits) and
+    checked with the rig's nominal geometry; objects stay clear because the tool
+    stays above the tallest one, and a SCARA's arm swings to one side.
+    """
+    rig, cam = sim.rig, sim.rig.camera
+    T_cam_robot = sim.T_cam_robot
+    k = Intrinsics(cam.focal_px, cam.focal_px, (cam.width - 1) / 2, (cam.height - 1) / 2,
+                   cam.width, cam.height)
+    tallest = max((o.size[2] for o in sim.objects), default=0.0)
+    start = rig.start
+    for _ in range(POSE_TRIES):
+        q = dict(start)
+        for joint in rig.joints:
+            lo, hi = joint.limits
+            if rig.kind == "scara" and joint.name == "z":
+                lo, hi = max(lo, tallest + 0.05), min(hi, tallest + 0.2)
+            if rig.kind == "scara" and joint.name == "shoulder":
+                # The arm to one side, so that it hides little of the objects.
+                side = rng.choice([-1.0, 1.0])
+                lo, hi = sorted((side * math.radians(50), side * math.radians(85)))
+            if rig.kind == "dobot" and joint.name != "base":
+                lo = max(lo, joint.start - math.radians(8))
+                hi = min(hi, joint.start + math.radians(8))
+            if lo < hi:
+                q[joint.name] = float(rng.uniform(lo, hi))
+        if rig.tool_tip(q)[2] < tallest + 0.03:
+            continue
+        marker = T_cam_robot[:3, :3] @ rig.marker_position(q) + T_cam_robot[:3, 3]
+        u, v = k.project(marker[None])[0]
+        margin = 40
+        if (cam.range[0] + 0.05 < marker[2] < cam.range[1] - 0.1
+                and margin < u < cam.width - margin and margin < v < cam.height - margin):
+            return {name: q[name] - start[name] for name in q}
+    return {name: 0.0 for name in start}
+
+
+def record_sim(out: Path, rig: RigSpec, seed: int, frames: int,
+               profile: ErrorProfile | str = "realistic", objects: int = 3, targets: int = 1,
+               progress: Callable[[int], None] | None = None) -> dict:
+    """Record ``frames`` simulated frames into the dataset folder ``out``.
+
+    Writes ``out/camera.json``, ``color/``, ``depth/`` and ``out/truth.json``
+    (rewritten after every frame, so an interrupted run keeps what it recorded).
+
+    Returns
+    -------
+    dict
+        The contents of ``truth.json``: ``{"frames": {ID: truth}}`` in the camera
+        frame (m), see :meth:`SimRig.truth`.
+    """
+    out = Path(out)
+    truth: dict[str, dict] = {}
+    writer = None
+    for index in range(frames):
+        sim = SimRig(rig, seed=int(np.random.SeedSequence([seed, index]).generate_state(1)[0]),
+                     profile=profile, objects=objects, targets=targets)
+        try:
+            rng = np.random.default_rng([seed, index, 1])
+            sim.robot.move_joints(random_pose(sim, rng), speed=0.4)
+            frame = sim.camera.read()
+            frame_id = f"{index:06d}"
+            if writer is None:
+                writer = DatasetWriter(out, frame.intrinsics, depth_scale=1000.0)
+            writer.write(replace(frame, id=frame_id))
+            truth[frame_id] = sim.truth()
+            document = {"rig": rig.name, "seed": seed, "frames": truth}
+            write_atomically(out / "truth.json",
+                             (json.dumps(document, indent=1) + "\n").encode())
+        finally:
+            sim.close()
+        if progress is not None:
+            progress(1)
+    return {"frames": truth}

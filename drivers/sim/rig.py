@@ -1,0 +1,353 @@
+"""Rig descriptions: the YAML files in ``data/rigs/`` and their validation.
+
+A rig file gives lengths in mm and angles in degrees, because that is how people
+measure an arm; :func:`load_rig` converts everything to metres and radians and
+checks every value, naming the field of the first one that is missing or
+impossible.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from drivers.errors import DriverError
+
+RIGS_DIR = Path(__file__).resolve().parents[2] / "data" / "rigs"
+KINDS = ("scara", "dobot")
+JOINTS = {"scara": ("shoulder", "elbow", "z"), "dobot": ("base", "rear_arm", "forearm")}
+LINKS = {"scara": ("a1", "a2"),
+         "dobot": ("base_height", "rear_arm", "forearm", "tool_reach", "tool_drop")}
+
+
+class RigError(DriverError, ValueError):
+    """A rig description is missing a value or holds an impossible one."""
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    """One stepper-driven joint, in SI units (rad or m).
+
+    Attributes
+    ----------
+    name : str
+    unit : {"rad", "m"}
+    limits : tuple of float
+        Soft limits (rad or m) that firmware is configured with.
+    start : float
+        Where firmware believes the joint is at power-up (rad or m); the true
+        position differs by up to the rig's ``initial_position_spread``.
+    steps_per_unit : float
+        Motor (micro)steps per rad or per m.
+    microsteps : int
+        Microsteps per full step; a stepper slips by whole pole pairs (4 full steps).
+    backlash : float
+        Play between motor and joint (rad or m).
+    max_speed : float
+        Pull-out speed (rad/s or m/s): faster moves lose steps.
+    holding : float
+        Holding torque (N m) or force (N): a load above it makes the motor slip.
+    """
+
+    name: str
+    unit: str
+    limits: tuple[float, float]
+    start: float
+    steps_per_unit: float
+    microsteps: int
+    backlash: float
+    max_speed: float
+    holding: float
+
+    @property
+    def step(self) -> float:
+        """Length of one motor microstep (rad or m)."""
+        return 1.0 / self.steps_per_unit
+
+    @property
+    def full_step(self) -> float:
+        """Length of one full motor step (rad or m)."""
+        return self.microsteps / self.steps_per_unit
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    """The ArUco marker on the end effector, as the user gives it (nominal size, m)."""
+
+    id: int
+    dictionary: str
+    size: float
+    height_above_tool_tip: float
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """The RGB-D camera and its pan-tilt mount in the robot frame (m, rad)."""
+
+    model: str
+    width: int
+    height: int
+    horizontal_fov: float
+    range: tuple[float, float]
+    position: tuple[float, float, float]
+    pan: float
+    tilt: float
+
+    @property
+    def focal_px(self) -> float:
+        """Nominal focal length (px), square pixels."""
+        return (self.width / 2.0) / math.tan(self.horizontal_fov / 2.0)
+
+    def T_robot_cam(self, pan: float | None = None, tilt: float | None = None) -> np.ndarray:
+        """Camera pose in the robot frame, shape (4, 4), OpenCV axes (x right, y down, z ahead).
+
+        ``pan`` turns about the robot's z (0 = looking along +x), ``tilt`` looks
+        down from horizontal; both default to the rig file's values (rad).
+        """
+        pan = self.pan if pan is None else pan
+        tilt = self.tilt if tilt is None else tilt
+        z_axis = np.array([math.cos(tilt) * math.cos(pan), math.cos(tilt) * math.sin(pan),
+                           -math.sin(tilt)])
+        x_axis = np.array([math.sin(pan), -math.cos(pan), 0.0])
+        y_axis = np.cross(z_axis, x_axis)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([x_axis, y_axis, z_axis], axis=1)
+        T[:3, 3] = self.position
+        return T
+
+
+@dataclass(frozen=True)
+class RigSpec:
+    """A whole rig, SI units. ``links`` maps link names to lengths (m)."""
+
+    name: str
+    kind: str
+    links: dict[str, float]
+    joints: tuple[JointSpec, ...]
+    initial_spread: dict[str, float]
+    tool_limits: tuple[float, float]
+    gripper_max_width: float
+    finger_force: float
+    finger_length: float
+    marker: MarkerSpec
+    camera: CameraSpec
+    workspace_radius: tuple[float, float]
+    workspace_angle: tuple[float, float]
+    column_height: float = 0.0
+    tool_length: float = 0.0
+
+    def joint(self, name: str) -> JointSpec:
+        for joint in self.joints:
+            if joint.name == name:
+                return joint
+        raise KeyError(name)
+
+    def marker_position(self, q: dict[str, float]) -> np.ndarray:
+        """Nominal marker centre in the robot frame (m), shape (3,), at joint positions ``q``."""
+        tip = self.tool_tip(q)
+        return tip + np.array([0.0, 0.0, self.marker.height_above_tool_tip])
+
+    def tool_tip(self, q: dict[str, float]) -> np.ndarray:
+        """Nominal tool tip in the robot frame (m), shape (3,), at joint positions ``q``."""
+        L = self.links
+        if self.kind == "scara":
+            s, e = q["shoulder"], q["elbow"]
+            return np.array([L["a1"] * math.cos(s) + L["a2"] * math.cos(s + e),
+                             L["a1"] * math.sin(s) + L["a2"] * math.sin(s + e), q["z"]])
+        base, rear, fore = q["base"], q["rear_arm"], q["forearm"]
+        reach = L["rear_arm"] * math.sin(rear) + L["forearm"] * math.cos(fore) + L["tool_reach"]
+        height = (L["base_height"] + L["rear_arm"] * math.cos(rear) - L["forearm"] * math.sin(fore)
+                  - L["tool_drop"])
+        return np.array([reach * math.cos(base), reach * math.sin(base), height])
+
+    @property
+    def start(self) -> dict[str, float]:
+        return {j.name: j.start for j in self.joints}
+
+
+def rig_path(name_or_path: str | Path) -> Path:
+    """The file of a rig given by name (``vicra``, ``dobot``) or path."""
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        return path
+    return RIGS_DIR / f"{name_or_path}.yaml"
+
+
+def load_rig(name_or_path: str | Path) -> RigSpec:
+    """Read and validate a rig description.
+
+    Raises
+    ------
+    RigError
+        When the file is missing or unreadable, or a value is missing or impossible;
+        the message names the field.
+    """
+    path = rig_path(name_or_path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        known = ", ".join(sorted(p.stem for p in RIGS_DIR.glob("*.yaml")))
+        raise RigError(f"{path}: no such rig file (known rigs: {known})") from None
+    except (OSError, yaml.YAMLError) as error:
+        reason = str(error).splitlines()[0]
+        raise RigError(f"{path}: cannot read the rig file: {reason}") from None
+    return parse_rig(raw, source=path.name)
+
+
+def parse_rig(raw: object, source: str = "rig") -> RigSpec:
+    """Validate a rig description already parsed from YAML (see :func:`load_rig`)."""
+    r = _Reader(raw, source)
+    kind = r.choice("kind", KINDS)
+    links = {name: r.positive(f"links_mm.{name}") / 1000.0 for name in LINKS[kind]}
+    joints = tuple(_joint(r, name) for name in JOINTS[kind])
+    spread = {"rad": math.radians(r.number("initial_position_spread.deg", low=0.0)),
+              "m": r.number("initial_position_spread.mm", low=0.0) / 1000.0}
+    tool_limits = tuple(math.radians(v) for v in r.interval("tool.limits_deg"))
+    dictionary = r.text("marker.dictionary")
+    if not hasattr(cv2.aruco, dictionary):
+        raise RigError(f"{source}: marker.dictionary: unknown ArUco dictionary {dictionary!r}")
+    marker = MarkerSpec(id=r.integer("marker.id", low=0), dictionary=dictionary,
+                        size=r.positive("marker.size_mm") / 1000.0,
+                        height_above_tool_tip=r.number("marker.height_above_tool_tip_mm") / 1000.0)
+    resolution = r.get("camera.resolution")
+    if (not isinstance(resolution, list) or len(resolution) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0
+                       for v in resolution)):
+        raise RigError(f"{source}: camera.resolution: must be [width, height] in pixels, "
+                       f"got {resolution!r}")
+    camera_range = tuple(v / 1000.0 for v in r.interval("camera.range_mm", low=0.0))
+    position = r.get("camera.position_mm")
+    if (not isinstance(position, list) or len(position) != 3
+            or not all(_is_number(v) for v in position)):
+        raise RigError(f"{source}: camera.position_mm: must be [x, y, z] in mm, got {position!r}")
+    camera = CameraSpec(
+        model=str(r.get("camera.model", "RGB-D camera")), width=resolution[0],
+        height=resolution[1],
+        horizontal_fov=math.radians(r.number("camera.horizontal_fov_deg", low=1.0, high=179.0)),
+        range=camera_range, position=tuple(v / 1000.0 for v in position),
+        pan=math.radians(r.number("camera.pan_deg")),
+        tilt=math.radians(r.number("camera.tilt_deg", low=-89.0, high=89.0)))
+    rig = RigSpec(
+        name=r.text("name"), kind=kind, links=links, joints=joints, initial_spread=spread,
+        tool_limits=tool_limits,
+        gripper_max_width=r.positive("gripper.max_width_mm") / 1000.0,
+        finger_force=r.positive("gripper.finger_force_n"),
+        finger_length=r.positive("gripper.finger_length_mm") / 1000.0,
+        marker=marker, camera=camera,
+        workspace_radius=tuple(v / 1000.0 for v in r.interval("workspace.radius_mm", low=0.0)),
+        workspace_angle=tuple(math.radians(v) for v in r.interval("workspace.angle_deg")),
+        column_height=r.positive("column_height_mm") / 1000.0 if kind == "scara" else 0.0,
+        tool_length=r.positive("tool_length_mm") / 1000.0 if kind == "scara" else 0.0)
+    _check_marker_visible(rig, source)
+    return rig
+
+
+def _joint(r: _Reader, name: str) -> JointSpec:
+    key = f"joints.{name}"
+    unit = r.choice(f"{key}.unit", ("deg", "mm"))
+    scale = math.radians(1.0) if unit == "deg" else 1e-3
+    limits = tuple(v * scale for v in r.interval(f"{key}.limits"))
+    start = r.number(f"{key}.start") * scale
+    if not limits[0] <= start <= limits[1]:
+        raise RigError(f"{r.source}: {key}.start: {start / scale:g} {unit} lies outside the "
+                       f"joint's limits")
+    holding_key = "holding_torque_nm" if unit == "deg" else "holding_force_n"
+    return JointSpec(
+        name=name, unit="rad" if unit == "deg" else "m", limits=limits, start=start,
+        steps_per_unit=r.positive(f"{key}.steps_per_unit") / scale,
+        microsteps=r.integer(f"{key}.microsteps", low=1),
+        backlash=r.number(f"{key}.backlash", low=0.0) * scale,
+        max_speed=r.positive(f"{key}.max_speed") * scale,
+        holding=r.positive(f"{key}.{holding_key}"))
+
+
+def _check_marker_visible(rig: RigSpec, source: str) -> None:
+    """The end-effector marker must lie in the camera's view and depth range at the start pose."""
+    cam = rig.camera
+    T_cam_robot = np.linalg.inv(cam.T_robot_cam())
+    marker = T_cam_robot[:3, :3] @ rig.marker_position(rig.start) + T_cam_robot[:3, 3]
+    if not cam.range[0] <= marker[2] <= cam.range[1]:
+        raise RigError(f"{source}: camera.position_mm: the marker at the start pose is "
+                       f"{marker[2]:.2f} m deep, outside the camera range "
+                       f"{cam.range[0]:g}-{cam.range[1]:g} m")
+    f = cam.focal_px
+    u = f * marker[0] / marker[2] + (cam.width - 1) / 2.0
+    v = f * marker[1] / marker[2] + (cam.height - 1) / 2.0
+    if not (0 <= u < cam.width and 0 <= v < cam.height):
+        raise RigError(f"{source}: camera.pan_deg/tilt_deg: the marker at the start pose is "
+                       f"outside the image (pixel {u:.0f}, {v:.0f})")
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+class _Reader:
+    """Looks up dotted keys in a parsed YAML mapping, raising RigError that names the field."""
+
+    _MISSING = object()
+
+    def __init__(self, raw: object, source: str):
+        if not isinstance(raw, dict):
+            raise RigError(f"{source}: a rig file must be a YAML mapping")
+        self.raw, self.source = raw, source
+
+    def get(self, key: str, default: object = _MISSING) -> object:
+        node: object = self.raw
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                if default is not self._MISSING:
+                    return default
+                raise RigError(f"{self.source}: {key}: missing")
+            node = node[part]
+        return node
+
+    def number(self, key: str, low: float | None = None, high: float | None = None) -> float:
+        value = self.get(key)
+        if not _is_number(value):
+            raise RigError(f"{self.source}: {key}: must be a number, got {value!r}")
+        if low is not None and value < low:
+            raise RigError(f"{self.source}: {key}: must be at least {low:g}, got {value!r}")
+        if high is not None and value > high:
+            raise RigError(f"{self.source}: {key}: must be at most {high:g}, got {value!r}")
+        return float(value)
+
+    def positive(self, key: str) -> float:
+        value = self.number(key)
+        if value <= 0:
+            raise RigError(f"{self.source}: {key}: must be positive, got {value:g}")
+        return value
+
+    def integer(self, key: str, low: int) -> int:
+        value = self.get(key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise RigError(f"{self.source}: {key}: must be an integer >= {low}, got {value!r}")
+        return value
+
+    def text(self, key: str) -> str:
+        value = self.get(key)
+        if not isinstance(value, str) or not value:
+            raise RigError(f"{self.source}: {key}: must be a non-empty string, got {value!r}")
+        return value
+
+    def choice(self, key: str, options: tuple[str, ...]) -> str:
+        value = self.get(key)
+        if value not in options:
+            raise RigError(f"{self.source}: {key}: must be one of {', '.join(options)}, "
+                           f"got {value!r}")
+        return value
+
+    def interval(self, key: str, low: float | None = None) -> tuple[float, float]:
+        value = self.get(key)
+        if (not isinstance(value, list) or len(value) != 2
+                or not all(_is_number(v) for v in value) or value[0] >= value[1]):
+            raise RigError(f"{self.source}: {key}: must be [low, high] with low < high, "
+                           f"got {value!r}")
+        if low is not None and value[0] < low:
+            raise RigError(f"{self.source}: {key}: must not go below {low:g}, got {value!r}")
+        return float(value[0]), float(value[1])

@@ -1,0 +1,64 @@
+"""The simulated arm behind the ``Robot`` protocol, without a serial port in between.
+
+It does what the firmware does: counts a logical position from the start pose,
+refuses moves past the soft limits, turns relative moves into whole steps without
+rounding drift. It learns nothing of the true position.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+from drivers.robot import JointLimitError
+
+if TYPE_CHECKING:
+    from drivers.sim.arm import SimArm
+
+
+class SimRobot:
+    """A :class:`~drivers.robot.Robot` on a :class:`~drivers.sim.arm.SimArm`."""
+
+    def __init__(self, arm: SimArm):
+        self.arm = arm
+        self.joint_names = arm.joints
+        self.logical = {j.name: j.start for j in arm.rig.joints}
+
+    def move_joints(self, delta: Mapping[str, float], speed: float = 0.5) -> None:
+        if not 0.0 < speed <= 2.0:
+            raise ValueError(f"speed must be in (0, 2] of the configured speed, got {speed}")
+        unknown = set(delta) - set(self.joint_names)
+        if unknown:
+            raise KeyError(f"unknown joints {sorted(unknown)} (this arm has "
+                           f"{', '.join(self.joint_names)})")
+        target = dict(self.logical)
+        steps, duration = {}, 0.0
+        for name, change in delta.items():
+            joint = self.arm.joint(name)
+            target[name] = self.logical[name] + change
+            lo, hi = joint.limits
+            if not lo - 1e-12 <= target[name] <= hi + 1e-12:
+                scale, unit = (math.degrees(1), "deg") if joint.unit == "rad" else (1000, "mm")
+                raise JointLimitError(
+                    f"move refused: {name} would reach {target[name] * scale:.2f} {unit}, "
+                    f"outside its limits {lo * scale:g}..{hi * scale:g} {unit}")
+            steps[name] = (round(target[name] * joint.steps_per_unit)
+                           - round(self.logical[name] * joint.steps_per_unit))
+            duration = max(duration, abs(change) / (speed * joint.max_speed))
+        if not any(steps.values()):
+            return
+        self.arm.move_steps(steps, duration)
+        self.logical = target
+
+    def rotate_tool(self, angle: float) -> None:
+        self.arm.set_tool(angle)
+
+    def set_gripper(self, width: float) -> None:
+        self.arm.set_gripper(width)
+
+    def stop(self) -> None:
+        self.arm.halt()
+
+    def close(self) -> None:
+        """Nothing to release: the simulator outlives its robot handle."""
