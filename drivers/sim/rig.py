@@ -272,14 +272,16 @@ def _check_marker_visible(rig: RigSpec, source: str) -> None:
     T_cam_robot = np.linalg.inv(cam.T_robot_cam())
     marker = T_cam_robot[:3, :3] @ rig.marker_position(rig.start) + T_cam_robot[:3, 3]
     if not cam.range[0] <= marker[2] <= cam.range[1]:
-        raise RigError(f"{source}: camera.position_mm: the marker at the start pose is "
+        raise RigError(f"{source}: camera.position_mm/pan_deg/tilt_deg: the marker at the "
+                       f"start pose is "
                        f"{marker[2]:.2f} m deep, outside the camera range "
                        f"{cam.range[0]:g}-{cam.range[1]:g} m")
     f = cam.focal_px
     u = f * marker[0] / marker[2] + (cam.width - 1) / 2.0
     v = f * marker[1] / marker[2] + (cam.height - 1) / 2.0
     if not (0 <= u < cam.width and 0 <= v < cam.height):
-        raise RigError(f"{source}: camera.pan_deg/tilt_deg: the marker at the start pose is "
+        raise RigError(f"{source}: camera.position_mm/pan_deg/tilt_deg: the marker at the "
+                       f"start pose is "
                        f"outside the image (pixel {u:.0f}, {v:.0f})")
 
 
