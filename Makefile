@@ -14,8 +14,9 @@ REALDATA := ../shared/realdata
 
 .PHONY: demo test bench lint system-packages clean
 
-demo: $(STAMP) $(SAMPLE)/truth.json
-	$(BIN)/pointgrasp perceive $(SAMPLE) --overlay out/demo
+demo: $(STAMP)
+	$(BIN)/pointgrasp record --camera sim --seed 0 --frames 4 --out out/demo-sim --overwrite
+	$(BIN)/pointgrasp perceive out/demo-sim --overlay out/demo
 	@echo "overlays written to out/demo/"
 
 test: $(STAMP)
@@ -28,7 +29,8 @@ bench: $(STAMP) $(SAMPLE)/truth.json
 	else \
 		echo "$(REALDATA) is absent: benchmarking on the generated sample"; data=$(SAMPLE); \
 	fi; \
-	$(BIN)/pointgrasp bench $$data && $(BIN)/pointgrasp bench --batch --repeat 8 $$data
+	$(BIN)/pointgrasp bench $$data && $(BIN)/pointgrasp bench --batch --repeat 8 $$data && \
+	$(BIN)/pointgrasp bench --sim
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -114,7 +114,53 @@ def run_batch_benchmark(datasets: list[Path], passes: int = 5,
             "scaling_efficiency": round(rates[2] / (2 * rates[1]), 3)}
 
 
+def run_sim_benchmark(rig_name: str = "vicra", frames: int = 50, seed: int = 0) -> dict:
+    """Time one simulated RGB-D frame (render + sensor model) and the physics of a move.
+
+    Frames are read after a small move each, so every render sees a new arm pose.
+    """
+    import math
+    import time
+
+    from drivers.sim import SimRig, load_rig
+
+    sim = SimRig(load_rig(rig_name), seed=seed)
+    try:
+        sim.camera.read()                                 # creates the GL context
+        render_ms, render_only_ms, move_ms = [], [], []
+        joint = sim.robot.joint_names[0]
+        for index in range(frames):
+            start = time.perf_counter()
+            sim.robot.move_joints({joint: math.radians(0.5 if index % 2 else -0.5)})
+            move_ms.append((time.perf_counter() - start) * 1000)
+            start = time.perf_counter()
+            sim.render()
+            render_only_ms.append((time.perf_counter() - start) * 1000)
+            start = time.perf_counter()
+            frame = sim.camera.read()
+            render_ms.append((time.perf_counter() - start) * 1000)
+        seconds_per_move = sim.time_s / (frames + 1)
+    finally:
+        sim.close()
+    return {"rig": rig_name, "frames": frames, "cpus": os.cpu_count(),
+            "resolution": [frame.intrinsics.width, frame.intrinsics.height],
+            "frame_median_ms": round(float(np.median(render_ms)), 2),
+            "frame_p90_ms": round(float(np.percentile(render_ms, 90)), 2),
+            "render_only_median_ms": round(float(np.median(render_only_ms)), 2),
+            "move_median_ms": round(float(np.median(move_ms)), 2),
+            "simulated_s_per_move": round(seconds_per_move, 3)}
+
+
 def format_report(report: dict) -> str:
+    if "frame_median_ms" in report:
+        return "\n".join([
+            f"simulated {report['rig']}: {report['frames']} frames of "
+            f"{report['resolution'][0]}x{report['resolution'][1]} on {report['cpus']} CPUs",
+            f"RGB-D frame (render + sensor model): median {report['frame_median_ms']:.1f} ms, "
+            f"p90 {report['frame_p90_ms']:.1f} ms (render alone "
+            f"{report['render_only_median_ms']:.1f} ms)",
+            f"a 0.5 degree move ({report['simulated_s_per_move']:.2f} s simulated): "
+            f"{report['move_median_ms']:.1f} ms"])
     if "scaling_efficiency" in report:
         return "\n".join([
             f"batch: {report['frames_per_pass']} frames x {report['passes']} passes on "

@@ -151,10 +151,19 @@ def cmd_record(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from pointgrasp.bench import format_report, run_batch_benchmark, run_benchmark
+    from pointgrasp.bench import (
+        format_report,
+        run_batch_benchmark,
+        run_benchmark,
+        run_sim_benchmark,
+    )
 
     datasets = [Path(d) for d in args.datasets]
-    if args.batch:
+    if args.sim:
+        report = run_sim_benchmark(args.rig, args.repeat * 10, args.seed)
+    elif not datasets:
+        raise UsageError("bench needs dataset folders, or --sim")
+    elif args.batch:
         report = run_batch_benchmark(datasets, args.repeat, _perception_params(args))
     else:
         report = run_benchmark(datasets, args.repeat, args.seed, _perception_params(args))
@@ -271,11 +280,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "pipeline (voxel 5 mm, segment_plane, estimate_normals, "
                     "detect_planar_patches, cluster_dbscan, get_oriented_bounding_box) "
                     "on the same frames, in one run.")
-    bench.add_argument("datasets", nargs="+", help="dataset folders")
+    bench.add_argument("datasets", nargs="*", help="dataset folders")
     bench.add_argument("--repeat", type=_positive_int, default=5,
                        help="runs per frame (passes over the frames with --batch)")
     bench.add_argument("--batch", action="store_true",
                        help="instead: batch frames per second at 1 and 2 workers")
+    bench.add_argument("--sim", action="store_true",
+                       help="time the simulated camera (10 x --repeat frames) instead")
+    bench.add_argument("--rig", default="vicra", help="simulated rig for --sim (default vicra)")
     bench.add_argument("--json", action="store_true")
     _add_perception_options(bench)
     bench.set_defaults(handler=cmd_bench)
