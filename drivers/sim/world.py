@@ -287,11 +287,16 @@ class ModelBuilder:
           </body>
         </body>"""
 
-    def hard_range(self, name: str) -> str:
-        """Mechanical stops a little beyond the soft limits."""
+    def stepper_joint(self, name: str, kind: str, axis: str, armature: float,
+                      damping: float) -> str:
+        """A stepper-driven joint: mechanical stops a little beyond the soft limits, and a
+        total actuator force limited to the motor's holding torque (or force)."""
         joint = self.rig.joint(name)
         margin = math.radians(3) if joint.unit == "rad" else 0.004
-        return _fmt((joint.limits[0] - margin, joint.limits[1] + margin))
+        stops = _fmt((joint.limits[0] - margin, joint.limits[1] + margin))
+        return (f'<joint name="{name}" type="{kind}" axis="{axis}" range="{stops}" '
+                f'actuatorfrcrange="{-joint.holding} {joint.holding}" armature="{armature}" '
+                f'damping="{damping}"/>')
 
     def scara(self) -> str:
         rig = self.rig
@@ -301,19 +306,14 @@ class ModelBuilder:
     <geom name="column" class="arm" type="cylinder" fromto="-0.06 0 0 -0.06 0 {rig.column_height}"
           size="0.035"/>
     <body name="carriage" pos="0 0 {rig.tool_length}" gravcomp="1">
-      <joint name="z" type="slide" axis="0 0 1" range="{self.hard_range('z')}"
-             actuatorfrcrange="{-rig.joint('z').holding} {rig.joint('z').holding}" armature="5"/>
+      {self.stepper_joint("z", "slide", "0 0 1", armature=5.0, damping=0.0)}
       <geom class="arm" type="box" pos="-0.06 0 0.03" size="0.05 0.05 0.04" mass="1"/>
       <body name="link1" gravcomp="1">
-        <joint name="shoulder" type="hinge" axis="0 0 1" range="{self.hard_range('shoulder')}"
-               actuatorfrcrange="{-rig.joint('shoulder').holding} {rig.joint('shoulder').holding}"
-               armature="0.05" damping="0.2"/>
+        {self.stepper_joint("shoulder", "hinge", "0 0 1", armature=0.05, damping=0.2)}
         <geom class="arm" type="box" pos="{a1 / 2} 0 0.04" size="{a1 / 2 + 0.03} 0.03 0.015"
               mass="0.8"/>
         <body name="link2" pos="{a1} 0 0" gravcomp="1">
-          <joint name="elbow" type="hinge" axis="0 0 1" range="{self.hard_range('elbow')}"
-                 actuatorfrcrange="{-rig.joint('elbow').holding} {rig.joint('elbow').holding}"
-                 armature="0.03" damping="0.1"/>
+          {self.stepper_joint("elbow", "hinge", "0 0 1", armature=0.03, damping=0.1)}
           <geom class="arm" type="box" pos="{a2 / 2} 0 0.015" size="{a2 / 2 + 0.03} 0.028 0.012"
                 mass="0.6"/>
           <geom class="arm" type="cylinder" fromto="{a2} 0 0.02 {a2} 0 {marker_z - 0.001}"
@@ -336,14 +336,10 @@ class ModelBuilder:
     <geom name="dobot_base" class="arm" type="cylinder" fromto="0 0 0 0 0 {L['base_height'] - 0.03}"
           size="0.07"/>
     <body name="base" pos="0 0 {L['base_height']}" gravcomp="1">
-      <joint name="base" type="hinge" axis="0 0 1" range="{self.hard_range('base')}"
-             actuatorfrcrange="{-rig.joint('base').holding} {rig.joint('base').holding}"
-             armature="0.05" damping="0.2"/>
+      {self.stepper_joint("base", "hinge", "0 0 1", armature=0.05, damping=0.2)}
       <geom class="arm" type="box" pos="0 0 -0.015" size="0.05 0.05 0.015" mass="0.5"/>
       <body name="rear_arm" gravcomp="1">
-        <joint name="rear_arm" type="hinge" axis="0 1 0" range="{self.hard_range('rear_arm')}"
-               actuatorfrcrange="{-rig.joint('rear_arm').holding} {rig.joint('rear_arm').holding}"
-               armature="0.05" damping="0.2"/>
+        {self.stepper_joint("rear_arm", "hinge", "0 1 0", armature=0.05, damping=0.2)}
         <geom class="arm" type="box" pos="0 0 {L['rear_arm'] / 2}"
               size="0.015 0.02 {L['rear_arm'] / 2}" mass="0.3"/>
         <body name="forearm" pos="0 0 {L['rear_arm']}" gravcomp="1">
