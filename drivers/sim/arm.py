@@ -305,6 +305,24 @@ class SimRig:
                 self._renderer = Renderer(self.model, self.render_size)
             return self._renderer.render(self.data)
 
+    def visible_pixels(self) -> dict[str, int]:
+        """Pixels of the camera image showing each named geom (objects, markers). Ground truth."""
+        with self.lock:
+            if self._renderer is None:
+                self._renderer = Renderer(self.model, self.render_size)
+            ids = self._renderer.geom_ids(self.data)
+        cam = self.rig.camera
+        dx, dy = self.errors.principal_offset_px
+        x0, y0 = self.padding + dx, self.padding + dy
+        ids = ids[y0:y0 + cam.height, x0:x0 + cam.width]
+        counts = np.bincount(ids[ids >= 0].ravel(), minlength=self.model.ngeom)
+        names = {}
+        for geom in range(self.model.ngeom):
+            name = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, geom)
+            if name:
+                names[name] = int(counts[geom])
+        return names
+
     def close(self) -> None:
         with self.lock:
             if self._renderer is not None:
@@ -358,10 +376,13 @@ class SimRig:
         """What the camera sees, in the camera frame (m); the ``truth.json`` entry of a frame.
 
         ``plane`` follows ``perceive --json``: ``normal . p + offset = 0``, normal toward
-        the camera. Markers give the printed (true) size of the black square.
+        the camera. Markers give the printed (true) size of the black square. Each
+        object and marker carries ``visible_px``, the pixels of the image that show it
+        (the arm may hide things).
         """
         T = self.T_cam_robot
         R, t = T[:3, :3], T[:3, 3]
+        visible = self.visible_pixels()
         with self.lock:
             normal_r, offset_r = self.table_plane_robot()
             normal = R @ normal_r
@@ -369,21 +390,23 @@ class SimRig:
             if offset < 0:
                 normal, offset = -normal, -offset
             objects = []
-            for obj, (center, rotation) in zip(self.objects, self.object_poses_robot(),
-                                               strict=True):
+            for k, (obj, (center, rotation)) in enumerate(zip(self.objects,
+                                                              self.object_poses_robot(),
+                                                              strict=True)):
                 objects.append({"shape": obj.shape, "center": (R @ center + t).tolist(),
-                                "size": list(obj.size), "rotation": (R @ rotation).tolist()})
+                                "size": list(obj.size), "rotation": (R @ rotation).tolist(),
+                                "visible_px": visible[f"object{k}"]})
             markers = [{"id": self.rig.marker.id, "dictionary": self.rig.marker.dictionary,
                         "center": (R @ self.marker_center_robot() + t).tolist(),
                         "size": self.rig.marker.size * self.errors.marker_scale,
-                        "on": "arm"}]
+                        "on": "arm", "visible_px": visible["end_marker"]}]
             for target in self.targets:
                 body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY,
                                          f"target{target.id}")
                 center = self.data.xpos[body] + self.data.xmat[body].reshape(3, 3)[:, 2] * 2e-4
                 markers.append({"id": target.id, "dictionary": self.rig.marker.dictionary,
                                 "center": (R @ center + t).tolist(), "size": target.size,
-                                "on": "table"})
+                                "on": "table", "visible_px": visible[f"target{target.id}"]})
         return {"plane": {"normal": normal.tolist(), "offset": offset}, "objects": objects,
                 "markers": markers}
 

@@ -23,6 +23,11 @@ from drivers.sim.profile import ErrorProfile
 from drivers.sim.rig import RigSpec
 
 POSE_TRIES = 50
+MIN_MARKER_PX = 300      # a marker this large in the image is detected reliably
+
+
+def marker_geoms(sim: SimRig) -> list[str]:
+    return ["end_marker"] + [f"target{t.id}" for t in sim.targets]
 
 
 def random_pose(sim: SimRig, rng: np.random.Generator) -> dict[str, float]:
@@ -87,6 +92,10 @@ def record_sim(out: Path, rig: RigSpec, seed: int, frames: int,
         try:
             rng = np.random.default_rng([seed, index, 1])
             sim.robot.move_joints(random_pose(sim, rng), speed=0.4)
+            for _ in range(POSE_TRIES):
+                if max(sim.visible_pixels()[g] for g in marker_geoms(sim)) >= MIN_MARKER_PX:
+                    break
+                sim.robot.move_joints(random_pose(sim, rng), speed=0.4)
             frame = sim.camera.read()
             frame_id = f"{index:06d}"
             if writer is None:

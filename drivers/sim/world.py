@@ -445,6 +445,30 @@ class Renderer:
         depth[z >= 1.0] = 0.0
         return rgb, depth.astype(np.float32)
 
+    def geom_ids(self, data: mujoco.MjData) -> np.ndarray:
+        """Model geom id seen at each pixel (H, W) int32, -1 where no geom is seen."""
+        self.context.make_current()
+        mujoco.mjv_updateScene(self.model, data, self.option, mujoco.MjvPerturb(), self.camera,
+                               mujoco.mjtCatBit.mjCAT_ALL, self.scene)
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 1
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+        try:
+            mujoco.mjr_render(self.viewport, self.scene, self.gl)
+            mujoco.mjr_readPixels(self._rgb, None, self.viewport, self.gl)
+        finally:
+            self.scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 0
+            self.scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 0
+        rgb = self._rgb[::-1].astype(np.int64)
+        # The colour encodes (index of the scene's visual geom) + 1; map that to model geoms.
+        segment = rgb[..., 0] + (rgb[..., 1] << 8) + (rgb[..., 2] << 16) - 1
+        lookup = np.full(self.scene.ngeom + 1, -1, np.int32)
+        for index in range(self.scene.ngeom):
+            geom = self.scene.geoms[index]
+            if geom.objtype == mujoco.mjtObj.mjOBJ_GEOM:
+                lookup[index] = geom.objid
+        segment[(segment < 0) | (segment >= self.scene.ngeom)] = self.scene.ngeom
+        return lookup[segment]
+
     def close(self) -> None:
         self.gl.free()
         self.context.free()

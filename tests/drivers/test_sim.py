@@ -421,19 +421,22 @@ def test_record_writes_dataset_and_truth(tmp_path):
     assert sorted(p.name for p in (out / "color").iterdir()) == ["000000.png", "000001.png"]
     perceived = subprocess.run([sys.executable, "-m", "pointgrasp.cli", "perceive", str(out),
                                 "--json"], capture_output=True, text=True, cwd=REPO, check=True)
-    found = []
+    found = 0
     for frame in json.loads(perceived.stdout)["frames"]:
         expected = truth[frame["id"]]
         angle = math.degrees(math.acos(min(1.0, np.dot(frame["plane"]["normal"],
                                                          expected["plane"]["normal"]))))
         assert angle < 1.5
-        # True objects are found (the arm's links may add more, and hide some); the
-        # realistic profile's 1-2 % depth scale error alone moves centres by up to 2 cm.
+        # Visible objects are found (the arm's links may add more); the realistic
+        # profile's 1-2 % depth scale error alone moves centres by up to 2 cm.
         for obj in expected["objects"]:
-            found.append(min(np.linalg.norm(np.subtract(o["center"], obj["center"]))
-                             for o in frame["objects"]) < 0.05)
-        assert any(m["on"] == "arm" for m in expected["markers"])
-    assert np.mean(found) >= 0.75, found
+            if obj["visible_px"] >= 800:
+                assert min(np.linalg.norm(np.subtract(o["center"], obj["center"]))
+                           for o in frame["objects"]) < 0.05
+                found += 1
+        assert max(m["visible_px"] for m in expected["markers"]) >= 300
+        assert [m["on"] for m in expected["markers"]] == ["arm", "table"]
+    assert found >= 3
     again = subprocess.run([sys.executable, "-m", "pointgrasp.cli", "record", "--seed", "3",
                             "--frames", "1", "--out", str(out)], capture_output=True, text=True,
                            cwd=REPO)
@@ -446,3 +449,14 @@ def test_deepcopy_free_profiles_are_frozen():
         profile.depth_noise = False
     assert copy.copy(profile) == profile
     assert hashlib.sha256(repr(ErrorProfile.ideal()).encode()).hexdigest()
+
+
+def test_visibility_counts_what_the_arm_hides(vicra):
+    # At the start pose link 1 runs along x, 0.44 m up: from the camera it hides the
+    # table around (0.3, 0).
+    hidden, open_ = TargetMarker(3, (0.3, 0.0)), TargetMarker(4, (0.4, -0.15))
+    sim = SimRig(vicra, seed=0, profile="ideal", objects=0, targets=[hidden, open_])
+    visible = sim.visible_pixels()
+    assert visible["target4"] > 500
+    assert visible["target3"] < 0.2 * visible["target4"]
+    assert set(detect(sim.camera.read())) == {0, 4}
