@@ -13,15 +13,18 @@ The perception API::
 
 from pointgrasp.errors import NoDepthError, NoPlaneError, PerceptionError, PointgraspError
 from pointgrasp.grasp import Box, Grasp, GraspParams
+from pointgrasp.marker import MarkerDetector, MarkerFrame, MarkerMeasurement, MarkerNoise
 from pointgrasp.objects import ObjectParams
 from pointgrasp.patches import PatchParams
 from pointgrasp.plane import Plane, segment_plane
 from pointgrasp.scene import DetectedObject, PerceptionParams, Scene, perceive
+from pointgrasp.tracker import MarkerTracker, TrackUpdate
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Box", "DetectedObject", "Grasp", "GraspParams", "NoDepthError", "NoPlaneError",
+    "Box", "DetectedObject", "Grasp", "GraspParams", "MarkerDetector", "MarkerFrame",
+    "MarkerMeasurement", "MarkerNoise", "MarkerTracker", "NoDepthError", "NoPlaneError",
     "ObjectParams", "PatchParams", "PerceptionError", "PerceptionParams", "Plane",
-    "PointgraspError", "Scene", "perceive", "segment_plane",
+    "PointgraspError", "Scene", "TrackUpdate", "perceive", "segment_plane",
 ]

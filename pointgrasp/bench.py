@@ -151,7 +151,50 @@ def run_sim_benchmark(rig_name: str = "vicra", frames: int = 50, seed: int = 0) 
             "simulated_s_per_move": round(seconds_per_move, 3)}
 
 
+def run_marker_benchmark(frames: int = 40, seed: int = 0, repeat: int = 5) -> dict:
+    """Time detection, pose, depth and fusion of the markers in simulated 640x480 frames.
+
+    The frames (VICRA rig, realistic profile, the arm in random poses with its marker
+    in view and one target marker on the table) are rendered first, then measured
+    ``repeat`` times each.
+    """
+    import time
+
+    from drivers.sim import SimRig, load_rig
+    from drivers.sim.record import random_pose
+    from pointgrasp.marker import MarkerDetector
+
+    rig = load_rig("vicra")
+    sim = SimRig(rig, seed=seed)
+    rng = np.random.default_rng(seed)
+    try:
+        images = []
+        for _ in range(frames):
+            sim.robot.move_joints(random_pose(sim, rng), speed=0.5)
+            images.append(sim.camera.read())
+    finally:
+        sim.close()
+    detector = MarkerDetector(rig.marker.dictionary, rig.marker.size, sizes={1: 0.05})
+    times, seen = [], 0
+    for frame in images:
+        for _ in range(repeat):
+            start = time.perf_counter()
+            found = detector.measure(frame)
+            times.append((time.perf_counter() - start) * 1000)
+        seen += len(found.markers)
+    return {"marker_frames": frames, "repeat": repeat, "cpus": os.cpu_count(),
+            "markers_per_frame": round(seen / frames, 2),
+            "marker_median_ms": round(float(np.median(times)), 3),
+            "marker_p90_ms": round(float(np.percentile(times, 90)), 3)}
+
+
 def format_report(report: dict) -> str:
+    if "marker_median_ms" in report:
+        return (f"markers: {report['marker_frames']} simulated 640x480 frames x "
+                f"{report['repeat']} on {report['cpus']} CPUs, {report['markers_per_frame']} "
+                f"markers per frame\ndetection + pose + depth + fusion: median "
+                f"{report['marker_median_ms']:.2f} ms, p90 {report['marker_p90_ms']:.2f} ms "
+                f"per frame")
     if "frame_median_ms" in report:
         return "\n".join([
             f"simulated {report['rig']}: {report['frames']} frames of "

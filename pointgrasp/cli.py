@@ -108,6 +108,44 @@ def cmd_perceive(args) -> int:
     return EXIT_BAD_INPUT if failures else EXIT_OK
 
 
+def cmd_marker(args) -> int:
+    from drivers.dataset import DatasetCamera
+    from pointgrasp.marker import MarkerDetector
+    from pointgrasp.viz import draw_markers, write_image
+
+    detector = MarkerDetector(args.dictionary, args.size, refine=args.refine)
+    camera = DatasetCamera(args.dataset)
+    if args.overlay:
+        Path(args.overlay).mkdir(parents=True, exist_ok=True)
+    frames = []
+    for frame_id in tqdm(camera.ids, desc="marker", unit="frame", disable=None,
+                         file=sys.stderr):
+        frame = camera.load(frame_id)
+        found = detector.measure(frame)
+        if args.overlay:
+            write_image(Path(args.overlay) / f"{frame_id}.png", draw_markers(frame, found))
+        markers = [m.to_dict() for m in found.markers.values()
+                   if args.id is None or m.id == args.id]
+        rejected = [{"id": i, "reason": r} for i, r in found.rejected
+                    if args.id is None or i == args.id]
+        frames.append({"id": frame_id, "markers": markers, "rejected": rejected})
+        if not args.json:
+            for m in markers:
+                x, y, z = m["position"]
+                depth = "no depth" if m["depth_z"] is None else f"depth {m['depth_z']:.3f}"
+                print(f"frame {frame_id}: marker {m['id']} at ({x:+.4f}, {y:+.4f}, {z:.4f}) m "
+                      f"+-{1000 * m['sigma'][2]:.1f} mm in z, {m['status']} (ArUco z "
+                      f"{m['position_rgb'][2]:.4f}, {depth})")
+            for r in rejected:
+                print(f"frame {frame_id}: marker {r['id']} rejected: {r['reason']}")
+            if not markers and not rejected:
+                print(f"frame {frame_id}: no marker")
+    if args.json:
+        json.dump({"frames": frames}, sys.stdout)
+        sys.stdout.write("\n")
+    return EXIT_OK
+
+
 def cmd_synth(args) -> int:
     from drivers.dataset import DatasetWriter
     from drivers.synthetic import ASTRA_INTRINSICS, random_tabletop, render
@@ -155,12 +193,15 @@ def cmd_bench(args) -> int:
         format_report,
         run_batch_benchmark,
         run_benchmark,
+        run_marker_benchmark,
         run_sim_benchmark,
     )
 
     datasets = [Path(d) for d in args.datasets]
     if args.sim:
         report = run_sim_benchmark(args.rig, args.repeat * 10, args.seed)
+    elif args.marker:
+        report = run_marker_benchmark(repeat=args.repeat, seed=args.seed)
     elif not datasets:
         raise UsageError("bench needs dataset folders, or --sim")
     elif args.batch:
@@ -240,6 +281,23 @@ def build_parser() -> argparse.ArgumentParser:
     _add_perception_options(batch)
     batch.set_defaults(handler=cmd_batch)
 
+    marker = commands.add_parser(
+        "marker", help="measure ArUco markers with depth fusion in a dataset",
+        description="ArUco pose (IPPE_SQUARE, two-fold ambiguity resolved by depth), depth "
+                    "around the centre, and their fusion (paper 002, eqs 1-2). Positions "
+                    "in the camera frame, metres.")
+    marker.add_argument("dataset", help="dataset folder")
+    marker.add_argument("--dictionary", default="DICT_4X4_50",
+                        help="OpenCV ArUco dictionary (default DICT_4X4_50)")
+    marker.add_argument("--size", type=_positive_float, default=0.04,
+                        help="side of the black square in metres (default 0.04)")
+    marker.add_argument("--id", type=int, default=None, help="only this marker id")
+    marker.add_argument("--refine", choices=("subpix", "none", "contour", "apriltag"),
+                        default="subpix", help="corner refinement (default subpix)")
+    marker.add_argument("--overlay", metavar="DIR", help="write an overlay PNG per frame")
+    marker.add_argument("--json", action="store_true", help="print one JSON document")
+    marker.set_defaults(handler=cmd_marker)
+
     synth = commands.add_parser(
         "synth", help="generate a synthetic tabletop dataset with ground truth",
         description="Render random tables with boxes and cylinders through an Astra-like "
@@ -288,6 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--sim", action="store_true",
                        help="time the simulated camera (10 x --repeat frames) instead")
     bench.add_argument("--rig", default="vicra", help="simulated rig for --sim (default vicra)")
+    bench.add_argument("--marker", action="store_true",
+                       help="time marker measurement on simulated frames instead")
     bench.add_argument("--json", action="store_true")
     _add_perception_options(bench)
     bench.set_defaults(handler=cmd_bench)

@@ -31,7 +31,8 @@ def marker_geoms(sim: SimRig) -> list[str]:
 
 
 def random_pose(sim: SimRig, rng: np.random.Generator) -> dict[str, float]:
-    """A relative move to a random pose that keeps the marker in view and the tool up high.
+    """A relative move (from where the firmware believes the arm is) to a random pose that
+    keeps the marker in view and the tool up high.
 
     Drawn in the firmware's logical joint space (within the soft limits) and
     checked with the rig's nominal geometry; objects stay clear because the tool
@@ -65,7 +66,8 @@ def random_pose(sim: SimRig, rng: np.random.Generator) -> dict[str, float]:
         margin = 40
         if (cam.range[0] + 0.05 < marker[2] < cam.range[1] - 0.1
                 and margin < u < cam.width - margin and margin < v < cam.height - margin):
-            return {name: q[name] - start[name] for name in q}
+            current = sim.robot.logical
+            return {name: q[name] - current[name] for name in q}
     return {name: 0.0 for name in start}
 
 
