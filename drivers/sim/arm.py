@@ -45,6 +45,8 @@ def trapezoid(fraction: float, ramp: float = 0.2) -> float:
     times the mean.
     """
     f = min(max(fraction, 0.0), 1.0)
+    if ramp == 0:
+        return f
     peak = 1.0 / (1.0 - ramp)
     if f < ramp:
         return 0.5 * peak * f * f / ramp
@@ -69,10 +71,15 @@ class SimArm:
         """The :class:`~drivers.sim.rig.JointSpec` of a stepper joint."""
         return self.rig.joint(name)
 
-    def move_steps(self, steps: dict[str, int], duration_s: float) -> None:
+    def move_steps(self, steps: dict[str, int], duration_s: float, ramp: float = 0.2,
+                   settle: bool = True) -> None:
         """Turn each motor by an integer number of microsteps over ``duration_s`` (s).
 
-        Blocks until the physics has run the move and a short settling time.
+        Blocks until the physics has run the move. ``ramp`` is the share of the time
+        spent accelerating (and again decelerating); firmware streaming back-to-back
+        pieces of one motion (open-dobot's 20 ms slices) passes 0 and ``settle=False``
+        for all but the last, so the arm does not stop between them. ``settle`` waits a
+        short time for the arm to come to rest after the move.
 
         Raises
         ------
@@ -85,8 +92,10 @@ class SimArm:
             unknown = set(steps) - set(self.joints)
             if unknown:
                 raise KeyError(f"unknown joints {sorted(unknown)}")
+            if not 0.0 <= ramp < 0.5:
+                raise ValueError(f"ramp must be in [0, 0.5), got {ramp}")
             self._sim._run_move({j: int(steps.get(j, 0)) for j in self.joints},
-                                max(duration_s, TIMESTEP_S))
+                                max(duration_s, TIMESTEP_S), ramp, settle)
 
     def set_tool(self, angle: float) -> None:
         """Turn the tool servo to ``angle`` (rad, within the rig's tool limits)."""
@@ -246,13 +255,14 @@ class SimRig:
             mujoco.mj_step(self.model, self.data)
         self.time_s += seconds
 
-    def _run_move(self, steps: dict[str, int], duration_s: float) -> None:
+    def _run_move(self, steps: dict[str, int], duration_s: float, ramp: float = 0.2,
+                  settle: bool = True) -> None:
         for stepper, name in zip(self.steppers, self.arm.joints, strict=True):
             stepper.begin_move(steps[name], duration_s)
         n = max(1, int(math.ceil(duration_s / TIMESTEP_S)))
         before = np.array([s.output for s in self.steppers])
         for i in range(1, n + 1):
-            fraction = trapezoid(i / n)
+            fraction = trapezoid(i / n, ramp)
             for stepper in self.steppers:
                 stepper.advance(fraction)
             after = np.array([s.output for s in self.steppers])
@@ -260,9 +270,10 @@ class SimRig:
             before = after
             mujoco.mj_step(self.model, self.data)
             self._check_slip()
-        self._apply_targets(np.zeros(len(self.steppers)))
         self.time_s += n * TIMESTEP_S
-        self._advance(SETTLE_S)
+        if settle:
+            self._apply_targets(np.zeros(len(self.steppers)))
+            self._advance(SETTLE_S)
 
     def _check_slip(self) -> None:
         """A saturated actuator with a lag over 2 full steps makes that motor slip."""

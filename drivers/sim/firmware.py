@@ -920,10 +920,12 @@ class _MarlinBoard(_Board):
                 if self._stop.is_set():
                     return
                 block = self._blocks[0]
+                last = len(self._blocks) == 1      # the arm comes to rest after the last block
             if not self._pacer.wait(block.duration_s):
                 continue                           # killed or stopped: the block is gone
             try:
-                self._arm.move_steps(dict(zip(joints, block.steps, strict=True)), block.duration_s)
+                self._arm.move_steps(dict(zip(joints, block.steps, strict=True)), block.duration_s,
+                                     settle=last)
             except SimHaltedError:
                 if not self._killed:
                     self._kill(halt_arm=False)
@@ -1191,7 +1193,11 @@ class _DobotBoard(_Board):
                 angle = math.pi * min(piece.tool, DOBOT_TOOL_MAX) / DOBOT_TOOL_MAX
                 arm.set_tool(min(max(angle, lo), hi))
                 self._applied_tool = piece.tool
-            arm.move_steps(dict(zip(self._joints, piece.steps, strict=True)), SLICE_S)
+            with self._cv:
+                last = not any(isinstance(e, _Slice) for e in self._queue)
+            # Slices stream one motion: no ramps inside it, and a rest only at its end.
+            arm.move_steps(dict(zip(self._joints, piece.steps, strict=True)), SLICE_S, ramp=0.0,
+                           settle=last)
         except SimHaltedError:
             with self._cv:
                 self._queue.clear()                  # the firmware cannot tell; moves are lost

@@ -39,9 +39,9 @@ class ArmProbe:
     def __getattr__(self, name):
         return getattr(self._arm, name)
 
-    def move_steps(self, steps, duration_s):
+    def move_steps(self, steps, duration_s, **options):
         self.calls.append(("move_steps", dict(steps), duration_s))
-        self._arm.move_steps(steps, duration_s)
+        self._arm.move_steps(steps, duration_s, **options)
 
     def set_tool(self, angle):
         self.calls.append(("set_tool", angle))

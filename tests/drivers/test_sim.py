@@ -460,3 +460,16 @@ def test_visibility_counts_what_the_arm_hides(vicra):
     assert visible["target4"] > 500
     assert visible["target3"] < 0.2 * visible["target4"]
     assert set(detect(sim.camera.read())) == {0, 4}
+
+
+def test_streamed_slices_make_one_continuous_motion(dobot):
+    sim = SimRig(dobot, seed=0, profile="ideal", objects=0, targets=0)
+    before, start_time = sim.joint_positions()["base"], sim.time_s
+    per_slice = 20                                  # microsteps per 20 ms slice
+    for index in range(50):
+        sim.arm.move_steps({"base": per_slice}, 0.02, ramp=0.0, settle=index == 49)
+    assert sim.time_s - start_time == pytest.approx(1.0 + 0.15, abs=0.01)
+    moved = sim.joint_positions()["base"] - before
+    assert moved == pytest.approx(50 * per_slice * dobot.joint("base").step, abs=3e-4)
+    with pytest.raises(ValueError, match="ramp"):
+        sim.arm.move_steps({"base": 1}, 0.02, ramp=0.7)
