@@ -4,14 +4,14 @@
 name: vicra
 kind: scara
 links_mm: {a1: 300, a2: 300}          # shoulder-elbow, elbow-wrist (joint 4 axis)
-column_height_mm: 650                 # the column that carries the vertical joint
+column_height_mm: 750                 # the column that carries the vertical joint
 tool_length_mm: 150                   # from the underside of link 2 to the fingertips
 joints:                               # firmware axis order: X = shoulder, Y = elbow, Z = z
   shoulder: {unit: deg, limits: [-120, 120], start: 0, steps_per_unit: 44.444,
              microsteps: 16, backlash: 0.25, max_speed: 60, holding_torque_nm: 12}
   elbow:    {unit: deg, limits: [-140, 140], start: 90, steps_per_unit: 44.444,
              microsteps: 16, backlash: 0.25, max_speed: 60, holding_torque_nm: 6}
-  z:        {unit: mm, limits: [0, 430], start: 250, steps_per_unit: 400,
+  z:        {unit: mm, limits: [0, 550], start: 250, steps_per_unit: 400,
              microsteps: 16, backlash: 0.02, max_speed: 40, holding_force_n: 400}
 initial_position_spread: {deg: 8, mm: 20}   # how far the true start is from `start`
 tool: {limits_deg: [0, 180]}          # the joint-4 servo

@@ -80,7 +80,7 @@ def test_both_rigs_load_in_si_units(vicra, dobot):
     shoulder = vicra.joint("shoulder")
     assert shoulder.backlash == pytest.approx(math.radians(0.25))
     assert shoulder.steps_per_unit == pytest.approx(44.444 * 180 / math.pi)
-    assert vicra.joint("z").unit == "m" and vicra.joint("z").limits[1] == pytest.approx(0.43)
+    assert vicra.joint("z").unit == "m" and vicra.joint("z").limits[1] == pytest.approx(0.55)
     assert dobot.links["rear_arm"] == pytest.approx(0.135)
 
 
