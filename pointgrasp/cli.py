@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from calibration.scara import CalibrationError
+from calibration.store import CalibrationFileError
 from drivers.errors import DriverError
 from pointgrasp.errors import PointgraspError
 
@@ -188,6 +190,115 @@ def cmd_record(args) -> int:
     return EXIT_OK
 
 
+def _sim_rig(name: str, seed: int, profile: str):
+    """A simulated rig for ``--rig sim`` / ``sim:dobot`` / ``sim:FILE.yaml``."""
+    from drivers.sim import SimRig, load_rig
+
+    if name != "sim" and not name.startswith("sim:"):
+        raise UsageError(f"--rig {name}: only simulated rigs (sim, sim:vicra, sim:dobot, "
+                         f"sim:FILE.yaml) are driven by this command so far")
+    return SimRig(load_rig(name.partition(":")[2] or "vicra"), seed=seed, profile=profile,
+                  objects=0, targets=0)
+
+
+def cmd_calibrate(args) -> int:
+    from calibration.store import (
+        CalibrationFileError,
+        CalibrationRecord,
+        read_calibration,
+        write_calibration,
+    )
+    from pointgrasp.calibrate import (
+        calibrate_least_squares,
+        calibrate_two_step,
+        capture_scara,
+        plane_moved,
+        supporting_plane,
+    )
+    from pointgrasp.marker import MarkerDetector
+
+    sim = _sim_rig(args.rig, args.seed, args.profile)
+    try:
+        rig = sim.rig
+        if rig.kind != "scara":
+            raise UsageError(f"rig {rig.name}: calibrate drives SCARA rigs; the Dobot's "
+                             f"methods are in calibration.cartesian")
+        k = sim.camera.intrinsics
+        camera_info = {"model": rig.camera.model, "width": k.width, "height": k.height,
+                       "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}
+        out = Path(args.out)
+        reason = "no calibration yet"
+        if out.exists():
+            try:
+                old = read_calibration(out, rig=rig.name, camera=camera_info)
+                stale = plane_moved(np.array(old.measurements["plane_normal"]),
+                                    float(old.measurements["plane_offset"]),
+                                    supporting_plane(sim.camera))
+            except CalibrationFileError as exc:
+                stale = str(exc)
+            if stale is None and not args.force:
+                print(json.dumps({"calibration": str(out), "status": "valid"}) if args.json
+                      else f"{out}: still valid (the supporting plane has not moved); "
+                           f"--force recalibrates")
+                return EXIT_OK
+            reason = stale or "forced"
+            if stale:
+                print(f"pointgrasp: {stale}; recalibrating", file=sys.stderr)
+        detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
+        capture = capture_scara(sim.robot, sim.camera, detector, rig.marker.id)
+        axis = (calibrate_two_step(capture) if args.method == "two_step"
+                else calibrate_least_squares(capture, seed=args.seed))
+        true_axis = sim.T_cam_robot[:3, 2]
+        quality = {"residual_rms_mm": 1000 * axis.residual_rms,
+                   "axis_sigma_deg": axis.axis_sigma_deg,
+                   "predicted_error_mm_at_200mm": 200 * math.radians(axis.axis_sigma_deg)
+                   if math.isfinite(axis.axis_sigma_deg) else None}
+        record = CalibrationRecord(rig.name, camera_info, axis.method, axis.to_dict(),
+                                   capture.to_dict(), quality)
+        write_calibration(out, record)
+        axis_error = math.degrees(math.acos(min(1.0, float(axis.z_axis @ true_axis))))
+    finally:
+        sim.close()
+    summary = {"calibration": str(out), "status": "calibrated", "reason": reason,
+               "method": axis.method, "z_axis": axis.z_axis.tolist(),
+               "point": axis.point.tolist(), "axis_sigma_deg": axis.axis_sigma_deg,
+               "residual_rms_mm": 1000 * axis.residual_rms,
+               "simulated_axis_error_deg": axis_error}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{out}: {axis.method} calibration ({reason}): axis "
+              f"({axis.z_axis[0]:+.4f}, {axis.z_axis[1]:+.4f}, {axis.z_axis[2]:+.4f}) "
+              f"+-{axis.axis_sigma_deg:.2f} deg through ({axis.point[0]:+.3f}, "
+              f"{axis.point[1]:+.3f}, {axis.point[2]:.3f}) m; true axis error on the "
+              f"simulated rig {axis_error:.3f} deg")
+    return EXIT_OK
+
+
+def cmd_experiment(args) -> int:
+    from pointgrasp.experiments import calibration_experiment
+
+    with tqdm(total=args.trials, desc="calibration", unit="trial", disable=None,
+              file=sys.stderr) as bar:
+        report = calibration_experiment(args.trials, args.seed, progress=bar.update)
+    if args.json:
+        print(json.dumps(report))
+        return EXIT_OK
+    print(f"{report['trials']} calibrations of the simulated {report['rig']} (seed "
+          f"{report['seed']}), positioning error with the marker "
+          f"{report['marker_height_above_target_m'] * 1000:.0f} mm above the target:")
+    print(f"{'method':20s} {'axis median':>11s} {'axis p95':>9s} {'pos median':>10s} "
+          f"{'pos p95':>8s} failed")
+    for name, m in report["methods"].items():
+        axis, position = m["axis_error_deg"], m["position_error_mm"]
+        if axis["median"] is None:
+            print(f"{name:20s} {'-':>11s} {'-':>9s} {'-':>10s} {'-':>8s} {m['failed']}")
+            continue
+        print(f"{name:20s} {axis['median']:9.3f}° {axis['p95']:8.3f}° {position['median']:8.2f}"
+              f"mm {position['p95']:6.2f}mm {m['failed']}")
+    return EXIT_OK
+
+
 def cmd_bench(args) -> int:
     from pointgrasp.bench import (
         format_report,
@@ -332,6 +443,33 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--json", action="store_true")
     record.set_defaults(handler=cmd_record)
 
+    calibrate = commands.add_parser(
+        "calibrate", help="hand-eye calibration of a SCARA rig (the shoulder axis)",
+        description="Move the arm, measure the marker and the supporting plane, fit the "
+                    "shoulder axis in the camera frame and write a calibration file. An "
+                    "existing file is kept while the supporting plane has not moved in the "
+                    "camera's view; when it has (the camera was moved), it recalibrates.")
+    calibrate.add_argument("--rig", default="sim",
+                           help="sim, sim:vicra or sim:FILE.yaml (default sim)")
+    calibrate.add_argument("--method", choices=("least_squares", "two_step"),
+                           default="least_squares")
+    calibrate.add_argument("--out", default="out/calibration.json", metavar="FILE")
+    calibrate.add_argument("--force", action="store_true", help="recalibrate even if valid")
+    calibrate.add_argument("--seed", type=_seed, default=0, help="simulated rig seed")
+    calibrate.add_argument("--profile", choices=("realistic", "ideal"), default="realistic")
+    calibrate.add_argument("--json", action="store_true")
+    calibrate.set_defaults(handler=cmd_calibrate)
+
+    experiment = commands.add_parser(
+        "experiment", help="experiments on the simulated rig",
+        description="calibration: the hand-eye methods side by side (paper 002's two-step, "
+                    "paper 001's three-point, the least-squares axis fit, OpenCV's solvers).")
+    experiment.add_argument("name", choices=("calibration",))
+    experiment.add_argument("--trials", type=_positive_int, default=20)
+    experiment.add_argument("--seed", type=_seed, default=0)
+    experiment.add_argument("--json", action="store_true")
+    experiment.set_defaults(handler=cmd_experiment)
+
     bench = commands.add_parser(
         "bench", help="time the pipeline against a plain Open3D pipeline",
         description="Per-frame median time of pointgrasp's pipeline and of the plain Open3D "
@@ -360,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
         return args.handler(args)
     except UsageError as exc:
         print(f"pointgrasp: error: {exc}", file=sys.stderr)
-    except (DriverError, PointgraspError) as exc:
+    except (DriverError, PointgraspError, CalibrationError, CalibrationFileError) as exc:
         print(f"pointgrasp: {exc}", file=sys.stderr)
     except BrokenPipeError:            # the reader (e.g. `head`) has gone: not our error
         sys.stderr.close()

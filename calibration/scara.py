@@ -1,0 +1,300 @@
+"""Hand-eye calibration of a SCARA arm for relative servoing: the shoulder axis in the camera.
+
+Paper 002, section 3.3 and Appendix 2. Relative joint-space servoing needs only the
+shoulder axis: its direction ``z_R`` and one point ``t_R`` on it, in the camera
+frame (m).
+
+- :func:`two_step`: ``z_R`` is the supporting plane's normal, and one shoulder
+  rotation by a known angle gives ``t_R`` from eq 9,
+  ``p_M(1) = R(z_R, dq2) (p_M(0) - t_R) + t_R``.
+- :func:`fit_axis`: several shoulder rotations (at one or more elbow angles and
+  heights) give circles about the axis: their plane's normal is ``z_R`` without
+  assuming the table is perpendicular to the robot, and a least-squares circle
+  centre gives ``t_R``; a track of the marker while the vertical joint moves gives
+  the direction too. A bootstrap over the points estimates the result's uncertainty.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MIN_ROTATION_RAD = math.radians(2.0)
+MIN_CHORD_M = 0.005
+
+
+class CalibrationError(ValueError):
+    """The measurements cannot give a calibration; the message says what to redo."""
+
+
+@dataclass(frozen=True)
+class AxisCalibration:
+    """The shoulder axis in the camera frame.
+
+    Attributes
+    ----------
+    z_axis : ndarray, shape (3,)
+        Unit direction of the axis, pointing up (robot +z).
+    point : ndarray, shape (3,)
+        A point on the axis (m).
+    method : str
+    axis_sigma_deg : float
+        Estimated standard error of the direction (degrees); NaN when unknown.
+    point_sigma : float
+        Estimated standard error of the point across the axis (m); NaN when unknown.
+    residual_rms : float
+        RMS distance (m) of the measurements from the model fitted.
+    """
+
+    z_axis: np.ndarray
+    point: np.ndarray
+    method: str
+    axis_sigma_deg: float = float("nan")
+    point_sigma: float = float("nan")
+    residual_rms: float = float("nan")
+    details: dict = field(default_factory=dict)
+
+    def height(self, p_cam: np.ndarray) -> np.ndarray:
+        """Height (m) of camera-frame points (N, 3) or (3,) along the axis (eq 4)."""
+        return (np.asarray(p_cam) - self.point) @ self.z_axis
+
+    def radial(self, p_cam: np.ndarray) -> np.ndarray:
+        """Vector from the axis to each point, across the axis (eq 8), same shape as input."""
+        p = np.asarray(p_cam) - self.point
+        return p - np.multiply.outer(p @ self.z_axis, self.z_axis)
+
+    def to_dict(self) -> dict:
+        return {"method": self.method, "z_axis": self.z_axis.tolist(),
+                "point": self.point.tolist(), "axis_sigma_deg": self.axis_sigma_deg,
+                "point_sigma_m": self.point_sigma, "residual_rms_m": self.residual_rms,
+                **self.details}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> AxisCalibration:
+        return cls(np.asarray(data["z_axis"], float), np.asarray(data["point"], float),
+                   data["method"], float(data["axis_sigma_deg"]), float(data["point_sigma_m"]),
+                   float(data["residual_rms_m"]))
+
+
+def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation matrix (3, 3) by ``angle`` (rad) about the unit vector ``axis`` (Rodrigues)."""
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def _unit_up(direction: np.ndarray, up_hint: np.ndarray | None) -> np.ndarray:
+    """``direction`` normalised and turned to agree with ``up_hint`` (or away from the
+    camera's view direction: the camera looks down on the arm)."""
+    direction = np.asarray(direction, float)
+    norm = np.linalg.norm(direction)
+    if not np.isfinite(norm) or norm < 1e-12:
+        raise CalibrationError("the axis direction is undefined (zero or NaN normal)")
+    direction = direction / norm
+    hint = np.array([0.0, 0.0, -1.0]) if up_hint is None else np.asarray(up_hint, float)
+    return direction if direction @ hint >= 0 else -direction
+
+
+def _check_points(points: np.ndarray, name: str, count: int) -> np.ndarray:
+    points = np.asarray(points, float)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < count:
+        raise CalibrationError(f"{name}: need at least {count} marker positions (N, 3), got "
+                               f"{points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise CalibrationError(f"{name}: a marker position is NaN (was the marker seen in "
+                               f"every capture?)")
+    return points
+
+
+def two_step(plane_normal: np.ndarray, marker_before: np.ndarray, marker_after: np.ndarray,
+             delta_q2: float) -> AxisCalibration:
+    """Paper 002's two-step calibration.
+
+    Parameters
+    ----------
+    plane_normal : ndarray, shape (3,)
+        Supporting plane's normal in the camera frame, toward the camera (taken as
+        the robot's up).
+    marker_before, marker_after : ndarray, shape (3,)
+        Marker centre before and after the shoulder rotation (camera frame, m).
+    delta_q2 : float
+        The shoulder rotation (rad), positive about the robot's +z.
+    """
+    z = _unit_up(plane_normal, plane_normal)
+    m0, m1 = (_check_points(np.atleast_2d(m), "two_step", 1)[0]
+              for m in (marker_before, marker_after))
+    if abs(delta_q2) < MIN_ROTATION_RAD:
+        raise CalibrationError(f"shoulder rotation of {math.degrees(delta_q2):.2f} deg is too "
+                               f"small to resolve: rotate by at least "
+                               f"{math.degrees(MIN_ROTATION_RAD):.0f} deg")
+    if np.linalg.norm(m1 - m0) < MIN_CHORD_M:
+        raise CalibrationError("the marker barely moved during the shoulder rotation: check "
+                               "that the shoulder turned and the marker was tracked")
+    R = rotation_about(z, delta_q2)
+    # (I - R) t = m1 - R m0 is singular along z: the least-norm solution is one point on
+    # the axis (the one closest to the camera centre); the along-axis part is free.
+    t, *_ = np.linalg.lstsq(np.eye(3) - R, m1 - R @ m0, rcond=None)
+    t = t - (t @ z) * z
+    predicted = R @ (m0 - t) + t
+    return AxisCalibration(z, t, "two_step", residual_rms=float(np.linalg.norm(predicted - m1)),
+                           details={"delta_q2_deg": math.degrees(delta_q2)})
+
+
+def fit_circle_2d(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least-squares circle through 2-D points (N, 2): centre (2,), radius, RMS residual (m).
+
+    An algebraic (Kasa) fit, refined by Gauss-Newton on the geometric distances.
+    """
+    x, y = points[:, 0], points[:, 1]
+    A = np.column_stack([2 * x, 2 * y, np.ones(len(x))])
+    solution, *_ = np.linalg.lstsq(A, x * x + y * y, rcond=None)
+    center = solution[:2]
+    radius = math.sqrt(max(solution[2] + center @ center, 0.0))
+    for _ in range(10):
+        offsets = points - center
+        distances = np.linalg.norm(offsets, axis=1)
+        J = np.column_stack([-offsets / distances[:, None], -np.ones(len(points))])
+        residual = distances - radius
+        step, *_ = np.linalg.lstsq(J, -residual, rcond=None)
+        center, radius = center + step[:2], radius + step[2]
+        if np.linalg.norm(step) < 1e-10:
+            break
+    residual = np.linalg.norm(points - center, axis=1) - radius
+    return center, float(radius), float(np.sqrt(np.mean(residual ** 2)))
+
+
+def _basis(z: np.ndarray) -> np.ndarray:
+    """Two unit vectors (2, 3) spanning the plane across ``z``."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(z, helper)
+    u /= np.linalg.norm(u)
+    return np.stack([u, np.cross(z, u)])
+
+
+def _axis_from_arcs(arcs: list[np.ndarray]) -> np.ndarray:
+    """Normal of the planes of the arcs: the smallest principal direction of their
+    points, each arc centred on its own mean (arcs at different heights share it)."""
+    centred = np.concatenate([arc - arc.mean(axis=0) for arc in arcs])
+    return np.linalg.svd(centred, full_matrices=False)[2][2]
+
+
+def _axis_from_arcs_and_track(arcs: list[np.ndarray], track: np.ndarray) -> np.ndarray:
+    """The direction minimising the summed squares of the arcs' distances from their planes
+    across it and of the track's distance from a line along it (total least squares)."""
+    arc_scatter = sum((a - a.mean(axis=0)).T @ (a - a.mean(axis=0)) for a in arcs)
+    centred = track - track.mean(axis=0)
+    track_scatter = centred.T @ centred
+    across_line = np.trace(track_scatter) * np.eye(3) - track_scatter
+    return np.linalg.eigh(arc_scatter + across_line)[1][:, 0]
+
+
+def _fit(arcs: list[np.ndarray], track: np.ndarray | None, plane_normal, direction_from: str):
+    if direction_from == "arcs+track":
+        z = _axis_from_arcs_and_track(arcs, track)
+    elif direction_from == "arcs":
+        z = _axis_from_arcs(arcs)
+    elif direction_from == "track":
+        centred = track - track.mean(axis=0)
+        z = np.linalg.svd(centred, full_matrices=False)[2][0]
+    else:
+        z = plane_normal
+    z = _unit_up(z, plane_normal)
+    basis = _basis(z)
+    centers, weights, residuals = [], [], []
+    for arc in arcs:
+        center_2d, _, rms = fit_circle_2d(arc @ basis.T)
+        height = float(np.mean(arc @ z))
+        centers.append(center_2d @ basis + height * z)
+        weights.append(len(arc))
+        residuals.append(rms)
+    # Project the centres onto the plane through the camera centre across the axis.
+    centers = np.array(centers)
+    centers -= np.outer(centers @ z, z)
+    point = np.average(centers, axis=0, weights=weights)
+    return z, point, float(np.sqrt(np.average(np.square(residuals), weights=weights)))
+
+
+def fit_axis(arcs: list[np.ndarray], track: np.ndarray | None = None,
+             plane_normal: np.ndarray | None = None, bootstrap: int = 64,
+             rng: np.random.Generator | int | None = 0, direction: str = "auto",
+             ) -> AxisCalibration:
+    """Least-squares shoulder axis from marker arcs, and optionally a vertical track.
+
+    Parameters
+    ----------
+    arcs : list of ndarray, each (K, 3)
+        Marker centres (camera frame, m) while only the shoulder turns; one array per
+        elbow angle / height. Each needs >= 3 points spanning >= 10 degrees of arc.
+    track : ndarray, shape (N, 3), optional
+        Marker centres while only the vertical joint moves.
+    plane_normal : ndarray, shape (3,), optional
+        Supporting plane's normal toward the camera: gives the sign of "up" (and the
+        direction when nothing else can).
+    bootstrap : int
+        Resamplings of the points for the uncertainty estimate (0 to skip).
+    direction : {"auto", "arcs", "arcs+track", "track", "plane"}
+        What gives the axis direction. ``auto``: the arcs' planes alone when there are
+        two or more arcs (an RGB-D camera's noise lies mostly along its rays, which the
+        short vertical track turns into direction error), the arcs and the track
+        together with one arc, the track or the plane normal when that is all there is.
+
+    Returns
+    -------
+    AxisCalibration
+        Direction as ``direction`` says (``arcs+track``: total least squares over the
+        arcs' planes and the track's line); the point from the circle centres.
+    """
+    if not arcs:
+        raise CalibrationError("no shoulder rotations measured: rotate the shoulder at least "
+                               "3 times by a few degrees")
+    arcs = [_check_points(arc, f"arc {k}", 3) for k, arc in enumerate(arcs)]
+    for k, arc in enumerate(arcs):
+        chord = np.linalg.norm(arc.max(axis=0) - arc.min(axis=0))
+        if chord < 0.02:
+            raise CalibrationError(f"arc {k}: the marker moved only {chord * 1000:.1f} mm; "
+                                   f"rotate the shoulder over a wider angle (>= 10 deg)")
+    if track is not None:
+        track = _check_points(track, "vertical track", 3)
+        if np.linalg.norm(track.max(axis=0) - track.min(axis=0)) < 0.02:
+            raise CalibrationError("vertical track: the marker moved less than 20 mm; move "
+                                   "the vertical joint further")
+    total = sum(len(a) for a in arcs)
+    if direction != "auto":
+        if direction not in ("arcs", "arcs+track", "track", "plane"):
+            raise ValueError(f"unknown direction source {direction!r}")
+        if "track" in direction and track is None:
+            raise CalibrationError(f"direction={direction!r} needs a vertical track")
+        direction_from = direction
+    elif total >= 4:
+        direction_from = "arcs" if track is None or len(arcs) >= 2 else "arcs+track"
+    else:
+        direction_from = "track" if track is not None else "plane"
+    if direction_from == "plane" and plane_normal is None:
+        raise CalibrationError("cannot tell the axis direction: give more rotations, a "
+                               "vertical track or the plane normal")
+    z, point, rms = _fit(arcs, track, plane_normal, direction_from)
+    axis_sigma = point_sigma = float("nan")
+    if bootstrap:
+        rng = np.random.default_rng(rng)
+        zs, points = [], []
+        for _ in range(bootstrap):
+            resampled = [arc[rng.integers(0, len(arc), len(arc))] for arc in arcs]
+            resampled_track = (None if track is None
+                               else track[rng.integers(0, len(track), len(track))])
+            try:
+                z_b, p_b, _ = _fit(resampled, resampled_track, plane_normal, direction_from)
+            except (np.linalg.LinAlgError, FloatingPointError):
+                continue
+            if np.linalg.matrix_rank(np.concatenate(resampled) - point) < 2:
+                continue
+            zs.append(z_b)
+            points.append(p_b - ((p_b - point) @ z) * z)     # compare across the axis only
+        if len(zs) >= 8:
+            angles = np.degrees(np.arccos(np.clip(np.array(zs) @ z, -1, 1)))
+            axis_sigma = float(np.sqrt(np.mean(angles ** 2)))
+            point_sigma = float(np.sqrt(np.mean(np.sum((np.array(points) - point) ** 2, 1))))
+    return AxisCalibration(z, point, "least_squares", axis_sigma, point_sigma, rms,
+                           details={"direction_from": direction_from, "arcs": len(arcs),
+                                    "points": total})

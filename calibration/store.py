@@ -1,0 +1,134 @@
+"""Calibration files: the result, the measurements it came from, the rig and camera it
+belongs to, and a quality report; versioned JSON, written atomically.
+
+A file of another rig or camera, or of a newer format, is refused with a message
+that says to recalibrate (or upgrade), never silently used.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "pointgrasp-calibration"
+VERSION = 1
+
+
+class CalibrationFileError(ValueError):
+    """A calibration file is unreadable, of another rig or camera, or of a newer format."""
+
+
+def _plain(value):
+    """JSON-ready copy: arrays to lists, numpy scalars to floats."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+@dataclass
+class CalibrationRecord:
+    """Everything a calibration file holds.
+
+    Attributes
+    ----------
+    rig : str
+        The rig's name (from its rig file).
+    camera : dict
+        Intrinsics (``width height fx fy cx cy``) and the camera's model or serial.
+    method : str
+    result : dict
+        The method's result (e.g. ``z_axis`` and ``point`` in the camera frame, m).
+    measurements : dict
+        The data it came from (arrays as lists), so it can be recomputed or audited.
+    quality : dict
+        Residuals and the predicted positioning error over the workspace.
+    created : float
+        Unix time.
+    """
+
+    rig: str
+    camera: dict
+    method: str
+    result: dict
+    measurements: dict = field(default_factory=dict)
+    quality: dict = field(default_factory=dict)
+    created: float = field(default_factory=time.time)
+
+    def to_dict(self) -> dict:
+        return {"format": FORMAT, "version": VERSION, "rig": self.rig, "camera": self.camera,
+                "method": self.method, "created": self.created, "result": _plain(self.result),
+                "quality": _plain(self.quality), "measurements": _plain(self.measurements)}
+
+
+def write_calibration(path: str | Path, record: CalibrationRecord) -> Path:
+    """Write ``record`` to ``path`` atomically (a temporary file, fsync, rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = (json.dumps(record.to_dict(), indent=1) + "\n").encode()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_calibration(path: str | Path, rig: str | None = None,
+                     camera: dict | None = None) -> CalibrationRecord:
+    """Read a calibration file, checking it belongs to ``rig`` and ``camera`` when given.
+
+    Raises
+    ------
+    CalibrationFileError
+        Unreadable, not a calibration, a newer format, another rig, or other intrinsics.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CalibrationFileError(f"{path}: no such calibration file: run `pointgrasp "
+                                   f"calibrate` first") from None
+    except (OSError, ValueError) as error:
+        raise CalibrationFileError(f"{path}: not a readable calibration file "
+                                   f"({str(error).splitlines()[0]})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise CalibrationFileError(f"{path}: not a pointgrasp calibration file")
+    version = data.get("version")
+    if not isinstance(version, int) or version > VERSION:
+        raise CalibrationFileError(f"{path}: calibration format {version!r} is newer than this "
+                                   f"pointgrasp reads ({VERSION}): upgrade, or recalibrate")
+    try:
+        record = CalibrationRecord(data["rig"], data["camera"], data["method"], data["result"],
+                                   data.get("measurements", {}), data.get("quality", {}),
+                                   float(data["created"]))
+    except (KeyError, TypeError, ValueError) as error:
+        raise CalibrationFileError(f"{path}: incomplete calibration file ({error})") from None
+    if rig is not None and record.rig != rig:
+        raise CalibrationFileError(f"{path}: this calibration belongs to rig {record.rig!r}, not "
+                                   f"{rig!r}: recalibrate")
+    if camera is not None:
+        for key in ("width", "height", "fx", "fy", "cx", "cy"):
+            if key in camera and not np.isclose(record.camera.get(key, np.nan), camera[key],
+                                                rtol=1e-6):
+                raise CalibrationFileError(f"{path}: made with another camera ({key} "
+                                           f"{record.camera.get(key)} != {camera[key]}): "
+                                           f"recalibrate")
+    return record

@@ -1,0 +1,174 @@
+"""The SCARA hand-eye calibration procedure: move the arm, measure, fit, store.
+
+It drives any ``Robot`` and ``Camera`` (the simulated rig or hardware through the
+drivers): the supporting plane from one frame; arcs of the marker while the
+shoulder turns in equal steps at two elbow angles; a track while the vertical
+joint moves. Every move of a joint goes the same way as the first, so backlash is
+taken up once and never reversed during measuring. From these,
+``calibration.scara`` gives the paper's two-step result and the least-squares one.
+
+A stored calibration goes stale when the camera moves: the supporting plane it
+recorded no longer matches the one in view (:func:`plane_moved`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration.scara import AxisCalibration, CalibrationError, fit_axis, two_step
+from drivers.frames import Camera
+from drivers.robot import Robot
+from pointgrasp.cloud import organized_cloud
+from pointgrasp.errors import PerceptionError
+from pointgrasp.marker import MarkerDetector
+from pointgrasp.plane import Plane, segment_supporting_plane
+
+STALE_ANGLE_DEG = 1.0
+STALE_OFFSET_M = 0.01
+
+
+@dataclass(frozen=True)
+class ScaraCapture:
+    """Measurements of one calibration run (camera frame, m).
+
+    Attributes
+    ----------
+    plane_normal : ndarray, shape (3,)
+        Supporting plane's normal toward the camera; ``plane_offset`` its offset.
+    arcs : list of ndarray (K, 3)
+        Marker centres while only the shoulder turned by ``rotation`` per step.
+    track : ndarray, shape (N, 3)
+        Marker centres while only the vertical joint moved.
+    rotation : float
+        Shoulder step (rad), signed.
+    """
+
+    plane_normal: np.ndarray
+    plane_offset: float
+    arcs: list[np.ndarray]
+    track: np.ndarray
+    rotation: float
+
+    def to_dict(self) -> dict:
+        return {"plane_normal": self.plane_normal.tolist(), "plane_offset": self.plane_offset,
+                "arcs": [a.tolist() for a in self.arcs], "track": self.track.tolist(),
+                "rotation_deg": math.degrees(self.rotation)}
+
+
+def supporting_plane(camera: Camera) -> Plane:
+    """The supporting plane in a fresh frame (normal toward the camera)."""
+    frame = camera.read()
+    return segment_supporting_plane(organized_cloud(frame, stride=2).valid_points())
+
+
+def measure_marker(camera: Camera, detector: MarkerDetector, marker_id: int,
+                   frames: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Mean fused centre (3,) and the last rotation (3, 3) of a marker over ``frames`` frames.
+
+    Raises PerceptionError when the marker is not seen in any of them.
+    """
+    positions, rotation = [], None
+    for _ in range(frames):
+        seen = detector.measure(camera.read()).markers.get(marker_id)
+        if seen is not None:
+            positions.append(seen.position)
+            rotation = seen.rotation
+    if not positions:
+        raise PerceptionError(f"marker {marker_id} not seen: keep it in the camera's view "
+                              f"during calibration")
+    return np.mean(positions, axis=0), rotation
+
+
+def capture_scara(robot: Robot, camera: Camera, detector: MarkerDetector, marker_id: int,
+                  rotation_deg: float = -6.0, rotations: int = 4,
+                  elbow_offsets_deg: tuple[float, ...] = (0.0, -25.0),
+                  track_steps: int = 4, track_step: float = -0.02,
+                  poses: list | None = None) -> ScaraCapture:
+    """Drive a SCARA rig through the calibration moves and measure.
+
+    Parameters
+    ----------
+    rotation_deg, rotations
+        Shoulder step (degrees, signed: choose the way that keeps the marker in view)
+        and steps per arc.
+    elbow_offsets_deg
+        Elbow angles, relative to the start, of the arcs (each a different radius).
+    track_steps, track_step
+        Moves of the vertical joint (m each) for the track.
+    poses : list, optional
+        When given, ``(logical joint positions, marker rotation)`` of every
+        measurement are appended (for baselines that need poses).
+
+    The arm returns to where it started.
+    """
+    plane = supporting_plane(camera)
+    step = math.radians(rotation_deg)
+    sign = math.copysign(1.0, step)
+    moved = {"shoulder": 0.0, "elbow": 0.0, "z": 0.0}
+
+    def move(delta):
+        robot.move_joints(delta)
+        for name, value in delta.items():
+            moved[name] += value
+
+    def measure():
+        position, rotation = measure_marker(camera, detector, marker_id)
+        if poses is not None:
+            poses.append((dict(moved), rotation))
+        return position
+
+    # Take up the backlash in the direction every later move goes.
+    move({"shoulder": sign * math.radians(2), "elbow": sign * math.radians(2),
+          "z": math.copysign(0.005, track_step)})
+    arcs = []
+    previous_elbow = 0.0
+    for elbow in elbow_offsets_deg:
+        change = math.radians(elbow) - previous_elbow
+        if change:
+            if change * sign < 0:
+                raise CalibrationError("elbow offsets must go the same way as the rotations")
+            move({"elbow": change})
+            previous_elbow = math.radians(elbow)
+        arc = [measure()]
+        for _ in range(rotations):
+            move({"shoulder": step})
+            arc.append(measure())
+        arcs.append(np.array(arc))
+    track = [measure()]
+    for _ in range(track_steps):
+        move({"z": track_step})
+        track.append(measure())
+    robot.move_joints({name: -value for name, value in moved.items()})
+    return ScaraCapture(plane.normal, float(plane.offset), arcs, np.array(track), step)
+
+
+def calibrate_two_step(capture: ScaraCapture) -> AxisCalibration:
+    """Paper 002's method on a capture: plane normal + the first shoulder step."""
+    arc = capture.arcs[0]
+    return two_step(capture.plane_normal, arc[0], arc[1], capture.rotation)
+
+
+def calibrate_least_squares(capture: ScaraCapture, seed: int = 0) -> AxisCalibration:
+    """The least-squares axis over all arcs and the track."""
+    return fit_axis(capture.arcs, capture.track, capture.plane_normal, rng=seed)
+
+
+def plane_moved(stored_normal: np.ndarray, stored_offset: float, plane: Plane) -> str | None:
+    """Why a calibration made with the stored plane is stale now, or None if it still holds."""
+    angle = math.degrees(math.acos(float(np.clip(np.dot(stored_normal, plane.normal), -1, 1))))
+    shift = abs(plane.offset - stored_offset)
+    if angle > STALE_ANGLE_DEG or shift > STALE_OFFSET_M:
+        return (f"the supporting plane moved by {angle:.2f} deg and {shift * 1000:.0f} mm in "
+                f"the camera's view since the calibration (the camera was moved)")
+    return None
+
+
+def predicted_positioning_error(calibration: AxisCalibration, true_z_axis: np.ndarray,
+                                height: float = 0.2) -> float:
+    """Tool positioning error (m) an axis error causes when the marker is ``height`` (m)
+    above the target: the tool ends ``height`` along the true axis below the marker,
+    the calibration assumes along its own."""
+    return float(height * np.linalg.norm(calibration.z_axis - true_z_axis))

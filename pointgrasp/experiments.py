@@ -1,0 +1,172 @@
+"""Experiments on the simulated rig that reproduce and extend the papers' measurements.
+
+``calibration_experiment``: hand-eye calibration methods side by side on the
+simulated VICRA with its realistic errors, the camera re-aimed between trials.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+from calibration.cartesian import three_point
+from calibration.scara import CalibrationError
+from drivers.sim import SimRig, load_rig
+from pointgrasp.calibrate import (
+    calibrate_least_squares,
+    calibrate_two_step,
+    capture_scara,
+    measure_marker,
+)
+from pointgrasp.errors import PerceptionError
+from pointgrasp.marker import MarkerDetector
+
+MARKER_HEIGHT_ABOVE_TARGET = 0.2     # m, as in paper 002's servoing experiments
+OPENCV_HAND_EYE = {"opencv_tsai": cv2.CALIB_HAND_EYE_TSAI, "opencv_park": cv2.CALIB_HAND_EYE_PARK,
+                   "opencv_horaud": cv2.CALIB_HAND_EYE_HORAUD,
+                   "opencv_andreff": cv2.CALIB_HAND_EYE_ANDREFF,
+                   "opencv_daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS}
+OPENCV_ROBOT_WORLD = {"opencv_rw_shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH,
+                      "opencv_rw_li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    return math.degrees(math.acos(float(np.clip(a @ b, -1.0, 1.0))))
+
+
+def scara_ik(rig, tip: np.ndarray, elbow_sign: float) -> dict[str, float]:
+    """Nominal inverse kinematics of a SCARA: joints (rad, m) putting the tool tip at ``tip``."""
+    a1, a2 = rig.links["a1"], rig.links["a2"]
+    x, y = tip[0], tip[1]
+    c = (x * x + y * y - a1 * a1 - a2 * a2) / (2 * a1 * a2)
+    if abs(c) > 1:
+        raise CalibrationError("target out of reach")
+    elbow = elbow_sign * math.acos(c)
+    shoulder = math.atan2(y, x) - math.atan2(a2 * math.sin(elbow), a1 + a2 * math.cos(elbow))
+    return {"shoulder": shoulder, "elbow": elbow, "z": float(tip[2])}
+
+
+def three_point_scara(sim: SimRig, detector: MarkerDetector, step: float = 0.05) -> np.ndarray:
+    """Paper 001's 3-point method on a SCARA: from a pose in the middle of the view, the
+    tool moves along robot x, then y, by inverse kinematics from where the firmware
+    believes the joints are (which an encoder-less arm gets wrong by its unknown start)."""
+    rig, robot = sim.rig, sim.robot
+    home = dict(robot.logical)
+    elbow_sign = math.copysign(1.0, home["elbow"])
+    tip0 = np.array([0.36, 0.0, home["z"]])
+    markers = []
+    for target in (tip0, tip0 + [step, 0, 0], tip0 + [step, step, 0]):
+        q = scara_ik(rig, target, elbow_sign)
+        robot.move_joints({name: q[name] - robot.logical[name] for name in q})
+        markers.append(measure_marker(sim.camera, detector, rig.marker.id)[0])
+    robot.move_joints({name: home[name] - robot.logical[name] for name in home})
+    # At position 0 the tool's x is not the robot's: the marker sits on the wrist axis,
+    # so its offset from the tool tip is vertical and turns with nothing.
+    offset_tool = np.array([0.0, 0.0, rig.marker.height_above_tool_tip])
+    return three_point(np.array(markers), tip0, offset_tool)
+
+
+def opencv_baselines(sim: SimRig, poses: list, positions: list) -> dict[str, np.ndarray]:
+    """``T_cam_robot`` from OpenCV's AX=XB solvers on the calibration's 4-DOF motions."""
+    rig = sim.rig
+    start = rig.start
+    R_base2gripper, t_base2gripper, R_target2cam, t_target2cam = [], [], [], []
+    for (moved, rotation), position in zip(poses, positions, strict=True):
+        q = {name: start[name] + moved.get(name, 0.0) for name in start}
+        yaw = q["shoulder"] + q["elbow"]
+        R_gripper = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw),
+                              math.cos(yaw), 0], [0, 0, 1.0]])
+        t_gripper = rig.marker_position(q)
+        R_base2gripper.append(R_gripper.T)
+        t_base2gripper.append(-R_gripper.T @ t_gripper)
+        R_target2cam.append(rotation)
+        t_target2cam.append(position)
+    results = {}
+    for name, method in OPENCV_HAND_EYE.items():
+        try:
+            R, t = cv2.calibrateHandEye(R_base2gripper, t_base2gripper, R_target2cam,
+                                        t_target2cam, method=method)
+            T_robot_cam = np.eye(4)
+            T_robot_cam[:3, :3], T_robot_cam[:3, 3] = R, t.ravel()
+            results[name] = np.linalg.inv(T_robot_cam)
+        except cv2.error:
+            results[name] = np.full((4, 4), np.nan)
+    R_cam2marker = [r.T for r in R_target2cam]
+    t_cam2marker = [-r.T @ t for r, t in zip(R_target2cam, t_target2cam, strict=True)]
+    for name, method in OPENCV_ROBOT_WORLD.items():
+        try:
+            R, t, _, _ = cv2.calibrateRobotWorldHandEye(R_cam2marker, t_cam2marker,
+                                                        R_base2gripper, t_base2gripper,
+                                                        method=method)
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, t.ravel()
+            results[name] = T
+        except cv2.error:
+            results[name] = np.full((4, 4), np.nan)
+    return results
+
+
+def calibration_experiment(trials: int = 10, seed: int = 0, rig_name: str = "vicra",
+                           progress: Callable[[int], None] | None = None) -> dict:
+    """Calibration methods side by side on the simulated rig (realistic profile).
+
+    Each trial is a new rig (seeded) with the camera re-aimed by up to 4 degrees in pan
+    and tilt. For each method: the angle between its shoulder axis and the true one,
+    and ``position_error_mm``, the tool positioning error that axis error causes with
+    the marker 0.2 m above the target (paper 002's set-up), over the trials.
+    """
+    rng = np.random.default_rng(seed)
+    rig = load_rig(rig_name)
+    errors: dict[str, list[float]] = {}
+    lost_captures = 0
+    for _ in range(trials):
+        sim = SimRig(rig, seed=int(rng.integers(2**31)), objects=0, targets=0)
+        try:
+            sim.set_camera_pose(rig.camera.pan + math.radians(rng.uniform(-4, 4)),
+                                rig.camera.tilt + math.radians(rng.uniform(-4, 4)))
+            detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
+            poses: list = []
+            try:
+                capture = capture_scara(sim.robot, sim.camera, detector, rig.marker.id,
+                                        poses=poses)
+            except PerceptionError:
+                lost_captures += 1            # the re-aimed camera lost the marker
+                continue
+            positions = [p for arc in capture.arcs for p in arc] + list(capture.track)
+            z_true = sim.T_cam_robot[:3, 2]
+            axes = {"two_step": calibrate_two_step(capture).z_axis,
+                    "least_squares": calibrate_least_squares(capture).z_axis}
+            try:
+                axes["three_point"] = three_point_scara(sim, detector)[:3, 2]
+            except (CalibrationError, ValueError, PerceptionError):
+                axes["three_point"] = np.full(3, np.nan)
+            for name, T in opencv_baselines(sim, poses, positions).items():
+                axes[name] = T[:3, 2]
+            for name, axis in axes.items():
+                errors.setdefault(name, []).append(
+                    _angle_deg(axis, z_true) if np.all(np.isfinite(axis)) else float("nan"))
+        finally:
+            sim.close()
+            if progress is not None:
+                progress(1)
+    methods = {}
+    for name, values in errors.items():
+        values = np.array(values)
+        finite = values[np.isfinite(values)]
+        position = 1000 * MARKER_HEIGHT_ABOVE_TARGET * 2 * np.sin(np.radians(finite) / 2)
+        methods[name] = {
+            "axis_error_deg": _summary(finite), "position_error_mm": _summary(position),
+            "failed": int(np.count_nonzero(~np.isfinite(values)))}
+    return {"rig": rig_name, "trials": trials, "seed": seed, "captures_lost": lost_captures,
+            "marker_height_above_target_m": MARKER_HEIGHT_ABOVE_TARGET, "methods": methods}
+
+
+def _summary(values: np.ndarray) -> dict:
+    if len(values) == 0:
+        return {"median": None, "p95": None}
+    return {"median": round(float(np.median(values)), 4),
+            "p95": round(float(np.percentile(values, 95)), 4)}

@@ -1,0 +1,326 @@
+"""Calibration math on synthetic data with known truth, and the real 6-DOF eye-to-hand set."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from calibration.cartesian import (
+    fit_least_squares,
+    marker_in_robot,
+    solve_absolute_orientation,
+    three_point,
+)
+from calibration.correction import fit_axis_linear, fit_planar_affine
+from calibration.handeye import solve_eye_to_hand
+from calibration.scara import (
+    CalibrationError,
+    fit_axis,
+    fit_circle_2d,
+    rotation_about,
+    two_step,
+)
+from calibration.store import (
+    CalibrationFileError,
+    CalibrationRecord,
+    read_calibration,
+    write_calibration,
+)
+from tests.conftest import realdata
+
+unit_vectors = st.lists(st.floats(-1, 1), min_size=3, max_size=3).map(np.array).filter(
+    lambda v: np.linalg.norm(v) > 0.3).map(lambda v: v / np.linalg.norm(v))
+
+
+def transform(R, t):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def apply(T, points):
+    return np.asarray(points) @ T[:3, :3].T + T[:3, 3]
+
+
+def random_camera(rng) -> np.ndarray:
+    """A T_cam_robot of a camera ~1 m from the robot, looking down at it."""
+    R = Rotation.from_euler("xyz", [rng.uniform(-2.4, -2.0), rng.uniform(-0.2, 0.2),
+                                    rng.uniform(-0.3, 0.3)]).as_matrix()
+    return transform(R, rng.uniform([-0.2, -0.2, 0.8], [0.2, 0.2, 1.2]))
+
+
+# --- SCARA ---------------------------------------------------------------------------------------
+@settings(max_examples=60, deadline=None)
+@given(unit_vectors, st.floats(-0.5, 0.5), st.floats(0.05, 1.2) | st.floats(-1.2, -0.05))
+def test_two_step_recovers_the_axis_exactly(axis, offset, angle):
+    axis = axis if axis[2] >= 0 else -axis
+    across = np.cross(axis, [0, 1.0, 0])
+    assume(np.linalg.norm(across) > 0.2)
+    point = np.array([0.1, -0.2, 0.9]) + offset * np.cross(axis, [1.0, 0, 0])
+    m0 = point + 0.4 * across / np.linalg.norm(across)
+    m1 = rotation_about(axis, angle) @ (m0 - point) + point
+    result = two_step(axis, m0, m1, angle)
+    np.testing.assert_allclose(result.z_axis, axis, atol=1e-12)
+    # The point found lies on the true axis.
+    d = result.point - point
+    assert np.linalg.norm(d - (d @ axis) * axis) < 1e-9
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-1, 1), st.floats(-1, 1), st.floats(0.02, 0.8), st.integers(0, 2**31))
+def test_circle_fit_is_exact(cx, cy, radius, seed):
+    angles = np.random.default_rng(seed).uniform(0, 2 * np.pi, 6)
+    points = np.column_stack([cx + radius * np.cos(angles), cy + radius * np.sin(angles)])
+    assume(np.ptp(angles) > 0.5)
+    center, r, rms = fit_circle_2d(points)
+    np.testing.assert_allclose(center, [cx, cy], atol=1e-7)
+    assert r == pytest.approx(radius, abs=1e-7) and rms < 1e-7
+
+
+def scara_measurements(T_cam_robot, rng, noise=0.0, tilt_deg=0.0):
+    """Arcs at two radii and heights, a vertical track, and a tilted 'table' normal."""
+    arcs = []
+    for radius, height, start in ((0.45, 0.4, 0.2), (0.3, 0.3, -0.1)):
+        angles = start + np.radians(6) * np.arange(5)
+        pts = np.column_stack([radius * np.cos(angles), radius * np.sin(angles),
+                               np.full(5, height)])
+        arcs.append(apply(T_cam_robot, pts) + rng.normal(0, noise, (5, 3)))
+    track = np.column_stack([np.full(5, 0.3), np.full(5, 0.1), 0.4 - 0.02 * np.arange(5)])
+    track = apply(T_cam_robot, track) + rng.normal(0, noise, (5, 3))
+    tilt = rotation_about(np.array([1.0, 0, 0]), np.radians(tilt_deg))
+    normal = T_cam_robot[:3, :3] @ tilt @ [0, 0, 1.0]
+    return arcs, track, normal
+
+
+def test_least_squares_axis_ignores_a_tilted_table():
+    rng = np.random.default_rng(0)
+    T = random_camera(rng)
+    arcs, track, normal = scara_measurements(T, rng, tilt_deg=1.5)
+    true_axis = T[:3, 2]
+    result = fit_axis(arcs, track, normal, bootstrap=0)
+    np.testing.assert_allclose(result.z_axis, true_axis, atol=1e-9)
+    d = result.point - T[:3, 3]
+    assert np.linalg.norm(d - (d @ true_axis) * true_axis) < 1e-9
+    # The paper's method takes the table for the axis: off by the tilt.
+    paper = two_step(normal, arcs[0][0], arcs[0][1], np.radians(6))
+    assert math.degrees(math.acos(paper.z_axis @ true_axis)) == pytest.approx(1.5, abs=1e-6)
+
+
+def test_least_squares_axis_with_noise_and_its_uncertainty():
+    rng = np.random.default_rng(1)
+    errors, sigmas = [], []
+    for _ in range(20):
+        T = random_camera(rng)
+        arcs, track, normal = scara_measurements(T, rng, noise=0.0002, tilt_deg=0.5)
+        result = fit_axis(arcs, track, normal, bootstrap=32, rng=rng, direction="arcs+track")
+        errors.append(math.degrees(math.acos(np.clip(result.z_axis @ T[:3, 2], -1, 1))))
+        sigmas.append(result.axis_sigma_deg)
+    assert np.median(errors) < 0.3
+    # The bootstrap sigma is of the error's order (it is conservative on 5-point arcs).
+    assert 0.5 * np.median(errors) < np.median(sigmas) < 6 * np.median(errors)
+
+
+def test_bad_scara_measurements_say_what_to_redo():
+    m0 = np.array([0.3, 0.0, 1.0])
+    with pytest.raises(CalibrationError, match="too small to resolve"):
+        two_step(np.array([0, -0.5, -0.8]), m0, m0 + 0.001, math.radians(0.5))
+    with pytest.raises(CalibrationError, match="barely moved"):
+        two_step(np.array([0, -0.5, -0.8]), m0, m0 + 0.001, math.radians(10))
+    with pytest.raises(CalibrationError, match="NaN"):
+        two_step(np.array([0, -0.5, -0.8]), m0, np.full(3, np.nan), math.radians(10))
+    with pytest.raises(CalibrationError, match="rotate the shoulder over a wider angle"):
+        fit_axis([np.tile(m0, (5, 1))])
+    with pytest.raises(CalibrationError, match="no shoulder rotations"):
+        fit_axis([])
+
+
+# --- Cartesian -----------------------------------------------------------------------------------
+def test_three_point_is_exact_without_noise():
+    rng = np.random.default_rng(2)
+    T = random_camera(rng)
+    offset = np.array([0.05, 0.0, 0.07])
+    tool = np.array([[0.2, 0.0, 0.05], [0.25, 0.0, 0.05], [0.25, 0.05, 0.05]])
+    markers = apply(T, marker_in_robot(tool, np.zeros(3), offset))
+    np.testing.assert_allclose(three_point(markers, tool[0], offset), T, atol=1e-12)
+    with pytest.raises(CalibrationError, match="did not move"):
+        three_point(np.array([markers[0]] * 3), tool[0], offset)
+
+
+def workspace_error(T_est, T_true, points) -> float:
+    """Worst distance (m) between where two calibrations put workspace points."""
+    return float(np.max(np.linalg.norm(apply(T_est, points) - apply(T_true, points), axis=1)))
+
+
+def test_least_squares_over_many_points_beats_three_points():
+    """Paper 001's claim, measured: ~5 mm worst case from 3 points at 1.4 mm noise; a fit
+    over 20 points brings it near the noise."""
+    rng = np.random.default_rng(3)
+    grid = np.stack(np.meshgrid(np.linspace(0.15, 0.3, 5), np.linspace(-0.1, 0.1, 5), [0.05]),
+                    -1).reshape(-1, 3)
+    offset = np.array([0.05, 0.0, 0.07])
+    worst3, worst20 = [], []
+    for _ in range(40):
+        T = random_camera(rng)
+        tool3 = np.array([[0.2, 0.0, 0.05], [0.3, 0.0, 0.05], [0.3, 0.1, 0.05]])
+        m3 = apply(T, marker_in_robot(tool3, np.zeros(3), offset)) + rng.normal(0, 0.0014, (3, 3))
+        worst3.append(workspace_error(three_point(m3, tool3[0], offset), T, grid))
+        tool20 = grid[rng.choice(len(grid), 20, replace=False)] + rng.uniform(0, 0.1, (20, 3)) * [
+            0, 0, 1]
+        yaw = rng.uniform(-0.8, 0.8, 20)
+        m20 = apply(T, marker_in_robot(tool20, yaw, offset)) + rng.normal(0, 0.0014, (20, 3))
+        worst20.append(workspace_error(fit_least_squares(m20, tool20, yaw, offset).T_cam_robot,
+                                       T, grid))
+    assert 3.0e-3 < np.median(worst3) < 9e-3
+    assert np.median(worst20) < 1.6e-3
+    assert np.median(worst20) < np.median(worst3) / 3
+
+
+def test_least_squares_fits_depth_scale_and_marker_offset():
+    rng = np.random.default_rng(4)
+    T = random_camera(rng)
+    tool = rng.uniform([0.15, -0.15, 0.0], [0.3, 0.15, 0.1], (25, 3))
+    yaw = rng.uniform(-1, 1, 25)
+    offset_true = np.array([0.04, -0.01, 0.07])
+    measured = 1.015 * apply(T, marker_in_robot(tool, yaw, offset_true))
+    fit = fit_least_squares(measured, tool, yaw, np.array([0.0, 0.0, 0.07]),
+                            fit_marker_offset=True, fit_depth_scale=True)
+    assert fit.depth_scale == pytest.approx(1.015, abs=1e-9)
+    np.testing.assert_allclose(fit.t_marker_tool, offset_true, atol=1e-9)
+    np.testing.assert_allclose(fit.T_cam_robot, T, atol=1e-9)
+    assert fit.rms < 1e-9
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31), st.floats(0.5, 2.0))
+def test_absolute_orientation_property(seed, scale):
+    rng = np.random.default_rng(seed)
+    T = random_camera(rng)
+    points = rng.uniform(-0.3, 0.3, (10, 3))
+    fitted, s = solve_absolute_orientation(points, scale * apply(T, points) - (scale - 1) * 0,
+                                           with_scale=True)
+    assert s == pytest.approx(scale, rel=1e-9)
+    np.testing.assert_allclose(fitted[:3, :3], T[:3, :3], atol=1e-9)
+
+
+def test_degenerate_point_sets_are_refused():
+    line = np.outer(np.linspace(0, 1, 6), [1.0, 2.0, 0.5])
+    with pytest.raises(CalibrationError, match="collinear"):
+        solve_absolute_orientation(line, line + 1)
+    with pytest.raises(CalibrationError, match="collinear"):
+        solve_absolute_orientation(np.ones((5, 3)), np.ones((5, 3)))
+    with pytest.raises(CalibrationError, match="NaN"):
+        solve_absolute_orientation(np.full((4, 3), np.nan), np.ones((4, 3)))
+
+
+# --- correction ----------------------------------------------------------------------------------
+def test_axis_linear_and_affine_corrections_are_exact():
+    rng = np.random.default_rng(5)
+    reference = rng.uniform(-0.2, 0.2, (30, 2))
+    measured = reference * [1.03, 0.98] + [0.004, -0.002]
+    correction = fit_axis_linear(measured, reference)
+    np.testing.assert_allclose(correction.apply(measured), reference, atol=1e-12)
+    A = np.array([[0.99, 0.02], [-0.015, 1.01]])
+    skewed = reference @ A.T + [0.01, 0.0]
+    affine = fit_planar_affine(skewed, reference)
+    np.testing.assert_allclose(affine.apply(skewed), reference, atol=1e-12)
+    with pytest.raises(CalibrationError, match="all measured values are equal"):
+        fit_axis_linear(np.ones((5, 2)), reference[:5])
+    with pytest.raises(CalibrationError, match="collinear"):
+        fit_planar_affine(np.column_stack([np.arange(5.0), np.arange(5.0)]), reference[:5])
+
+
+# --- 6-DOF eye-to-hand ---------------------------------------------------------------------------
+def test_eye_to_hand_is_exact_on_6dof_motion_and_refuses_4dof():
+    rng = np.random.default_rng(6)
+    X = transform(Rotation.random(random_state=1).as_matrix(), [0.1, 1.2, 0.3])
+    Y = transform(Rotation.random(random_state=2).as_matrix(), [0.05, 0.1, 0.2])
+    A = [transform(Rotation.random(random_state=10 + i).as_matrix(), rng.uniform(-0.5, 0.5, 3))
+         for i in range(8)]
+    B = [np.linalg.inv(X) @ a @ Y for a in A]
+    result = solve_eye_to_hand(A, B)
+    np.testing.assert_allclose(result.T_base_cam, X, atol=1e-8)
+    np.testing.assert_allclose(result.T_tool_target, Y, atol=1e-8)
+    yaw_only = [transform(Rotation.from_euler("z", 0.3 * i).as_matrix(), [0.1 * i, 0, 0])
+                for i in range(6)]
+    with pytest.raises(CalibrationError, match="one axis only"):
+        solve_eye_to_hand(yaw_only, [np.linalg.inv(X) @ a @ Y for a in yaw_only])
+
+
+def test_opencv_hand_eye_fails_on_noise_free_4dof_motion():
+    """What the issue reports, measured: AX=XB needs two rotation axes."""
+    X = transform(Rotation.from_euler("x", 2.3).as_matrix(), [0.0, 0.3, 1.0])   # T_cam_robot
+    marker_in_gripper = transform(np.eye(3), [0.0, 0.0, 0.1])
+    R_b2g, t_b2g, R_t2c, t_t2c = [], [], [], []
+    for i in range(12):
+        gripper = transform(Rotation.from_euler("z", 0.25 * i - 1.2).as_matrix(),
+                            [0.3 + 0.02 * i, 0.1 * math.sin(i), 0.2 + 0.01 * i])
+        base2gripper = np.linalg.inv(gripper)
+        target = X @ gripper @ marker_in_gripper
+        R_b2g.append(base2gripper[:3, :3])
+        t_b2g.append(base2gripper[:3, 3])
+        R_t2c.append(target[:3, :3])
+        t_t2c.append(target[:3, 3])
+    errors = {}
+    for name in ("TSAI", "PARK"):
+        R, t = cv2.calibrateHandEye(R_b2g, t_b2g, R_t2c, t_t2c,
+                                    method=getattr(cv2, f"CALIB_HAND_EYE_{name}"))
+        cam_in_base = np.linalg.inv(X)[:3, 3]
+        errors[name] = np.linalg.norm(t.ravel() - cam_in_base)
+    assert all(not np.isfinite(e) or e > 0.05 for e in errors.values()), errors
+
+
+def test_real_charuco_eye_to_hand_puts_the_camera_where_expected():
+    folder = realdata("charuco-eye-to-hand")
+    K = np.array([[1352.02747, 0, 789.67065], [0, 1356.14287, 627.2995], [0, 0, 1]])
+    board = cv2.aruco.CharucoBoard((5, 7), 0.036195, 0.018256,
+                                   cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250))
+    detector = cv2.aruco.CharucoDetector(board)
+    A, B = [], []
+    for image in sorted(folder.glob("images/*.png")):
+        pose = yaml.safe_load((folder / "poses" / f"{image.stem}.yaml").read_text())
+        R = Rotation.from_quat([pose["qx"], pose["qy"], pose["qz"], pose["qw"]]).as_matrix()
+        corners, ids, _, _ = detector.detectBoard(cv2.imread(str(image), cv2.IMREAD_GRAYSCALE))
+        if ids is None or len(ids) < 6:
+            continue
+        object_points, image_points = board.matchImagePoints(corners, ids)
+        ok, rvec, tvec = cv2.solvePnP(object_points, image_points, K, None)
+        A.append(transform(R, [pose["x"], pose["y"], pose["z"]]))
+        B.append(transform(cv2.Rodrigues(rvec)[0], tvec.ravel()))
+    assert len(A) >= 8
+    result = solve_eye_to_hand(A, B)
+    assert np.linalg.norm(result.T_base_cam[:3, 3] - [-0.031, 1.269, 0.281]) < 0.02
+    assert np.median(result.translation_residuals) < 0.01
+
+
+# --- calibration files ---------------------------------------------------------------------------
+def test_calibration_file_round_trip_and_refusals(tmp_path):
+    camera = {"width": 640, "height": 480, "fx": 554.3, "fy": 554.3, "cx": 319.5, "cy": 239.5}
+    record = CalibrationRecord("vicra", camera, "least_squares",
+                               {"z_axis": np.array([0.0, -0.5, -0.866]), "point": [0, 0, 1.0]},
+                               {"track": np.zeros((3, 3))}, {"residual_rms_mm": 0.3})
+    path = write_calibration(tmp_path / "cal.json", record)
+    back = read_calibration(path, rig="vicra", camera=camera)
+    assert back.result["z_axis"] == [0.0, -0.5, -0.866] and back.method == "least_squares"
+    with pytest.raises(CalibrationFileError, match="belongs to rig 'vicra', not 'dobot'"):
+        read_calibration(path, rig="dobot")
+    with pytest.raises(CalibrationFileError, match="another camera"):
+        read_calibration(path, camera=dict(camera, fx=600.0))
+    newer = json.loads(path.read_text())
+    newer["version"] = 99
+    (tmp_path / "newer.json").write_text(json.dumps(newer))
+    with pytest.raises(CalibrationFileError, match="newer"):
+        read_calibration(tmp_path / "newer.json")
+    (tmp_path / "junk.json").write_text("{not json")
+    with pytest.raises(CalibrationFileError, match="not a readable"):
+        read_calibration(tmp_path / "junk.json")
+    with pytest.raises(CalibrationFileError, match="no such calibration"):
+        read_calibration(tmp_path / "missing.json")
+    assert not list(tmp_path.glob(".cal.json*"))       # no temporary file left behind

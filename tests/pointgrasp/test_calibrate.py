@@ -1,0 +1,103 @@
+"""The calibration procedure and commands on the simulated rig."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.sim import SimRig, load_rig
+from pointgrasp.calibrate import (
+    calibrate_least_squares,
+    calibrate_two_step,
+    capture_scara,
+    plane_moved,
+    supporting_plane,
+)
+from pointgrasp.errors import PerceptionError
+from pointgrasp.marker import MarkerDetector
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "pointgrasp.cli", *args], capture_output=True,
+                          text=True, cwd=REPO)
+
+
+def test_least_squares_beats_the_two_step_method_on_a_tilted_table():
+    rig = load_rig("vicra")
+    sim = SimRig(rig, seed=0, objects=0, targets=0)       # realistic: the table tilts 0.3-0.6 deg
+    detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
+    start = sim.joint_positions()
+    capture = capture_scara(sim.robot, sim.camera, detector, rig.marker.id)
+    true_axis = sim.T_cam_robot[:3, 2]
+    errors = {}
+    for calibration in (calibrate_two_step(capture), calibrate_least_squares(capture)):
+        errors[calibration.method] = math.degrees(math.acos(calibration.z_axis @ true_axis))
+        d = sim.T_cam_robot[:3, 3] - calibration.point
+        assert np.linalg.norm(d - (d @ calibration.z_axis) * calibration.z_axis) < 0.02
+    assert errors["least_squares"] < 0.3
+    assert errors["two_step"] > errors["least_squares"]
+    # The table's tilt is what the two-step method cannot see.
+    assert errors["two_step"] == pytest.approx(math.degrees(sim.errors.table_tilt), abs=0.3)
+    # The arm came back (within the backlash it took up).
+    back = sim.joint_positions()
+    assert abs(back["shoulder"] - start["shoulder"]) < math.radians(0.5)
+
+
+def test_capture_needs_the_marker_in_view():
+    rig = load_rig("vicra")
+    sim = SimRig(rig, seed=0, profile="ideal", objects=0, targets=0)
+    detector = MarkerDetector(rig.marker.dictionary, rig.marker.size, sizes={0: 0.04})
+    with pytest.raises(PerceptionError, match="marker 7 not seen"):
+        capture_scara(sim.robot, sim.camera, detector, 7)
+
+
+def test_a_moved_camera_makes_the_calibration_stale():
+    rig = load_rig("vicra")
+    sim = SimRig(rig, seed=0, objects=0, targets=0)
+    plane = supporting_plane(sim.camera)
+    assert plane_moved(plane.normal, plane.offset, supporting_plane(sim.camera)) is None
+    sim.set_camera_pose(rig.camera.pan, rig.camera.tilt + math.radians(2))
+    reason = plane_moved(plane.normal, plane.offset, supporting_plane(sim.camera))
+    assert reason is not None and "camera was moved" in reason
+
+
+def test_calibrate_command_writes_reuses_and_refreshes(tmp_path):
+    out = tmp_path / "cal.json"
+    first = run("calibrate", "--out", str(out), "--json")
+    assert first.returncode == 0, first.stderr
+    summary = json.loads(first.stdout)
+    assert summary["status"] == "calibrated" and summary["simulated_axis_error_deg"] < 0.3
+    stored = json.loads(out.read_text())
+    assert stored["rig"] == "vicra" and stored["format"] == "pointgrasp-calibration"
+    assert len(stored["measurements"]["arcs"]) == 2
+    again = run("calibrate", "--out", str(out), "--json")
+    assert json.loads(again.stdout)["status"] == "valid"
+    other = run("calibrate", "--out", str(out), "--seed", "1", "--json")   # another set-up
+    assert json.loads(other.stdout)["status"] == "calibrated"
+    assert "recalibrating" in other.stderr
+    dobot = run("calibrate", "--rig", "sim:dobot", "--out", str(tmp_path / "d.json"))
+    assert dobot.returncode == 2 and len(dobot.stderr.strip().splitlines()) == 1
+    (tmp_path / "bad.json").write_text('{"format": "pointgrasp-calibration", "version": 7}')
+    newer = run("calibrate", "--out", str(tmp_path / "bad.json"), "--json")
+    assert newer.returncode == 0 and "newer" in newer.stderr
+
+
+def test_calibration_experiment_reports_every_method():
+    result = run("experiment", "calibration", "--trials", "2", "--seed", "3", "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    methods = report["methods"]
+    assert {"two_step", "three_point", "least_squares", "opencv_tsai"} <= set(methods)
+    for name in ("two_step", "least_squares", "three_point"):
+        assert methods[name]["failed"] == 0
+        assert set(methods[name]["axis_error_deg"]) == {"median", "p95"}
+        assert set(methods[name]["position_error_mm"]) == {"median", "p95"}
+    assert methods["least_squares"]["axis_error_deg"]["median"] < 0.5   # 0.26 over 20 trials
