@@ -172,3 +172,52 @@ def predicted_positioning_error(calibration: AxisCalibration, true_z_axis: np.nd
     above the target: the tool ends ``height`` along the true axis below the marker,
     the calibration assumes along its own."""
     return float(height * np.linalg.norm(calibration.z_axis - true_z_axis))
+
+
+@dataclass(frozen=True)
+class CartesianCapture:
+    """Marker centres (N, 3, camera frame, m) at tool positions the arm believes it reached
+    (N, 3, robot frame, m, from the firmware's logical joints) with tool yaws (N,) rad.
+    The first three are paper 001's positions 0, 1 (along robot x) and 2 (then along y)."""
+
+    markers: np.ndarray
+    tool_robot: np.ndarray
+    yaw: np.ndarray
+    plane_normal: np.ndarray
+    plane_offset: float
+
+    def to_dict(self) -> dict:
+        return {"markers": self.markers.tolist(), "tool_robot": self.tool_robot.tolist(),
+                "yaw": self.yaw.tolist(), "plane_normal": self.plane_normal.tolist(),
+                "plane_offset": self.plane_offset}
+
+
+def capture_cartesian(robot: Robot, camera: Camera, detector: MarkerDetector, rig,
+                      step: float = 0.03, heights: tuple[float, ...] = (0.0, 0.03)
+                      ) -> CartesianCapture:
+    """Visit a grid of tool positions around the start by inverse kinematics and measure.
+
+    Positions are what the firmware believes (the rig's start plus the moves sent):
+    an encoder-less arm is off by its unknown start and lost steps, which a
+    least-squares fit over many points averages and a 3-point fit does not.
+    """
+    from pointgrasp.kinematics import dobot_ik
+
+    plane = supporting_plane(camera)
+    q = dict(rig.start)
+    tip0 = rig.tool_tip(q)
+    offsets = [(0, 0), (step, 0), (step, step)] + [
+        (dx, dy) for dx in (-step, 0, step) for dy in (-step, 0, step)
+        if (dx, dy) not in ((0, 0), (step, 0), (step, step))]
+    markers, tools, yaws = [], [], []
+    for dz in heights:
+        for dx, dy in offsets:
+            target = dobot_ik(rig, tip0 + np.array([dx, dy, dz]), guess=q)
+            robot.move_joints({name: target[name] - q[name] for name in target})
+            q = target
+            markers.append(measure_marker(camera, detector, rig.marker.id)[0])
+            tools.append(rig.tool_tip(q))
+            yaws.append(q["base"])
+    robot.move_joints({name: rig.start[name] - q[name] for name in q})
+    return CartesianCapture(np.array(markers), np.array(tools), np.array(yaws), plane.normal,
+                            float(plane.offset))

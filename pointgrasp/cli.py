@@ -202,27 +202,18 @@ def _sim_rig(name: str, seed: int, profile: str):
 
 
 def cmd_calibrate(args) -> int:
-    from calibration.store import (
-        CalibrationFileError,
-        CalibrationRecord,
-        read_calibration,
-        write_calibration,
-    )
-    from pointgrasp.calibrate import (
-        calibrate_least_squares,
-        calibrate_two_step,
-        capture_scara,
-        plane_moved,
-        supporting_plane,
-    )
+    from calibration.store import CalibrationFileError, read_calibration, write_calibration
+    from pointgrasp.calibrate import plane_moved, supporting_plane
     from pointgrasp.marker import MarkerDetector
 
     sim = _sim_rig(args.rig, args.seed, args.profile)
     try:
         rig = sim.rig
-        if rig.kind != "scara":
-            raise UsageError(f"rig {rig.name}: calibrate drives SCARA rigs; the Dobot's "
-                             f"methods are in calibration.cartesian")
+        methods = (("least_squares", "two_step") if rig.kind == "scara"
+                   else ("least_squares", "three_point"))
+        if args.method not in methods:
+            raise UsageError(f"--method {args.method}: the {rig.name} rig's methods are "
+                             f"{', '.join(methods)}")
         k = sim.camera.intrinsics
         camera_info = {"model": rig.camera.model, "width": k.width, "height": k.height,
                        "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}
@@ -245,34 +236,72 @@ def cmd_calibrate(args) -> int:
             if stale:
                 print(f"pointgrasp: {stale}; recalibrating", file=sys.stderr)
         detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
-        capture = capture_scara(sim.robot, sim.camera, detector, rig.marker.id)
-        axis = (calibrate_two_step(capture) if args.method == "two_step"
-                else calibrate_least_squares(capture, seed=args.seed))
-        true_axis = sim.T_cam_robot[:3, 2]
-        quality = {"residual_rms_mm": 1000 * axis.residual_rms,
-                   "axis_sigma_deg": axis.axis_sigma_deg,
-                   "predicted_error_mm_at_200mm": 200 * math.radians(axis.axis_sigma_deg)
-                   if math.isfinite(axis.axis_sigma_deg) else None}
-        record = CalibrationRecord(rig.name, camera_info, axis.method, axis.to_dict(),
-                                   capture.to_dict(), quality)
+        if rig.kind == "scara":
+            record, summary = _calibrate_scara(sim, detector, args, camera_info)
+        else:
+            record, summary = _calibrate_cartesian(sim, detector, args, camera_info)
         write_calibration(out, record)
-        axis_error = math.degrees(math.acos(min(1.0, float(axis.z_axis @ true_axis))))
     finally:
         sim.close()
-    summary = {"calibration": str(out), "status": "calibrated", "reason": reason,
-               "method": axis.method, "z_axis": axis.z_axis.tolist(),
-               "point": axis.point.tolist(), "axis_sigma_deg": axis.axis_sigma_deg,
-               "residual_rms_mm": 1000 * axis.residual_rms,
-               "simulated_axis_error_deg": axis_error}
+    summary = {"calibration": str(out), "status": "calibrated", "reason": reason, **summary}
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"{out}: {axis.method} calibration ({reason}): axis "
-              f"({axis.z_axis[0]:+.4f}, {axis.z_axis[1]:+.4f}, {axis.z_axis[2]:+.4f}) "
-              f"+-{axis.axis_sigma_deg:.2f} deg through ({axis.point[0]:+.3f}, "
-              f"{axis.point[1]:+.3f}, {axis.point[2]:.3f}) m; true axis error on the "
-              f"simulated rig {axis_error:.3f} deg")
+        print(f"{out}: {summary['method']} calibration ({reason}); on the simulated rig it is "
+              + ", ".join(f"{k.removeprefix('simulated_')} {v:.3f}" for k, v in summary.items()
+                          if k.startswith("simulated_")))
     return EXIT_OK
+
+
+def _calibrate_scara(sim, detector, args, camera_info):
+    from calibration.store import CalibrationRecord
+    from pointgrasp.calibrate import calibrate_least_squares, calibrate_two_step, capture_scara
+
+    rig = sim.rig
+    capture = capture_scara(sim.robot, sim.camera, detector, rig.marker.id)
+    axis = (calibrate_two_step(capture) if args.method == "two_step"
+            else calibrate_least_squares(capture, seed=args.seed))
+    quality = {"residual_rms_mm": 1000 * axis.residual_rms,
+               "axis_sigma_deg": axis.axis_sigma_deg,
+               "predicted_error_mm_at_200mm": 200 * math.radians(axis.axis_sigma_deg)
+               if math.isfinite(axis.axis_sigma_deg) else None}
+    record = CalibrationRecord(rig.name, camera_info, axis.method, axis.to_dict(),
+                               capture.to_dict(), quality)
+    true_axis = sim.T_cam_robot[:3, 2]
+    return record, {"method": axis.method, "z_axis": axis.z_axis.tolist(),
+                    "point": axis.point.tolist(), "axis_sigma_deg": axis.axis_sigma_deg,
+                    "residual_rms_mm": 1000 * axis.residual_rms,
+                    "simulated_axis_error_deg": math.degrees(math.acos(
+                        min(1.0, float(axis.z_axis @ true_axis))))}
+
+
+def _calibrate_cartesian(sim, detector, args, camera_info):
+    from calibration.cartesian import fit_least_squares, three_point
+    from calibration.store import CalibrationRecord
+    from pointgrasp.calibrate import capture_cartesian
+
+    rig = sim.rig
+    capture = capture_cartesian(sim.robot, sim.camera, detector, rig)
+    offset = np.array([0.0, 0.0, rig.marker.height_above_tool_tip])
+    if args.method == "three_point":
+        T, scale, rms = three_point(capture.markers[:3], capture.tool_robot[0], offset), 1.0, None
+    else:
+        fit = fit_least_squares(capture.markers, capture.tool_robot, capture.yaw, offset,
+                                fit_depth_scale=True)
+        T, scale, rms = fit.T_cam_robot, fit.depth_scale, 1000 * fit.rms
+    # How far the calibration puts workspace points from where they are (simulator truth).
+    grid = np.stack(np.meshgrid(np.linspace(*rig.workspace_radius, 4),
+                                np.linspace(-0.1, 0.1, 4), [0.0, 0.05]), -1).reshape(-1, 3)
+    T_true = sim.T_cam_robot
+    errors = np.linalg.norm(grid @ (T[:3, :3] - T_true[:3, :3]).T + T[:3, 3] - T_true[:3, 3],
+                            axis=1)
+    record = CalibrationRecord(rig.name, camera_info, args.method,
+                               {"T_cam_robot": T.tolist(), "depth_scale": scale},
+                               capture.to_dict(), {"residual_rms_mm": rms})
+    return record, {"method": args.method, "T_cam_robot": T.tolist(), "depth_scale": scale,
+                    "residual_rms_mm": rms,
+                    "simulated_workspace_error_mm": float(1000 * np.median(errors)),
+                    "simulated_workspace_max_error_mm": float(1000 * errors.max())}
 
 
 def cmd_experiment(args) -> int:
@@ -450,9 +479,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "existing file is kept while the supporting plane has not moved in the "
                     "camera's view; when it has (the camera was moved), it recalibrates.")
     calibrate.add_argument("--rig", default="sim",
-                           help="sim, sim:vicra or sim:FILE.yaml (default sim)")
-    calibrate.add_argument("--method", choices=("least_squares", "two_step"),
-                           default="least_squares")
+                           help="sim, sim:vicra, sim:dobot or sim:FILE.yaml (default sim)")
+    calibrate.add_argument("--method", choices=("least_squares", "two_step", "three_point"),
+                           default="least_squares",
+                           help="SCARA: least_squares or two_step; Dobot: least_squares or "
+                                "three_point (default least_squares)")
     calibrate.add_argument("--out", default="out/calibration.json", metavar="FILE")
     calibrate.add_argument("--force", action="store_true", help="recalibrate even if valid")
     calibrate.add_argument("--seed", type=_seed, default=0, help="simulated rig seed")

@@ -21,7 +21,8 @@ from pointgrasp.calibrate import (
     capture_scara,
     measure_marker,
 )
-from pointgrasp.errors import PerceptionError
+from pointgrasp.errors import ParameterError, PerceptionError
+from pointgrasp.kinematics import scara_ik
 from pointgrasp.marker import MarkerDetector
 
 MARKER_HEIGHT_ABOVE_TARGET = 0.2     # m, as in paper 002's servoing experiments
@@ -36,18 +37,6 @@ OPENCV_ROBOT_WORLD = {"opencv_rw_shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH,
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
     return math.degrees(math.acos(float(np.clip(a @ b, -1.0, 1.0))))
-
-
-def scara_ik(rig, tip: np.ndarray, elbow_sign: float) -> dict[str, float]:
-    """Nominal inverse kinematics of a SCARA: joints (rad, m) putting the tool tip at ``tip``."""
-    a1, a2 = rig.links["a1"], rig.links["a2"]
-    x, y = tip[0], tip[1]
-    c = (x * x + y * y - a1 * a1 - a2 * a2) / (2 * a1 * a2)
-    if abs(c) > 1:
-        raise CalibrationError("target out of reach")
-    elbow = elbow_sign * math.acos(c)
-    shoulder = math.atan2(y, x) - math.atan2(a2 * math.sin(elbow), a1 + a2 * math.cos(elbow))
-    return {"shoulder": shoulder, "elbow": elbow, "z": float(tip[2])}
 
 
 def three_point_scara(sim: SimRig, detector: MarkerDetector, step: float = 0.05) -> np.ndarray:
@@ -142,7 +131,7 @@ def calibration_experiment(trials: int = 10, seed: int = 0, rig_name: str = "vic
                     "least_squares": calibrate_least_squares(capture).z_axis}
             try:
                 axes["three_point"] = three_point_scara(sim, detector)[:3, 2]
-            except (CalibrationError, ValueError, PerceptionError):
+            except (CalibrationError, ParameterError, PerceptionError):
                 axes["three_point"] = np.full(3, np.nan)
             for name, T in opencv_baselines(sim, poses, positions).items():
                 axes[name] = T[:3, 2]

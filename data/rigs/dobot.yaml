@@ -12,7 +12,7 @@ joints:                               # open-dobot joint order
              microsteps: 16, backlash: 0.25, max_speed: 60, holding_torque_nm: 8}
   forearm:  {unit: deg, limits: [-10, 80], start: 30, steps_per_unit: 88.889,
              microsteps: 16, backlash: 0.25, max_speed: 60, holding_torque_nm: 6}
-initial_position_spread: {deg: 5, mm: 0}
+initial_position_spread: {deg: 2, mm: 0}      # its accelerometers give the start to ~2 deg
 tool: {limits_deg: [0, 180]}
 gripper: {max_width_mm: 60, finger_force_n: 10, finger_length_mm: 40}
 marker: {id: 0, dictionary: DICT_4X4_50, size_mm: 35, height_above_tool_tip_mm: 75}
@@ -21,9 +21,9 @@ camera:                               # on a stand beside the arm, eye-to-hand
   resolution: [640, 480]
   horizontal_fov_deg: 60
   range_mm: [350, 2500]
-  position_mm: [200, -440, 520]
+  position_mm: [230, -340, 640]
   pan_deg: 90                         # looking along +y, toward the arm
-  tilt_deg: 46
+  tilt_deg: 55
 workspace:
   radius_mm: [170, 290]
   angle_deg: [-50, 50]

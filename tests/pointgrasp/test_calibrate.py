@@ -83,8 +83,13 @@ def test_calibrate_command_writes_reuses_and_refreshes(tmp_path):
     other = run("calibrate", "--out", str(out), "--seed", "1", "--json")   # another set-up
     assert json.loads(other.stdout)["status"] == "calibrated"
     assert "recalibrating" in other.stderr
-    dobot = run("calibrate", "--rig", "sim:dobot", "--out", str(tmp_path / "d.json"))
-    assert dobot.returncode == 2 and len(dobot.stderr.strip().splitlines()) == 1
+    wrong = run("calibrate", "--rig", "sim:dobot", "--method", "two_step", "--out",
+                str(tmp_path / "d.json"))
+    assert wrong.returncode == 2 and len(wrong.stderr.strip().splitlines()) == 1
+    ideal = run("calibrate", "--rig", "sim:dobot", "--profile", "ideal", "--out",
+                str(tmp_path / "d.json"), "--json")
+    assert ideal.returncode == 0, ideal.stderr
+    assert json.loads(ideal.stdout)["simulated_workspace_max_error_mm"] < 5.0
     (tmp_path / "bad.json").write_text('{"format": "pointgrasp-calibration", "version": 7}')
     newer = run("calibrate", "--out", str(tmp_path / "bad.json"), "--json")
     assert newer.returncode == 0 and "newer" in newer.stderr
