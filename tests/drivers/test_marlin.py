@@ -1,0 +1,516 @@
+"""MarlinRobot end to end against the fake Marlin on a pseudo-terminal, and its parsers.
+
+Every test drives the real simulated VICRA (profile "ideal") through
+:class:`~drivers.sim.firmware.FakeMarlin`; :class:`ArmProbe` records what the
+firmware asked of the arm. Faults are made by wrapping the driver's port
+(:class:`FlakyPort`) or by silencing or closing the fake board.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import threading
+import time
+import tty
+from contextlib import contextmanager
+
+import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+
+from drivers.errors import DriverError
+from drivers.marlin import (
+    MAX_REPLY_LINE,
+    MarlinReplyParser,
+    MarlinRobot,
+    ReplyKind,
+    classify_reply,
+    format_number,
+    gcode_checksum,
+    numbered_line,
+)
+from drivers.robot import JointLimitError, Robot
+from drivers.serial_robot import (
+    FirmwareError,
+    FirmwareHaltedError,
+    FirmwareLimitError,
+    RobotFaultedError,
+    RobotLimitError,
+    RobotLinkError,
+    RobotProtocolError,
+    RobotStoppedError,
+    RobotTimeoutError,
+)
+from drivers.sim import SimRig, load_rig
+from drivers.sim.firmware import FakeMarlin
+
+DEG = math.pi / 180
+
+
+class ArmProbe:
+    """The real SimArm, with a record of what the firmware asked of it."""
+
+    def __init__(self, arm):
+        self._arm = arm
+        self.calls: list[tuple] = []
+
+    def __getattr__(self, name):
+        return getattr(self._arm, name)
+
+    def move_steps(self, steps, duration_s, **options):
+        self.calls.append(("move_steps", dict(steps), duration_s))
+        self._arm.move_steps(steps, duration_s, **options)
+
+    def set_tool(self, angle):
+        self.calls.append(("set_tool", angle))
+        self._arm.set_tool(angle)
+
+    def set_gripper(self, width):
+        self.calls.append(("set_gripper", width))
+        self._arm.set_gripper(width)
+
+    def moves(self):
+        return [(c[1], c[2]) for c in self.calls if c[0] == "move_steps"]
+
+
+class FlakyPort:
+    """A pyserial port whose numbered lines get corrupted as ``plan`` says.
+
+    ``plan`` holds one entry per numbered line written: None sends it as is, an
+    int flips that bit of the line (its newline excepted). A flip that would make
+    a line terminator, which splits the line in two, is left out; ``flipped``
+    counts the lines that went out corrupted.
+    """
+
+    def __init__(self, port, plan):
+        self._port = port
+        self.plan = list(plan)
+        self.written: list[bytes] = []
+        self.flipped = 0
+
+    def __getattr__(self, name):
+        return getattr(self._port, name)
+
+    def write(self, data: bytes):
+        if data.startswith(b"N") and self.plan:
+            bit = self.plan.pop(0)
+            if bit is not None:
+                body = bytearray(data[:-1])
+                index = (bit // 8) % len(body)
+                body[index] ^= 1 << (bit % 8)
+                if body[index] not in (0x0A, 0x0D):
+                    data = bytes(body) + data[-1:]
+                    self.flipped += 1
+        self.written.append(data)
+        return self._port.write(data)
+
+
+@pytest.fixture
+def vicra():
+    return SimRig(load_rig("vicra"), seed=0, profile="ideal")
+
+
+@contextmanager
+def connected(sim, arm=None, rig=None, firmware=None, **options):
+    """A FakeMarlin on ``arm`` (default the rig's) and a MarlinRobot on its port."""
+    firmware = {"time_scale": 0.0, "boot_delay_s": 0.05, **(firmware or {})}
+    options = {"timeout_s": 2.0, "banner_quiet_s": 0.05, "servo_wait_s": 0.0, **options}
+    with FakeMarlin(arm or sim.arm, **firmware) as fw:
+        robot = MarlinRobot(rig or sim.rig, fw.port, **options)
+        try:
+            yield fw, robot
+        finally:
+            robot.close()
+
+
+def wait_until(condition, timeout_s: float = 2.0) -> bool:
+    """Poll ``condition()`` until true or ``timeout_s``; its last value."""
+    deadline = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return condition()
+
+
+# ----------------------------------------------------------------------------- happy path
+
+def test_connects_through_the_boot_banner_and_handshake(vicra):
+    with connected(vicra) as (fw, robot):
+        assert isinstance(robot, Robot)
+        assert robot.joint_names == ("shoulder", "elbow", "z")
+        assert robot.banner[0] == "start" and robot.banner[-1].startswith("echo:Soft endstops")
+        assert robot.firmware_name.startswith("Marlin 2.1")
+        assert robot.emergency_parser
+        assert robot.stats.lines_sent == 5          # M110, M115, M84 S0, G92, G91
+        assert robot.last_command == "G91"
+        assert robot.firmware_position() == pytest.approx(vicra.rig.start, abs=1e-9)
+        assert fw.boots == 1
+
+
+def test_move_joints_turns_the_simulated_joints_by_the_requested_amount(vicra):
+    probe = ArmProbe(vicra.arm)
+    start = vicra.joint_positions()
+    delta = {"shoulder": 10 * DEG, "elbow": -20 * DEG, "z": -0.05}
+    with connected(vicra, arm=probe) as (_, robot):
+        robot.move_joints(delta, speed=1.0)
+        truth = vicra.joint_positions()
+        for name, change in delta.items():
+            step = 1 / vicra.rig.joint(name).steps_per_unit
+            assert truth[name] - start[name] == pytest.approx(change, abs=1.5 * step)
+            assert robot.logical_position()[name] == pytest.approx(
+                vicra.rig.start[name] + change, abs=1e-12)
+        assert robot.firmware_position() == pytest.approx(robot.logical_position(), abs=1e-9)
+        # The slowest joint sets the duration: z, 50 mm at 40 mm/s.
+        ((steps, duration),) = probe.moves()
+        assert duration == pytest.approx(0.05 / 0.040, rel=1e-4)
+        assert steps == {"shoulder": round(10 * 44.444), "elbow": -round(20 * 44.444),
+                         "z": -round(50 * 400)}
+        robot.move_joints({"shoulder": 10 * DEG}, speed=0.25)
+        assert probe.moves()[-1][1] == pytest.approx(10 / 15, rel=2e-3)   # 60 deg/s x 0.25
+
+
+def test_small_relative_moves_add_up_without_drift(vicra):
+    with connected(vicra) as (_, robot):
+        for _ in range(20):
+            robot.move_joints({"shoulder": 0.05 * DEG}, speed=1.0)
+        assert robot.firmware_position()["shoulder"] == pytest.approx(1.0 * DEG, abs=1e-9)
+        assert math.degrees(vicra.joint_positions()["shoulder"]) == pytest.approx(1.0,
+                                                                                  abs=0.03)
+        sent = robot.stats.lines_sent
+        robot.move_joints({"elbow": 0.0}, speed=1.0)                 # nothing to send
+        assert robot.stats.lines_sent == sent
+
+
+def test_set_position_rezeroes_without_motion(vicra):
+    with connected(vicra) as (_, robot):
+        before = vicra.joint_positions()
+        robot.set_position({"shoulder": 30 * DEG, "z": 0.3})
+        assert robot.last_command == "G92 X30 Z300"
+        assert vicra.joint_positions() == before
+        assert robot.firmware_position()["shoulder"] == pytest.approx(30 * DEG, abs=1e-9)
+        robot.move_joints({"shoulder": -10 * DEG}, speed=1.0)
+        assert vicra.joint_positions()["shoulder"] - before["shoulder"] == pytest.approx(
+            -10 * DEG, abs=0.03 * DEG)
+        assert robot.logical_position()["shoulder"] == pytest.approx(20 * DEG, abs=1e-12)
+        with pytest.raises(RobotLimitError, match="shoulder would reach 130.00 deg"):
+            robot.set_position({"shoulder": 130 * DEG})
+        with pytest.raises(KeyError, match="unknown joints"):
+            robot.set_position({"base": 0.0})
+
+
+def test_servos_through_m280(vicra):
+    probe = ArmProbe(vicra.arm)
+    width = vicra.rig.gripper_max_width
+    with connected(vicra, arm=probe) as (_, robot):
+        robot.rotate_tool(math.pi / 2)
+        assert robot.last_command == "M280 P0 S90"
+        robot.set_gripper(0.0)
+        assert robot.last_command == "M280 P1 S0"
+        robot.set_gripper(width / 2)
+        robot.set_gripper(width)
+        assert robot.last_command == "M280 P1 S180"
+        with pytest.raises(RobotLimitError, match="gripper width"):
+            robot.set_gripper(width + 0.01)
+        with pytest.raises(RobotLimitError, match="tool angle"):
+            robot.rotate_tool(-0.5)
+        assert robot.faulted is None
+    assert probe.calls == [("set_tool", math.pi / 2), ("set_gripper", 0.0),
+                           ("set_gripper", width / 2), ("set_gripper", width)]
+
+
+def test_bad_arguments_raise_before_anything_is_sent(vicra):
+    with connected(vicra) as (_, robot):
+        sent = robot.stats.lines_sent
+        with pytest.raises(ValueError, match="speed"):
+            robot.move_joints({"shoulder": 0.1}, speed=0.0)
+        with pytest.raises(KeyError, match="unknown joints"):
+            robot.move_joints({"forearm": 0.1})
+        with pytest.raises(ValueError, match="finite"):
+            robot.move_joints({"shoulder": math.nan})
+        assert robot.stats.lines_sent == sent
+
+
+# ----------------------------------------------------------------------------- limits
+
+def test_move_past_a_soft_limit_is_refused_before_sending_and_nothing_moves(vicra):
+    probe = ArmProbe(vicra.arm)
+    with connected(vicra, arm=probe) as (fw, robot):
+        sent = robot.stats.lines_sent
+        truth = vicra.joint_positions()
+        with pytest.raises(RobotLimitError) as caught:
+            robot.move_joints({"shoulder": 121 * DEG, "elbow": 1 * DEG})
+        assert isinstance(caught.value, JointLimitError)
+        message = str(caught.value)
+        assert fw.port in message and "G1 X121 Y1" in message and "120" in message
+        with pytest.raises(JointLimitError, match="z would reach -50.00 mm"):
+            robot.move_joints({"z": -0.3})
+        assert robot.stats.lines_sent == sent
+        assert vicra.joint_positions() == truth and probe.moves() == []
+        robot.move_joints({"shoulder": 120 * DEG}, speed=2.0)       # exactly at the limit
+        assert robot.logical_position()["shoulder"] == pytest.approx(120 * DEG)
+
+
+def test_a_firmware_refusal_is_a_limit_error_and_nothing_moves(vicra):
+    # The driver believes in wider limits than the board: the board refuses.
+    wide = dataclasses.replace(vicra.rig, joints=tuple(
+        dataclasses.replace(j, limits=(-math.pi, math.pi)) if j.unit == "rad" else j
+        for j in vicra.rig.joints))
+    probe = ArmProbe(vicra.arm)
+    with connected(vicra, arm=probe, rig=wide) as (fw, robot):
+        truth = vicra.joint_positions()
+        with pytest.raises(FirmwareLimitError, match="Move out of range: X 130.00") as caught:
+            robot.move_joints({"shoulder": 130 * DEG})
+        assert isinstance(caught.value, JointLimitError)
+        assert caught.value.port == fw.port and caught.value.command.startswith("G1 X130 F")
+        assert robot.faulted is None and not vicra.arm.halted
+        assert vicra.joint_positions() == truth and probe.moves() == []
+        assert robot.logical_position()["shoulder"] == 0.0
+        robot.move_joints({"shoulder": 5 * DEG}, speed=1.0)          # the link goes on
+        assert len(probe.moves()) == 1
+
+
+# ----------------------------------------------------------------------------- protocol
+
+def test_a_corrupted_line_is_resent_and_runs_once(vicra):
+    probe = ArmProbe(vicra.arm)
+    with connected(vicra, arm=probe) as (_, robot):
+        robot._serial = FlakyPort(robot._serial, [8 * 3 + 1, None, 8 * 5])   # G1, M400 twice
+        robot.move_joints({"shoulder": 4 * DEG}, speed=1.0)
+        assert robot.stats.resends == 2
+        assert len(probe.moves()) == 1
+        assert robot.firmware_position()["shoulder"] == pytest.approx(4 * DEG, abs=1e-9)
+
+
+def test_too_many_resends_are_a_fault_and_stop_the_arm(vicra):
+    with connected(vicra, max_resends=2) as (_, robot):
+        robot._serial = FlakyPort(robot._serial, [9, 9, 9])
+        with pytest.raises(RobotProtocolError, match="refused 3 times"):
+            robot.move_joints({"shoulder": 1 * DEG})
+        assert wait_until(lambda: vicra.arm.halted)                  # M112 went out
+        assert robot._serial.written[-1] == b"M112\n"
+        with pytest.raises(RobotFaultedError, match="connect again"):
+            robot.move_joints({"shoulder": 1 * DEG})
+
+
+def test_busy_keepalive_keeps_a_long_move_waiting(vicra):
+    with connected(vicra, firmware={"time_scale": 1.0, "keepalive_s": 0.1},
+                   timeout_s=0.5) as (_, robot):
+        t0 = time.monotonic()
+        robot.move_joints({"shoulder": 24 * DEG}, speed=1.0)         # 0.4 s of motion
+        assert 0.35 < time.monotonic() - t0 < 1.5
+        assert robot.stats.busy >= 2
+        assert math.degrees(vicra.joint_positions()["shoulder"]) == pytest.approx(24, abs=0.03)
+
+
+def test_an_unknown_command_is_a_fault(vicra):
+    with connected(vicra) as (fw, robot):
+        with pytest.raises(FirmwareError, match='Unknown command: "G29"') as caught:
+            robot._command("G29")
+        assert caught.value.command == "G29" and fw.port in str(caught.value)
+        assert wait_until(lambda: vicra.arm.halted)
+        with pytest.raises(RobotFaultedError):
+            robot.rotate_tool(0.0)
+
+
+def test_a_killed_board_refuses_the_connection(vicra):
+    vicra.arm.halt()
+    with FakeMarlin(vicra.arm, time_scale=0, boot_delay_s=0.05) as fw:
+        with pytest.raises(FirmwareHaltedError, match="kill\\(\\) called") as caught:
+            MarlinRobot(vicra.rig, fw.port, timeout_s=1.0, banner_quiet_s=0.05)
+        assert caught.value.command == "M110 N0"
+
+
+# ----------------------------------------------------------------------------- faults
+
+def test_stop_sends_m112_and_the_board_stays_halted(vicra):
+    with connected(vicra) as (_, robot):
+        robot.stop()
+        assert wait_until(lambda: vicra.arm.halted)
+        with pytest.raises(RobotFaultedError, match="stopped by stop"):
+            robot.move_joints({"shoulder": 0.1})
+
+
+def test_stop_from_another_thread_cuts_a_move_short(vicra):
+    probe = ArmProbe(vicra.arm)
+    with connected(vicra, arm=probe, firmware={"time_scale": 1.0}) as (_, robot):
+        truth = vicra.joint_positions()
+        timer = threading.Timer(0.3, robot.stop)
+        timer.start()
+        t0 = time.monotonic()
+        with pytest.raises(RobotStoppedError, match="M400"):
+            robot.move_joints({"shoulder": 60 * DEG}, speed=0.5)    # 2 s
+        assert time.monotonic() - t0 < 1.0
+        timer.join()
+    assert vicra.arm.halted
+    assert probe.moves() == [] and vicra.joint_positions() == truth  # the block never ran
+
+
+def test_a_port_that_disappears_mid_move_raises_promptly(vicra):
+    with connected(vicra, firmware={"time_scale": 1.0}, timeout_s=1.0) as (fw, robot):
+        timer = threading.Timer(0.3, fw.close)
+        timer.start()
+        t0 = time.monotonic()
+        with pytest.raises(RobotLinkError) as caught:
+            robot.move_joints({"shoulder": 60 * DEG}, speed=0.5)    # 2 s
+        assert time.monotonic() - t0 < 1.5
+        timer.join()
+        assert caught.value.port == fw.port and caught.value.command == "M400"
+        assert fw.port in str(caught.value) and "M400" in str(caught.value)
+        with pytest.raises(RobotFaultedError):
+            robot.move_joints({"shoulder": 0.1})
+    assert isinstance(caught.value, DriverError)
+
+
+def test_replies_that_never_come_time_out_and_stop_the_arm(vicra):
+    with connected(vicra, timeout_s=0.3) as (fw, robot):
+        fw._send = lambda data: None                                 # the board goes mute
+        t0 = time.monotonic()
+        with pytest.raises(RobotTimeoutError, match="no answer within") as caught:
+            robot.move_joints({"elbow": 1 * DEG}, speed=1.0)
+        assert time.monotonic() - t0 < 1.0
+        assert caught.value.command.startswith("G1 Y1 F")
+        assert wait_until(lambda: vicra.arm.halted)                  # M112 reached the board
+
+
+def test_a_silent_port_times_out_at_connection():
+    master, slave = os.openpty()
+    try:
+        tty.setraw(slave)
+        port = os.ttyname(slave)
+        t0 = time.monotonic()
+        with pytest.raises(RobotTimeoutError) as caught:
+            MarlinRobot(load_rig("vicra"), port, timeout_s=0.3, boot_timeout_s=0.2)
+        assert time.monotonic() - t0 < 1.5
+        assert caught.value.command == "M110 N0" and port in str(caught.value)
+    finally:
+        os.close(slave)
+        os.close(master)
+
+
+def test_a_missing_port_is_a_link_error():
+    with pytest.raises(RobotLinkError, match="cannot open"):
+        MarlinRobot(load_rig("vicra"), "/dev/does-not-exist-pointgrasp")
+
+
+# ----------------------------------------------------------------------------- parsers
+
+REPLIES = [
+    ("ok", ReplyKind.OK), ("ok T:20.0 /0.0", ReplyKind.OK), ("Resend: 7", ReplyKind.RESEND),
+    ("rs N12", ReplyKind.RESEND), ("echo:busy: processing", ReplyKind.BUSY),
+    ("busy: paused for user", ReplyKind.BUSY),
+    ("Error:checksum mismatch, Last Line: 3", ReplyKind.LINE_ERROR),
+    ("Error:Line Number is not Last Line Number+1, Last Line: 3", ReplyKind.LINE_ERROR),
+    ("Error:No Checksum with line number, Last Line: 3", ReplyKind.LINE_ERROR),
+    ("Error:No Line Number with checksum, Last Line: 3", ReplyKind.LINE_ERROR),
+    ("Error:Move out of range: X 130.00", ReplyKind.LIMIT),
+    ("Error:Printer halted. kill() called!", ReplyKind.HALTED), ("!! Killed", ReplyKind.HALTED),
+    ("Error:Thermal runaway", ReplyKind.ERROR),
+    ('echo:Unknown command: "G29"', ReplyKind.UNKNOWN_COMMAND), ("start", ReplyKind.START),
+    ("X:1.00 Y:2.00 Z:3.00 E:0.00 Count X:44 Y:89 Z:1200", ReplyKind.INFO),
+    ("okay then", ReplyKind.INFO), ("echo:Marlin 2.1.2.1", ReplyKind.INFO),
+]
+
+
+def test_reply_classification():
+    for text, kind in REPLIES:
+        assert classify_reply(text).kind is kind, text
+    assert classify_reply("Resend: 7").line == 7 and classify_reply("rs N12").line == 12
+    assert classify_reply("Resend: x").line is None
+
+
+def test_checksums_match_what_marlin_computes():
+    assert numbered_line(3, "G1 X3") == b"N3 G1 X3*" + str(gcode_checksum("N3 G1 X3")).encode() \
+        + b"\n"
+    assert format_number(-0.00001) == "0" and format_number(90.00000000000001) == "90"
+    assert format_number(-12.5) == "-12.5" and format_number(1e-4) == "0.0001"
+
+
+def chunks(data: bytes, cuts: list[int]) -> list[bytes]:
+    points = sorted({0, len(data), *(c % (len(data) + 1) for c in cuts)})
+    return [data[a:b] for a, b in zip(points, points[1:], strict=False)]
+
+
+reply_lines = st.lists(st.one_of(st.sampled_from([t for t, _ in REPLIES]),
+                                 st.text(alphabet=st.characters(min_codepoint=32,
+                                                                max_codepoint=255),
+                                         max_size=60)), max_size=12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(lines=reply_lines, terminators=st.lists(st.sampled_from(["\n", "\r\n", "\r", "\n\n"]),
+                                               min_size=12, max_size=12),
+       cuts=st.lists(st.integers(0, 2000), max_size=10))
+def test_parser_gives_the_same_lines_for_any_split_or_merge_of_reads(lines, terminators, cuts):
+    stream = "".join(line + end for line, end in zip(lines, terminators, strict=False))
+    data = stream.encode("latin-1")
+    whole = MarlinReplyParser().feed(data)
+    parser = MarlinReplyParser()
+    pieces = [reply for piece in chunks(data, cuts) for reply in parser.feed(piece)]
+    assert pieces == whole
+    assert [r.text for r in whole] == [line.strip() for line in lines if line.strip()]
+    for reply in whole:
+        assert reply == classify_reply(reply.text)
+
+
+@settings(max_examples=300, deadline=None)
+@given(noise=st.binary(max_size=3000), cuts=st.lists(st.integers(0, 3000), max_size=10))
+def test_parser_survives_garbage_and_finds_the_next_ok(noise, cuts):
+    parser = MarlinReplyParser()
+    replies = [r for piece in chunks(noise + b"\nok\n", cuts) for r in parser.feed(piece)]
+    assert replies[-1].kind is ReplyKind.OK
+    for reply in replies:
+        assert "\n" not in reply.text and "\r" not in reply.text
+        assert 0 < len(reply.text) <= MAX_REPLY_LINE
+
+
+@settings(max_examples=300, deadline=None)
+@given(number=st.integers(0, 10**7),
+       command=st.text(alphabet=st.characters(min_codepoint=32, max_codepoint=126,
+                                              exclude_characters="*;"), min_size=1,
+                       max_size=60).map(str.strip).filter(bool),
+       position=st.integers(0, 10**4), bit=st.integers(0, 7))
+def test_any_one_bit_error_changes_the_checksum(number, command, position, bit):
+    line = numbered_line(number, command)
+    body, given_sum = line[:-1].rsplit(b"*", 1)
+    assert int(given_sum) == gcode_checksum(body.decode("latin-1"))
+    corrupted = bytearray(body)
+    corrupted[position % len(body)] ^= 1 << bit
+    assert gcode_checksum(corrupted.decode("latin-1")) != int(given_sum)
+
+
+@settings(max_examples=300, deadline=None)
+@given(value=st.floats(-1e5, 1e5, allow_nan=False))
+def test_format_number_round_trips_within_its_precision(value):
+    text = format_number(value)
+    assert "e" not in text.lower() and text != "-0" and len(text) <= 12
+    assert float(text) == pytest.approx(value, abs=5.1e-5)
+
+
+@pytest.fixture(scope="module")
+def shared_robot():
+    """One simulated board and driver for every example of the corruption property."""
+    sim = SimRig(load_rig("vicra"), seed=0, profile="ideal")
+    with connected(sim, max_resends=8) as (_, robot):
+        yield sim, robot
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plan=st.lists(st.one_of(st.none(), st.integers(0, 8 * 40)), max_size=6),
+       size=st.integers(1, 20))
+def test_corrupted_lines_are_resent_until_the_move_is_exact(shared_robot, plan, size):
+    sim, robot = shared_robot
+    if not isinstance(robot._serial, FlakyPort):
+        robot._serial = FlakyPort(robot._serial, [])
+    port = robot._serial
+    before = robot.logical_position()["shoulder"]
+    change = (-size if before > 0 else size) * DEG
+    port.plan, port.flipped = list(plan), 0
+    resends = robot.stats.resends
+    robot.move_joints({"shoulder": change}, speed=2.0)
+    port.plan = []
+    assert robot.faulted is None
+    assert robot.logical_position()["shoulder"] == pytest.approx(before + change)
+    assert robot.firmware_position()["shoulder"] == pytest.approx(before + change, abs=1e-9)
+    assert robot.stats.resends - resends == port.flipped
+    event(f"{port.flipped} corrupted lines")

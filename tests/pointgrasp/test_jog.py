@@ -1,0 +1,122 @@
+"""``pointgrasp jog`` against the fake firmwares on a pseudo-terminal.
+
+The parser is built here as the CLI builds it (``add_subparsers`` and
+:func:`add_jog_parser`), and the handler runs the real drivers against the
+simulated rigs (profile "ideal").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from contextlib import contextmanager
+
+import pytest
+
+from drivers.errors import DriverError
+from drivers.robot import JointLimitError
+from drivers.serial_robot import RobotLinkError
+from drivers.sim import SimRig, load_rig
+from drivers.sim.firmware import FakeMarlin, FakeOpenDobot
+from pointgrasp.cli import UsageError
+from pointgrasp.jog import add_jog_parser, cmd_jog
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="pointgrasp")
+    add_jog_parser(parser.add_subparsers(dest="command", required=True))
+    return parser.parse_args(["jog", *argv])
+
+
+def run(argv: list[str]) -> int:
+    args = parse(argv)
+    return args.handler(args)
+
+
+@contextmanager
+def board(rig_name: str):
+    sim = SimRig(load_rig(rig_name), seed=0, profile="ideal")
+    fake = FakeMarlin if rig_name == "vicra" else FakeOpenDobot
+    with fake(sim.arm, time_scale=0.0, boot_delay_s=0.05) as fw:
+        yield sim, fw
+
+
+def test_jog_moves_the_vicra_shoulder_and_reports_json(capsys):
+    with board("vicra") as (sim, fw):
+        assert run(["--rig", "vicra", "--port", fw.port, "--joint", "shoulder", "--by", "10",
+                    "--speed", "1", "--json"]) == 0
+        report = json.loads(capsys.readouterr().out)
+        assert math.degrees(sim.joint_positions()["shoulder"]) == pytest.approx(10, abs=0.03)
+    assert report["rig"] == "vicra" and report["port"] == fw.port
+    assert report["joint"] == "shoulder" and report["unit"] == "deg" and report["relative"]
+    assert report["baudrate"] == 250000 and report["speed"] == 1.0
+    assert report["position"] == pytest.approx({"shoulder": 10.0, "elbow": 90.0, "z": 250.0})
+    assert report["units"] == {"shoulder": "deg", "elbow": "deg", "z": "mm"}
+
+
+def test_jog_moves_z_in_mm_and_prints_text(capsys):
+    with board("vicra") as (sim, fw):
+        assert run(["--rig", "vicra", "--port", fw.port, "--joint", "z", "--by", "-20"]) == 0
+        out = capsys.readouterr().out
+        assert sim.joint_positions()["z"] == pytest.approx(0.230, abs=1e-5)
+    assert f"vicra on {fw.port}: z moved by -20 mm at speed 0.5" in out
+    assert "z 230.000 mm" in out
+
+
+def test_jog_tool_is_an_absolute_servo_angle(capsys):
+    with board("vicra") as (sim, fw):
+        assert run(["--rig", "vicra", "--port", fw.port, "--joint", "tool", "--by", "90",
+                    "--json"]) == 0
+        report = json.loads(capsys.readouterr().out)
+        tool = float(sim.data.qpos[sim.qadr["tool"]])
+    assert tool == pytest.approx(math.pi / 2, abs=0.05)
+    assert report["relative"] is False and report["unit"] == "deg"
+
+
+def test_jog_the_dobot_base_and_gripper(capsys):
+    with board("dobot") as (sim, fw):
+        assert run(["--rig", "dobot", "--port", fw.port, "--joint", "base", "--by", "5",
+                    "--baudrate", "115200", "--timeout", "0.5", "--json"]) == 0
+        report = json.loads(capsys.readouterr().out)
+        assert math.degrees(sim.joint_positions()["base"]) == pytest.approx(5, abs=0.03)
+        assert report["position"]["base"] == pytest.approx(5.0)
+        assert run(["--rig", "dobot", "--port", fw.port, "--joint", "gripper", "--by",
+                    "30"]) == 0
+        assert "gripper opened to 30 mm" in capsys.readouterr().out
+
+
+def test_jog_refuses_a_joint_the_rig_does_not_have(tmp_path):
+    with pytest.raises(UsageError, match="rig vicra has no joint 'base'"):
+        run(["--rig", "vicra", "--port", "/dev/null", "--joint", "base", "--by", "1"])
+
+
+def test_jog_past_a_limit_is_a_driver_error_and_nothing_moves():
+    with board("vicra") as (sim, fw):
+        before = sim.joint_positions()
+        with pytest.raises(JointLimitError, match="shoulder would reach 130.00 deg"):
+            run(["--rig", "vicra", "--port", fw.port, "--joint", "shoulder", "--by", "130"])
+        assert sim.joint_positions() == before
+
+
+def test_jog_errors_are_driver_errors_with_one_line():
+    with pytest.raises(RobotLinkError) as caught:
+        run(["--rig", "vicra", "--port", "/dev/no-such-port", "--joint", "z", "--by", "1"])
+    assert isinstance(caught.value, DriverError) and "\n" not in str(caught.value)
+    with pytest.raises(DriverError, match="no such rig file"):
+        run(["--rig", "nosuchrig", "--port", "/dev/null", "--joint", "z", "--by", "1"])
+
+
+@pytest.mark.parametrize("argv", [
+    ["--joint", "wrist", "--by", "1"], ["--joint", "z", "--by", "nan"],
+    ["--joint", "z", "--by", "1", "--speed", "3"], ["--joint", "z", "--by", "1", "--speed", "0"],
+    ["--joint", "z", "--by", "1", "--baudrate", "fast"], ["--joint", "z"],
+])
+def test_jog_rejects_bad_arguments(argv):
+    with pytest.raises(SystemExit) as caught:                   # cli's parser: UsageError
+        parse(["--rig", "vicra", "--port", "/dev/null", *argv])
+    assert caught.value.code == 2
+
+
+def test_cmd_jog_is_the_handler():
+    assert parse(["--rig", "vicra", "--port", "p", "--joint", "z", "--by", "1"]).handler is cmd_jog
