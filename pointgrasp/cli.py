@@ -472,6 +472,10 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--json", action="store_true")
     record.set_defaults(handler=cmd_record)
 
+    from pointgrasp.jog import add_jog_parser
+
+    add_jog_parser(commands)
+
     calibrate = commands.add_parser(
         "calibrate", help="hand-eye calibration of a SCARA rig (the shoulder axis)",
         description="Move the arm, measure the marker and the supporting plane, fit the "
