@@ -93,6 +93,7 @@ GRIPPER_RANGE = (208, 480)        # open-dobot servoGrab: closed .. open
 TOOL_MAX = 1024                   # open-dobot servoRot: 0 .. 1024 for 0 .. 180 deg
 TOOL_MAX_DEG = 180.0
 RESYNC = b"\xff" * 20             # finishes any partial frame; then dropped byte by byte
+STOP_SETTLE_SLICES = 5           # after a stop, counters unchanged this many slices: settled
 BOARD_QUEUE_SLOTS = 199           # CMD_QUEUE_SIZE 200, a ring buffer with one slot free
 COUNTER_SIGNS = (1, 1, -1)        # a set direction bit means +steps for base, rear; - forearm
 _READ_POLL_S = 0.01               # pyserial read timeout: how often deadlines are checked
@@ -641,16 +642,17 @@ class DobotRobot(SerialArm):
             time.sleep(SLICE_S)
 
     def _adopt_counters(self) -> None:
-        """After a stop: wait for the counters to settle and take them as the position."""
-        time.sleep(2 * SLICE_S)
+        """After a stop: wait for the counters to settle and take them as the position.
+
+        The slice that was running finishes (within 20 ms on the board); the counters
+        count as settled once they stay put for :data:`STOP_SETTLE_SLICES` slices.
+        """
         deadline = time.monotonic() + self.timeout_s + 1.0
-        last = self._get_counters()
-        while True:
+        now, still = self._get_counters(), 0
+        while still < STOP_SETTLE_SLICES and time.monotonic() < deadline:
             time.sleep(SLICE_S)
-            now = self._get_counters()
-            if now == last or time.monotonic() >= deadline:
-                break
-            last = now
+            last, now = now, self._get_counters()
+            still = still + 1 if now == last else 0
         if now != self._counters:                  # something ran: adopt where it got to
             self._counters = now
             self.logical = {name: count / spu for name, count, spu

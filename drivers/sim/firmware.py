@@ -137,7 +137,8 @@ id  command                      request   payload                            re
   the same queue and take effect when they reach its head (:attr:`laser_on`
   and so on).
 - ``CMD_EMERGENCY_STOP`` clears the queue. The slice already running finishes,
-  and the board keeps accepting commands (the firmware has no latched stop).
+  the arm comes to rest, and the board keeps accepting commands (the firmware
+  has no latched stop).
 - ``CMD_GET_COUNTERS`` gives the steps done since power-up (or since
   ``CMD_SET_COUNTERS``), which start at each joint's ``start`` in steps.
 - If the arm is halted (:meth:`SimArm.halt`, by another client), every slice
@@ -1207,6 +1208,14 @@ class _DobotBoard(_Board):
             return
         with self._cv:
             self._counters = [c + s for c, s in zip(self._counters, piece.steps, strict=True)]
+            ended = not last and not any(isinstance(e, _Slice) for e in self._queue)
+        if ended:
+            # The stream ended under this slice (an emergency stop cleared the queue): the
+            # arm comes to rest instead of staying in mid-motion.
+            try:
+                arm.move_steps(dict.fromkeys(self._joints, 0), 0.0, ramp=0.0, settle=True)
+            except SimHaltedError:
+                pass
 
 
 class FakeOpenDobot(_PtyFirmware):

@@ -404,6 +404,35 @@ def test_a_silent_port_times_out_at_connection():
         os.close(master)
 
 
+def test_fake_open_dobot_brings_the_arm_to_rest_when_a_stop_lands_mid_slice(dobot):
+    """drivers.sim.firmware fix: a stop during a slice that expected more left the arm moving."""
+    import serial
+
+    class StopDuringSlice(ArmProbe):
+        def move_steps(self, steps, duration_s, **options):
+            if len(self.moves()) == 3:                       # queue not empty: no settle
+                host.write(encode_frame(DobotCommand.EMERGENCY_STOP)[0])
+                assert wait_until(lambda: not fw._board._queue)
+            super().move_steps(steps, duration_s, **options)
+
+    probe = StopDuringSlice(dobot.arm)
+    start = dobot.joint_positions()["base"]
+    with FakeOpenDobot(probe, time_scale=1.0, boot_delay_s=0.05) as fw:
+        host = serial.Serial(fw.port, 115200, timeout=1.0)
+        try:
+            time.sleep(0.2)                                  # the boot
+            piece = encode_steps_payload((100, 0, 0), GRIPPER_RANGE[1], 0)
+            for _ in range(20):
+                host.write(encode_frame(DobotCommand.STEPS, piece)[0])
+            assert wait_until(lambda: len(probe.moves()) == 5)   # 4 slices, then the rest
+            time.sleep(0.1)
+        finally:
+            host.close()
+    assert probe.moves()[-1] == ({"base": 0, "rear_arm": 0, "forearm": 0}, 0.0)
+    assert sum(steps["base"] for steps, _ in probe.moves()) == 400
+    assert dobot.joint_positions()["base"] - start == pytest.approx(400 / SPU, abs=0.5 / SPU)
+
+
 # ----------------------------------------------------------------------------- properties
 
 def test_crc_and_wire_values_of_the_driver():
