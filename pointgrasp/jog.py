@@ -116,12 +116,16 @@ def cmd_jog(args) -> int:
     """
     from drivers.sim.rig import load_rig
     from pointgrasp.cli import UsageError
+    from pointgrasp.errors import PointgraspError
+
+    class JogUsageError(UsageError, PointgraspError):
+        """A UsageError that ``python -m pointgrasp.cli`` (a second copy of cli) catches too."""
 
     rig = load_rig(args.rig)
     steppers = [j.name for j in rig.joints]
     if args.joint not in (*steppers, TOOL, GRIPPER):
-        raise UsageError(f"rig {rig.name} has no joint {args.joint!r}; it has "
-                         f"{', '.join(steppers)}, {TOOL} and {GRIPPER}")
+        raise JogUsageError(f"rig {rig.name} has no joint {args.joint!r}; it has "
+                            f"{', '.join(steppers)}, {TOOL} and {GRIPPER}")
     robot_class, default_baudrate = _robot_class(rig.kind)
     baudrate = args.baudrate or default_baudrate
     options = {} if args.timeout is None else {"timeout_s": args.timeout}

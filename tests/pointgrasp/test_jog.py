@@ -120,3 +120,18 @@ def test_jog_rejects_bad_arguments(argv):
 
 def test_cmd_jog_is_the_handler():
     assert parse(["--rig", "vicra", "--port", "p", "--joint", "z", "--by", "1"]).handler is cmd_jog
+
+
+def test_the_cli_runs_jog_and_turns_bad_input_into_one_line(capsys):
+    from pointgrasp.cli import main
+
+    with board("vicra") as (sim, fw):
+        assert main(["jog", "--rig", "vicra", "--port", fw.port, "--joint", "elbow", "--by",
+                     "-5", "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["position"]["elbow"] == pytest.approx(85.0)
+    assert main(["jog", "--rig", "vicra", "--port", fw.port, "--joint", "base", "--by",
+                 "1"]) == 2
+    assert main(["jog", "--rig", "vicra", "--port", "/dev/no-such-port", "--joint", "z",
+                 "--by", "1"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and "no joint 'base'" in err[0] and "cannot open" in err[1]
