@@ -7,8 +7,11 @@ from drivers.dataset import CameraInfo, DatasetCamera, DatasetWriter, read_camer
 from drivers.errors import DatasetError, DriverError, FrameError
 from drivers.frames import Camera, Intrinsics, RGBDFrame
 from drivers.registration import register_depth_to_color
+from drivers.rig import JointSpec, RigError, RigSpec, load_rig
+from drivers.robot import JointLimitError, Robot
 
 __all__ = [
     "Camera", "CameraInfo", "DatasetCamera", "DatasetError", "DatasetWriter", "DriverError",
-    "FrameError", "Intrinsics", "RGBDFrame", "read_camera_json", "register_depth_to_color",
+    "FrameError", "Intrinsics", "JointLimitError", "JointSpec", "RGBDFrame", "RigError",
+    "RigSpec", "Robot", "load_rig", "read_camera_json", "register_depth_to_color",
 ]

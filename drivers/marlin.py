@@ -120,7 +120,7 @@ from drivers.serial_robot import (
 )
 
 if TYPE_CHECKING:
-    from drivers.sim.rig import RigSpec
+    from drivers.rig import RigSpec
 
 __all__ = [
     "MarlinReply", "MarlinReplyParser", "MarlinRobot", "MarlinStats", "ReplyKind",

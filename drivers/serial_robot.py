@@ -27,7 +27,7 @@ from drivers.robot import JointLimitError
 if TYPE_CHECKING:
     import serial
 
-    from drivers.sim.rig import JointSpec, RigSpec
+    from drivers.rig import JointSpec, RigSpec
 
 __all__ = [
     "FirmwareError", "FirmwareHaltedError", "FirmwareLimitError", "RobotError",

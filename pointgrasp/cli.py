@@ -19,13 +19,9 @@ from tqdm import tqdm
 from calibration.scara import CalibrationError
 from calibration.store import CalibrationFileError
 from drivers.errors import DriverError
-from pointgrasp.errors import PointgraspError
+from pointgrasp.errors import PointgraspError, UsageError
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
-
-
-class UsageError(Exception):
-    """Bad command-line arguments."""
 
 
 class _Parser(argparse.ArgumentParser):

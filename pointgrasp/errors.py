@@ -19,3 +19,7 @@ class NoDepthError(PerceptionError):
 
 class NoPlaneError(PerceptionError):
     """No supporting plane was found in the frame."""
+
+
+class UsageError(PointgraspError, ValueError):
+    """Bad command-line arguments (a command prints it on one line and exits 2)."""

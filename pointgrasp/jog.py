@@ -109,23 +109,19 @@ def cmd_jog(args) -> int:
 
     Raises
     ------
-    pointgrasp.cli.UsageError
+    pointgrasp.errors.UsageError
         When the joint is not one of the rig's.
     drivers.errors.DriverError
         When the rig file is bad, the move is refused (limits) or the link fails.
     """
-    from drivers.sim.rig import load_rig
-    from pointgrasp.cli import UsageError
-    from pointgrasp.errors import PointgraspError
-
-    class JogUsageError(UsageError, PointgraspError):
-        """A UsageError that ``python -m pointgrasp.cli`` (a second copy of cli) catches too."""
+    from drivers.rig import load_rig
+    from pointgrasp.errors import UsageError
 
     rig = load_rig(args.rig)
     steppers = [j.name for j in rig.joints]
     if args.joint not in (*steppers, TOOL, GRIPPER):
-        raise JogUsageError(f"rig {rig.name} has no joint {args.joint!r}; it has "
-                            f"{', '.join(steppers)}, {TOOL} and {GRIPPER}")
+        raise UsageError(f"rig {rig.name} has no joint {args.joint!r}; it has "
+                         f"{', '.join(steppers)}, {TOOL} and {GRIPPER}")
     robot_class, default_baudrate = _robot_class(rig.kind)
     baudrate = args.baudrate or default_baudrate
     options = {} if args.timeout is None else {"timeout_s": args.timeout}

@@ -13,7 +13,7 @@ import math
 import numpy as np
 from scipy.optimize import least_squares
 
-from drivers.sim.rig import RigSpec
+from drivers.rig import RigSpec
 from pointgrasp.errors import ParameterError
 
 

@@ -18,9 +18,9 @@ import numpy as np
 
 from drivers.dataset import DatasetWriter, write_atomically
 from drivers.frames import Intrinsics
+from drivers.rig import RigSpec
 from drivers.sim.arm import SimRig
 from drivers.sim.profile import ErrorProfile
-from drivers.sim.rig import RigSpec
 
 POSE_TRIES = 50
 MIN_MARKER_PX = 300      # a marker this large in the image is detected reliably

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.sim.rig import JointSpec
+from drivers.rig import JointSpec
 
 
 def play(output: float, motor: float, width: float) -> float:

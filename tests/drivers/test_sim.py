@@ -18,6 +18,7 @@ import pytest
 import yaml
 from scipy.optimize import fsolve
 
+from drivers.rig import rig_path
 from drivers.robot import JointLimitError, Robot
 from drivers.sim import (
     SIZE_CLASSES,
@@ -30,7 +31,6 @@ from drivers.sim import (
     load_rig,
     parse_rig,
 )
-from drivers.sim.rig import rig_path
 from drivers.sim.stepper import play
 from drivers.sim.world import TIMESTEP_S
 

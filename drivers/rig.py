@@ -18,7 +18,7 @@ import yaml
 
 from drivers.errors import DriverError
 
-RIGS_DIR = Path(__file__).resolve().parents[2] / "data" / "rigs"
+RIGS_DIR = Path(__file__).resolve().parents[1] / "data" / "rigs"
 KINDS = ("scara", "dobot")
 JOINTS = {"scara": ("shoulder", "elbow", "z"), "dobot": ("base", "rear_arm", "forearm")}
 LINKS = {"scara": ("a1", "a2"),
