@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 BIN := $(VENV)/bin
 SAMPLE := data/sample
 DEBIAN_PACKAGES := python3 python3-venv python3-pip libusb-1.0-0 libgl1 libegl1 libx11-6 \
-	libgomp1 libudev1 libegl-mesa0 libgl1-mesa-dri libgbm1
+	libgomp1 libudev1 libegl-mesa0 libgl1-mesa-dri libgbm1 libopenni2-0
 REALDATA := ../shared/realdata
 
 .PHONY: demo test bench lint system-packages clean

@@ -167,19 +167,46 @@ def cmd_synth(args) -> int:
 
 
 def cmd_record(args) -> int:
-    from drivers.sim import load_rig
-    from drivers.sim.record import record_sim
-
-    rig = load_rig(args.rig)
     out = Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.overwrite:
         raise UsageError(f"{out} is not empty (pass --overwrite to record into it anyway)")
+    if args.camera == "sim":
+        return _record_sim(args, out)
+    from drivers.cameras import open_camera
+    from drivers.record import record
+
+    name, _, path = args.camera.partition(":")
+    options = {"device": args.device, "playback": args.playback, "width": args.width,
+               "height": args.height, "fps": args.fps, "timeout_s": args.timeout,
+               "openni_lib": args.openni_lib, "registration": args.registration,
+               "calibration": args.calibration, "align": args.align}
+    if name == "dataset":
+        if not path:
+            raise UsageError("--camera dataset:PATH needs the dataset folder")
+        options = {"path": path}
+    with open_camera(name, **options) as camera, tqdm(
+            total=args.frames, desc="record", unit="frame", disable=None,
+            file=sys.stderr) as bar:
+        count = record(camera, out, args.frames, progress=bar.update)
+    if args.json:
+        print(json.dumps({"dataset": str(out), "camera": args.camera, "frames": count}))
+    else:
+        ended = "" if count == args.frames else " (the recording ended early)"
+        print(f"wrote {count} frames from {args.camera} to {out}{ended}")
+    return EXIT_OK
+
+
+def _record_sim(args, out: Path) -> int:
+    from drivers.rig import load_rig
+    from drivers.sim.record import record_sim
+
+    rig = load_rig(args.rig)
     with tqdm(total=args.frames, desc="record", unit="frame", disable=None,
               file=sys.stderr) as bar:
         truth = record_sim(out, rig, args.seed, args.frames, profile=args.profile,
                            objects=args.objects, targets=args.targets, progress=bar.update)
     if args.json:
-        print(json.dumps({"dataset": str(out), "camera": args.camera, "rig": rig.name,
+        print(json.dumps({"dataset": str(out), "camera": "sim", "rig": rig.name,
                           "frames": len(truth["frames"]), "truth": str(out / "truth.json")}))
     else:
         print(f"wrote {len(truth['frames'])} frames of the simulated {rig.name} rig to {out}")
@@ -447,11 +474,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     record = commands.add_parser(
         "record", help="record RGB-D frames into a dataset folder",
-        description="Record frames in the dataset layout. With --camera sim each frame is a "
-                    "new seeded scene of the simulated rig, and DATASET/truth.json holds its "
-                    "ground truth (camera frame, metres).")
-    record.add_argument("--camera", choices=("sim",), default="sim",
-                        help="camera to record from (default sim)")
+        description="Record frames in the dataset layout, with the device's intrinsics and "
+                    "depth scale. With --camera sim each frame is a new seeded scene of the "
+                    "simulated rig, and DATASET/truth.json holds its ground truth (camera "
+                    "frame, metres); --rig, --profile, --objects and --targets apply to it.")
+    record.add_argument("--camera", default="sim",
+                        metavar="sim|realsense|astra|orbbec|dataset:PATH",
+                        help="camera to record from (default sim); a hardware camera needs "
+                             "its extra: pip install '.[realsense]', '.[openni]' or "
+                             "'.[orbbec]'")
     record.add_argument("--out", required=True, metavar="DATASET", help="dataset folder")
     record.add_argument("--frames", type=_positive_int, default=10)
     record.add_argument("--seed", type=_seed, default=0)
@@ -465,6 +496,23 @@ def build_parser() -> argparse.ArgumentParser:
                         metavar="{0..5}", help="target markers on the table (default 1)")
     record.add_argument("--overwrite", action="store_true",
                         help="record into a folder that is not empty")
+    hardware = record.add_argument_group("hardware cameras")
+    hardware.add_argument("--device", help="serial number (or OpenNI2 URI) of the camera")
+    hardware.add_argument("--playback", metavar="FILE",
+                          help="replay a recording (.bag/.db3, .oni for astra)")
+    hardware.add_argument("--width", type=_positive_int)
+    hardware.add_argument("--height", type=_positive_int)
+    hardware.add_argument("--fps", type=_positive_int)
+    hardware.add_argument("--timeout", type=_positive_float, metavar="S",
+                          help="seconds a frame may take")
+    hardware.add_argument("--openni-lib", metavar="PATH",
+                          help="astra: folder with Orbbec's libOpenNI2.so")
+    hardware.add_argument("--registration", choices=("auto", "device", "software"),
+                          help="astra: depth-to-colour registration")
+    hardware.add_argument("--calibration", metavar="FILE",
+                          help="astra: JSON calibration for software registration")
+    hardware.add_argument("--align", choices=("software", "hardware"),
+                          help="orbbec: alignment of depth to colour")
     record.add_argument("--json", action="store_true")
     record.set_defaults(handler=cmd_record)
 

@@ -51,8 +51,9 @@ def import_sdk(module: str, extra: str, package: str, quiet_stdout: bool = False
     package : str
         The PyPI distribution (``pyrealsense2``).
     quiet_stdout : bool
-        Send what the SDK writes to standard output while it loads to standard error
-        instead (some print banners from C++, which would corrupt ``--json`` output).
+        Discard what the SDK writes to standard output while it loads (some print
+        banners from C++, which would corrupt ``--json`` output and a command's
+        one-line errors).
 
     Raises
     ------
@@ -61,7 +62,7 @@ def import_sdk(module: str, extra: str, package: str, quiet_stdout: bool = False
         is absent, or the loader's reason when it is installed but does not load.
     """
     try:
-        with _stdout_to_stderr() if quiet_stdout else contextlib.nullcontext():
+        with _stdout_discarded() if quiet_stdout else contextlib.nullcontext():
             return importlib.import_module(module)
     except ImportError as exc:
         if exc.name == module or module.startswith(f"{exc.name}."):
@@ -72,20 +73,19 @@ def import_sdk(module: str, extra: str, package: str, quiet_stdout: bool = False
 
 
 @contextlib.contextmanager
-def _stdout_to_stderr():
-    """Send standard output to standard error for the duration: Python's ``sys.stdout``
-    and file descriptor 1 (what C code writes to)."""
-    with contextlib.redirect_stdout(sys.stderr):
+def _stdout_discarded():
+    """Discard standard output for the duration: Python's ``sys.stdout`` and file
+    descriptor 1 (what C code writes to)."""
+    with open(os.devnull, "w") as sink, contextlib.redirect_stdout(sink):
         try:
             stdout_fd = sys.__stdout__.fileno()
-            stderr_fd = sys.__stderr__.fileno()
         except (AttributeError, OSError, ValueError):    # no real descriptors (embedded)
             yield
             return
         sys.__stdout__.flush()
         saved = os.dup(stdout_fd)
         try:
-            os.dup2(stderr_fd, stdout_fd)
+            os.dup2(sink.fileno(), stdout_fd)
             yield
         finally:
             sys.__stdout__.flush()

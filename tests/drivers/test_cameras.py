@@ -103,13 +103,13 @@ def test_an_sdk_that_is_installed_but_broken_says_so(tmp_path, monkeypatch):
         import_sdk("brokensdk", extra="x", package="brokensdk")
 
 
-def test_an_sdk_banner_goes_to_stderr_not_stdout(tmp_path, monkeypatch, capfd):
+def test_an_sdk_banner_is_kept_off_the_output(tmp_path, monkeypatch, capfd):
     (tmp_path / "noisysdk.py").write_text(
         "import os\nprint('python banner', flush=True)\nos.write(1, b'C banner\\n')\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     import_sdk("noisysdk", extra="x", package="noisysdk", quiet_stdout=True)
     out, err = capfd.readouterr()
-    assert out == "" and "python banner" in err and "C banner" in err
+    assert out == "" and "banner" not in err
     print("stdout works again")
     assert capfd.readouterr().out == "stdout works again\n"
 

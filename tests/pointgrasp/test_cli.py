@@ -142,3 +142,23 @@ def test_bench_on_a_small_dataset(synthetic_dataset):
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["frames"] == 3 and report["speedup"] > 0
+
+
+def test_record_from_a_dataset_camera_round_trips(tmp_path):
+    from drivers.dataset import DatasetCamera
+
+    source = tmp_path / "source"
+    write_synthetic_dataset(source, frames=2)
+    result = subprocess.run([sys.executable, "-m", "pointgrasp.cli", "record", "--camera",
+                             f"dataset:{source}", "--frames", "2", "--out",
+                             str(tmp_path / "copy"), "--json"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["frames"] == 2
+    original, copy = DatasetCamera(source), DatasetCamera(tmp_path / "copy")
+    for a, b in zip(original.ids, copy.ids, strict=True):
+        np.testing.assert_array_equal(original.load(a).color, copy.load(b).color)
+        np.testing.assert_allclose(original.load(a).depth, copy.load(b).depth, atol=1e-3)
+    missing = subprocess.run([sys.executable, "-m", "pointgrasp.cli", "record", "--camera",
+                              "orbbec", "--out", str(tmp_path / "none")], capture_output=True,
+                             text=True)
+    assert missing.returncode == 2 and len(missing.stderr.strip().splitlines()) == 1
