@@ -213,41 +213,31 @@ def _record_sim(args, out: Path) -> int:
     return EXIT_OK
 
 
-def _sim_rig(name: str, seed: int, profile: str):
-    """A simulated rig for ``--rig sim`` / ``sim:dobot`` / ``sim:FILE.yaml``."""
-    from drivers.sim import SimRig, load_rig
-
-    if name != "sim" and not name.startswith("sim:"):
-        raise UsageError(f"--rig {name}: only simulated rigs (sim, sim:vicra, sim:dobot, "
-                         f"sim:FILE.yaml) are driven by this command so far")
-    return SimRig(load_rig(name.partition(":")[2] or "vicra"), seed=seed, profile=profile,
-                  objects=0, targets=0)
-
-
 def cmd_calibrate(args) -> int:
     from calibration.store import CalibrationFileError, read_calibration, write_calibration
     from pointgrasp.calibrate import plane_moved, supporting_plane
     from pointgrasp.marker import MarkerDetector
+    from pointgrasp.rigs import open_rig
 
-    sim = _sim_rig(args.rig, args.seed, args.profile)
-    try:
-        rig = sim.rig
-        methods = (("least_squares", "two_step") if rig.kind == "scara"
+    with open_rig(args.rig, args.seed, args.profile, port=args.port, camera=args.camera,
+                  baudrate=args.baudrate) as rig:
+        spec = rig.spec
+        methods = (("least_squares", "two_step") if spec.kind == "scara"
                    else ("least_squares", "three_point"))
         if args.method not in methods:
-            raise UsageError(f"--method {args.method}: the {rig.name} rig's methods are "
+            raise UsageError(f"--method {args.method}: the {spec.name} rig's methods are "
                              f"{', '.join(methods)}")
-        k = sim.camera.intrinsics
-        camera_info = {"model": rig.camera.model, "width": k.width, "height": k.height,
+        k = rig.camera.intrinsics
+        camera_info = {"model": spec.camera.model, "width": k.width, "height": k.height,
                        "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}
         out = Path(args.out)
         reason = "no calibration yet"
         if out.exists():
             try:
-                old = read_calibration(out, rig=rig.name, camera=camera_info)
+                old = read_calibration(out, rig=spec.name, camera=camera_info)
                 stale = plane_moved(np.array(old.measurements["plane_normal"]),
                                     float(old.measurements["plane_offset"]),
-                                    supporting_plane(sim.camera))
+                                    supporting_plane(rig.camera))
             except CalibrationFileError as exc:
                 stale = str(exc)
             if stale is None and not args.force:
@@ -258,73 +248,74 @@ def cmd_calibrate(args) -> int:
             reason = stale or "forced"
             if stale:
                 print(f"pointgrasp: {stale}; recalibrating", file=sys.stderr)
-        detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
-        if rig.kind == "scara":
-            record, summary = _calibrate_scara(sim, detector, args, camera_info)
-        else:
-            record, summary = _calibrate_cartesian(sim, detector, args, camera_info)
+        detector = MarkerDetector(spec.marker.dictionary, spec.marker.size)
+        calibrate = _calibrate_scara if spec.kind == "scara" else _calibrate_cartesian
+        record, summary = calibrate(rig, detector, args, camera_info)
         write_calibration(out, record)
-    finally:
-        sim.close()
     summary = {"calibration": str(out), "status": "calibrated", "reason": reason, **summary}
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"{out}: {summary['method']} calibration ({reason}); on the simulated rig it is "
-              + ", ".join(f"{k.removeprefix('simulated_')} {v:.3f}" for k, v in summary.items()
-                          if k.startswith("simulated_")))
+        truth = ", ".join(f"{k.removeprefix('simulated_')} {v:.3f}" for k, v in summary.items()
+                          if k.startswith("simulated_"))
+        print(f"{out}: {summary['method']} calibration ({reason})"
+              + (f"; on the simulated rig it is {truth}" if truth else ""))
     return EXIT_OK
 
 
-def _calibrate_scara(sim, detector, args, camera_info):
+def _calibrate_scara(rig, detector, args, camera_info):
     from calibration.store import CalibrationRecord
     from pointgrasp.calibrate import calibrate_least_squares, calibrate_two_step, capture_scara
 
-    rig = sim.rig
-    capture = capture_scara(sim.robot, sim.camera, detector, rig.marker.id)
+    spec = rig.spec
+    capture = capture_scara(rig.robot, rig.camera, detector, spec.marker.id)
     axis = (calibrate_two_step(capture) if args.method == "two_step"
             else calibrate_least_squares(capture, seed=args.seed))
     quality = {"residual_rms_mm": 1000 * axis.residual_rms,
                "axis_sigma_deg": axis.axis_sigma_deg,
                "predicted_error_mm_at_200mm": 200 * math.radians(axis.axis_sigma_deg)
                if math.isfinite(axis.axis_sigma_deg) else None}
-    record = CalibrationRecord(rig.name, camera_info, axis.method, axis.to_dict(),
+    record = CalibrationRecord(spec.name, camera_info, axis.method, axis.to_dict(),
                                capture.to_dict(), quality)
-    true_axis = sim.T_cam_robot[:3, 2]
-    return record, {"method": axis.method, "z_axis": axis.z_axis.tolist(),
-                    "point": axis.point.tolist(), "axis_sigma_deg": axis.axis_sigma_deg,
-                    "residual_rms_mm": 1000 * axis.residual_rms,
-                    "simulated_axis_error_deg": math.degrees(math.acos(
-                        min(1.0, float(axis.z_axis @ true_axis))))}
+    summary = {"method": axis.method, "z_axis": axis.z_axis.tolist(),
+               "point": axis.point.tolist(), "axis_sigma_deg": axis.axis_sigma_deg,
+               "residual_rms_mm": 1000 * axis.residual_rms}
+    if rig.sim is not None:
+        true_axis = rig.sim.T_cam_robot[:3, 2]
+        summary["simulated_axis_error_deg"] = math.degrees(math.acos(
+            min(1.0, float(axis.z_axis @ true_axis))))
+    return record, summary
 
 
-def _calibrate_cartesian(sim, detector, args, camera_info):
+def _calibrate_cartesian(rig, detector, args, camera_info):
     from calibration.cartesian import fit_least_squares, three_point
     from calibration.store import CalibrationRecord
     from pointgrasp.calibrate import capture_cartesian
 
-    rig = sim.rig
-    capture = capture_cartesian(sim.robot, sim.camera, detector, rig)
-    offset = np.array([0.0, 0.0, rig.marker.height_above_tool_tip])
+    spec = rig.spec
+    capture = capture_cartesian(rig.robot, rig.camera, detector, spec)
+    offset = np.array([0.0, 0.0, spec.marker.height_above_tool_tip])
     if args.method == "three_point":
         T, scale, rms = three_point(capture.markers[:3], capture.tool_robot[0], offset), 1.0, None
     else:
         fit = fit_least_squares(capture.markers, capture.tool_robot, capture.yaw, offset,
                                 fit_depth_scale=True)
         T, scale, rms = fit.T_cam_robot, fit.depth_scale, 1000 * fit.rms
-    # How far the calibration puts workspace points from where they are (simulator truth).
-    grid = np.stack(np.meshgrid(np.linspace(*rig.workspace_radius, 4),
-                                np.linspace(-0.1, 0.1, 4), [0.0, 0.05]), -1).reshape(-1, 3)
-    T_true = sim.T_cam_robot
-    errors = np.linalg.norm(grid @ (T[:3, :3] - T_true[:3, :3]).T + T[:3, 3] - T_true[:3, 3],
-                            axis=1)
-    record = CalibrationRecord(rig.name, camera_info, args.method,
+    record = CalibrationRecord(spec.name, camera_info, args.method,
                                {"T_cam_robot": T.tolist(), "depth_scale": scale},
                                capture.to_dict(), {"residual_rms_mm": rms})
-    return record, {"method": args.method, "T_cam_robot": T.tolist(), "depth_scale": scale,
-                    "residual_rms_mm": rms,
-                    "simulated_workspace_error_mm": float(1000 * np.median(errors)),
-                    "simulated_workspace_max_error_mm": float(1000 * errors.max())}
+    summary = {"method": args.method, "T_cam_robot": T.tolist(), "depth_scale": scale,
+               "residual_rms_mm": rms}
+    if rig.sim is not None:
+        # How far the calibration puts workspace points from where they are.
+        grid = np.stack(np.meshgrid(np.linspace(*spec.workspace_radius, 4),
+                                    np.linspace(-0.1, 0.1, 4), [0.0, 0.05]), -1).reshape(-1, 3)
+        T_true = rig.sim.T_cam_robot
+        errors = np.linalg.norm(grid @ (T[:3, :3] - T_true[:3, :3]).T + T[:3, 3]
+                                - T_true[:3, 3], axis=1)
+        summary["simulated_workspace_error_mm"] = float(1000 * np.median(errors))
+        summary["simulated_workspace_max_error_mm"] = float(1000 * errors.max())
+    return record, summary
 
 
 def cmd_experiment(args) -> int:
@@ -527,7 +518,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "existing file is kept while the supporting plane has not moved in the "
                     "camera's view; when it has (the camera was moved), it recalibrates.")
     calibrate.add_argument("--rig", default="sim",
-                           help="sim, sim:vicra, sim:dobot or sim:FILE.yaml (default sim)")
+                           help="sim, sim:dobot, sim:FILE.yaml (simulated; default sim), or "
+                                "vicra, dobot, FILE.yaml (hardware: with --port and --camera)")
+    calibrate.add_argument("--port", help="hardware: the arm's serial port")
+    calibrate.add_argument("--baudrate", type=_positive_int, help="hardware: baud rate")
+    calibrate.add_argument("--camera", help="hardware: realsense, astra or orbbec")
     calibrate.add_argument("--method", choices=("least_squares", "two_step", "three_point"),
                            default="least_squares",
                            help="SCARA: least_squares or two_step; Dobot: least_squares or "

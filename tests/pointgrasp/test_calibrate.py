@@ -106,3 +106,18 @@ def test_calibration_experiment_reports_every_method():
         assert set(methods[name]["axis_error_deg"]) == {"median", "p95"}
         assert set(methods[name]["position_error_mm"]) == {"median", "p95"}
     assert methods["least_squares"]["axis_error_deg"]["median"] < 0.5   # 0.26 over 20 trials
+
+
+def test_calibration_through_the_serial_driver_and_fake_firmware():
+    """The same procedure over G-code: MarlinRobot talking to the fake Marlin on a pty."""
+    from drivers.marlin import MarlinRobot
+    from drivers.sim.firmware import FakeMarlin
+
+    rig = load_rig("vicra")
+    sim = SimRig(rig, seed=0, objects=0, targets=0)
+    detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
+    with FakeMarlin(sim.arm, time_scale=0, boot_delay_s=0.05) as firmware, \
+            MarlinRobot(rig, firmware.port, banner_quiet_s=0.05) as robot:
+        capture = capture_scara(robot, sim.camera, detector, rig.marker.id)
+    axis = calibrate_least_squares(capture)
+    assert math.degrees(math.acos(axis.z_axis @ sim.T_cam_robot[:3, 2])) < 0.3
