@@ -71,12 +71,6 @@ class AxisCalibration:
                 "point_sigma_m": self.point_sigma, "residual_rms_m": self.residual_rms,
                 **self.details}
 
-    @classmethod
-    def from_dict(cls, data: dict) -> AxisCalibration:
-        return cls(np.asarray(data["z_axis"], float), np.asarray(data["point"], float),
-                   data["method"], float(data["axis_sigma_deg"]), float(data["point_sigma_m"]),
-                   float(data["residual_rms_m"]))
-
 
 def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
     """Rotation matrix (3, 3) by ``angle`` (rad) about the unit vector ``axis`` (Rodrigues)."""

@@ -73,8 +73,9 @@ def sigma_rgb_from_line(points_rgb: np.ndarray) -> float:
     Returns
     -------
     float
-        Standard deviation (m) of ``z_RGB - z_ray``, where ``z_ray`` is the z of the
-        point of the centre's optical ray closest to the fitted line.
+        RMS (m) of ``z_RGB - z_ray``, where ``z_ray`` is the z of the point of the
+        centre's optical ray closest to the fitted line (the line fit takes out their
+        mean, so this is their standard deviation).
     """
     points_rgb = np.asarray(points_rgb, dtype=float)
     if len(points_rgb) < 5:

@@ -121,13 +121,20 @@ def read_calibration(path: str | Path, rig: str | None = None,
                                    float(data["created"]))
     except (KeyError, TypeError, ValueError) as error:
         raise CalibrationFileError(f"{path}: incomplete calibration file ({error})") from None
+    if not (isinstance(record.camera, dict) and isinstance(record.result, dict)
+            and isinstance(record.measurements, dict) and isinstance(record.quality, dict)):
+        raise CalibrationFileError(f"{path}: malformed calibration file (camera, result, "
+                                   f"measurements and quality must be objects)")
     if rig is not None and record.rig != rig:
         raise CalibrationFileError(f"{path}: this calibration belongs to rig {record.rig!r}, not "
-                                   f"{rig!r}: recalibrate")
+                                   f"{rig!r}: recalibrate (calibrate --force replaces it)")
     if camera is not None:
         for key in ("width", "height", "fx", "fy", "cx", "cy"):
-            if key in camera and not np.isclose(record.camera.get(key, np.nan), camera[key],
-                                                rtol=1e-6):
+            stored = record.camera.get(key)
+            if not isinstance(stored, int | float) or isinstance(stored, bool):
+                raise CalibrationFileError(f"{path}: malformed calibration file (camera {key} "
+                                           f"is {stored!r})")
+            if key in camera and not np.isclose(stored, camera[key], rtol=1e-6):
                 raise CalibrationFileError(f"{path}: made with another camera ({key} "
                                            f"{record.camera.get(key)} != {camera[key]}): "
                                            f"recalibrate")

@@ -21,6 +21,9 @@ from drivers.errors import DriverError
 RIGS_DIR = Path(__file__).resolve().parents[1] / "data" / "rigs"
 KINDS = ("scara", "dobot")
 JOINTS = {"scara": ("shoulder", "elbow", "z"), "dobot": ("base", "rear_arm", "forearm")}
+JOINT_UNITS = {"shoulder": "deg", "elbow": "deg", "z": "mm", "base": "deg", "rear_arm": "deg",
+               "forearm": "deg"}
+TARGET_MARKERS_MAX = 5       # ids marker.id + 1 ... + 5 are kept for markers on the table
 LINKS = {"scara": ("a1", "a2"),
          "dobot": ("base_height", "rear_arm", "forearm", "tool_reach", "tool_drop")}
 
@@ -208,10 +211,19 @@ def parse_rig(raw: object, source: str = "rig") -> RigSpec:
     spread = {"rad": math.radians(r.number("initial_position_spread.deg", low=0.0)),
               "m": r.number("initial_position_spread.mm", low=0.0) / 1000.0}
     tool_limits = tuple(math.radians(v) for v in r.interval("tool.limits_deg"))
+    if tool_limits[0] < -1e-9 or tool_limits[1] > math.pi + 1e-9:
+        raise RigError(f"{source}: tool.limits_deg: the tool servo turns within 0..180 deg")
     dictionary = r.text("marker.dictionary")
-    if not hasattr(cv2.aruco, dictionary):
+    if not dictionary.startswith("DICT_") or not hasattr(cv2.aruco, dictionary):
         raise RigError(f"{source}: marker.dictionary: unknown ArUco dictionary {dictionary!r}")
-    marker = MarkerSpec(id=r.integer("marker.id", low=0), dictionary=dictionary,
+    marker_count = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)) \
+        .bytesList.shape[0]
+    marker_id = r.integer("marker.id", low=0)
+    if marker_id + TARGET_MARKERS_MAX >= marker_count:
+        raise RigError(f"{source}: marker.id: {dictionary} has ids 0..{marker_count - 1}, and "
+                       f"the {TARGET_MARKERS_MAX} after the arm's are used on the table: use an "
+                       f"id below {marker_count - TARGET_MARKERS_MAX}")
+    marker = MarkerSpec(id=marker_id, dictionary=dictionary,
                         size=r.positive("marker.size_mm") / 1000.0,
                         height_above_tool_tip=r.number("marker.height_above_tool_tip_mm") / 1000.0)
     resolution = r.get("camera.resolution")
@@ -243,13 +255,26 @@ def parse_rig(raw: object, source: str = "rig") -> RigSpec:
         workspace_angle=tuple(math.radians(v) for v in r.interval("workspace.angle_deg")),
         column_height=r.positive("column_height_mm") / 1000.0 if kind == "scara" else 0.0,
         tool_length=r.positive("tool_length_mm") / 1000.0 if kind == "scara" else 0.0)
+    _check_workspace(rig, source)
     _check_marker_visible(rig, source)
     return rig
 
 
+def _check_workspace(rig: RigSpec, source: str) -> None:
+    """The workspace must lie within the arm's reach and one turn of the base."""
+    L = rig.links
+    reach = (L["a1"] + L["a2"] if rig.kind == "scara"
+             else L["rear_arm"] + L["forearm"] + L["tool_reach"])
+    if rig.workspace_radius[1] > reach:
+        raise RigError(f"{source}: workspace.radius_mm: {rig.workspace_radius[1] * 1000:g} mm "
+                       f"is beyond the arm's reach of {reach * 1000:g} mm")
+    if rig.workspace_angle[0] < -math.pi or rig.workspace_angle[1] > math.pi:
+        raise RigError(f"{source}: workspace.angle_deg: must lie within -180..180 deg")
+
+
 def _joint(r: _Reader, name: str) -> JointSpec:
     key = f"joints.{name}"
-    unit = r.choice(f"{key}.unit", ("deg", "mm"))
+    unit = r.choice(f"{key}.unit", (JOINT_UNITS[name],))
     scale = math.radians(1.0) if unit == "deg" else 1e-3
     limits = tuple(v * scale for v in r.interval(f"{key}.limits"))
     start = r.number(f"{key}.start") * scale

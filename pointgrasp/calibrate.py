@@ -166,14 +166,6 @@ def plane_moved(stored_normal: np.ndarray, stored_offset: float, plane: Plane) -
     return None
 
 
-def predicted_positioning_error(calibration: AxisCalibration, true_z_axis: np.ndarray,
-                                height: float = 0.2) -> float:
-    """Tool positioning error (m) an axis error causes when the marker is ``height`` (m)
-    above the target: the tool ends ``height`` along the true axis below the marker,
-    the calibration assumes along its own."""
-    return float(height * np.linalg.norm(calibration.z_axis - true_z_axis))
-
-
 @dataclass(frozen=True)
 class CartesianCapture:
     """Marker centres (N, 3, camera frame, m) at tool positions the arm believes it reached

@@ -232,22 +232,27 @@ def cmd_calibrate(args) -> int:
                        "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}
         out = Path(args.out)
         reason = "no calibration yet"
-        if out.exists():
+        if out.exists() and not args.force:
+            # Another rig's file, a newer format or a damaged one is not overwritten unasked.
+            old = read_calibration(out, rig=spec.name, camera=camera_info)
             try:
-                old = read_calibration(out, rig=spec.name, camera=camera_info)
-                stale = plane_moved(np.array(old.measurements["plane_normal"]),
-                                    float(old.measurements["plane_offset"]),
-                                    supporting_plane(rig.camera))
-            except CalibrationFileError as exc:
-                stale = str(exc)
-            if stale is None and not args.force:
+                normal = np.asarray(old.measurements["plane_normal"], dtype=float)
+                offset = float(old.measurements["plane_offset"])
+                if normal.shape != (3,) or not np.all(np.isfinite(normal)):
+                    raise ValueError(normal)
+            except (KeyError, TypeError, ValueError):
+                raise CalibrationFileError(f"{out}: malformed calibration file (no valid "
+                                           f"plane): pass --force to replace it") from None
+            stale = plane_moved(normal, offset, supporting_plane(rig.camera))
+            if stale is None:
                 print(json.dumps({"calibration": str(out), "status": "valid"}) if args.json
                       else f"{out}: still valid (the supporting plane has not moved); "
                            f"--force recalibrates")
                 return EXIT_OK
-            reason = stale or "forced"
-            if stale:
-                print(f"pointgrasp: {stale}; recalibrating", file=sys.stderr)
+            reason = stale
+            print(f"pointgrasp: {stale}; recalibrating", file=sys.stderr)
+        elif out.exists():
+            reason = "forced"
         detector = MarkerDetector(spec.marker.dictionary, spec.marker.size)
         calibrate = _calibrate_scara if spec.kind == "scara" else _calibrate_cartesian
         record, summary = calibrate(rig, detector, args, camera_info)

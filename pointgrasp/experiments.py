@@ -126,32 +126,80 @@ def calibration_experiment(trials: int = 10, seed: int = 0, rig_name: str = "vic
                 lost_captures += 1            # the re-aimed camera lost the marker
                 continue
             positions = [p for arc in capture.arcs for p in arc] + list(capture.track)
-            z_true = sim.T_cam_robot[:3, 2]
-            axes = {"two_step": calibrate_two_step(capture).z_axis,
-                    "least_squares": calibrate_least_squares(capture).z_axis}
+            failed = (np.full(3, np.nan), np.full(3, np.nan))
+            axes = {}
+            for name, method in (("two_step", calibrate_two_step),
+                                 ("least_squares", calibrate_least_squares)):
+                try:
+                    result = method(capture)
+                    axes[name] = (result.z_axis, result.point)
+                except CalibrationError:
+                    axes[name] = failed
             try:
-                axes["three_point"] = three_point_scara(sim, detector)[:3, 2]
+                T = three_point_scara(sim, detector)
+                axes["three_point"] = (T[:3, 2], T[:3, 3])
             except (CalibrationError, ParameterError, PerceptionError):
-                axes["three_point"] = np.full(3, np.nan)
+                axes["three_point"] = failed
             for name, T in opencv_baselines(sim, poses, positions).items():
-                axes[name] = T[:3, 2]
-            for name, axis in axes.items():
-                errors.setdefault(name, []).append(
-                    _angle_deg(axis, z_true) if np.all(np.isfinite(axis)) else float("nan"))
+                axes[name] = (T[:3, 2], T[:3, 3])     # the robot origin lies on the axis
+            for name, (axis, point) in axes.items():
+                for metric, value in _scores(sim, axis, point).items():
+                    errors.setdefault(name, {}).setdefault(metric, []).append(value)
         finally:
             sim.close()
             if progress is not None:
                 progress(1)
     methods = {}
-    for name, values in errors.items():
-        values = np.array(values)
-        finite = values[np.isfinite(values)]
-        position = 1000 * MARKER_HEIGHT_ABOVE_TARGET * 2 * np.sin(np.radians(finite) / 2)
-        methods[name] = {
-            "axis_error_deg": _summary(finite), "position_error_mm": _summary(position),
-            "failed": int(np.count_nonzero(~np.isfinite(values)))}
+    for name in ("two_step", "least_squares", "three_point", *OPENCV_HAND_EYE,
+                 *OPENCV_ROBOT_WORLD):
+        scores = {metric: np.array(values) for metric, values in errors.get(name, {}).items()}
+        axis = scores.get("axis_error_deg", np.array([]))
+        methods[name] = {metric: _summary(values[np.isfinite(values)])
+                         for metric, values in scores.items()} or {
+            "axis_error_deg": _summary(axis), "position_error_mm": _summary(axis),
+            "axis_offset_mm": _summary(axis)}
+        methods[name]["failed"] = int(np.count_nonzero(~np.isfinite(axis))) + lost_captures
     return {"rig": rig_name, "trials": trials, "seed": seed, "captures_lost": lost_captures,
             "marker_height_above_target_m": MARKER_HEIGHT_ABOVE_TARGET, "methods": methods}
+
+
+def _workspace_targets(sim: SimRig) -> np.ndarray:
+    """Targets (N, 3) spread over the workspace on the table, robot frame (m)."""
+    rig = sim.rig
+    radii = np.linspace(*rig.workspace_radius, 4)
+    angles = np.linspace(*rig.workspace_angle, 5)
+    r, a = np.meshgrid(radii, angles)
+    return np.column_stack([(r * np.cos(a)).ravel(), (r * np.sin(a)).ravel(),
+                            np.zeros(r.size)])
+
+
+def _scores(sim: SimRig, axis: np.ndarray, point: np.ndarray) -> dict[str, float]:
+    """How an estimated shoulder axis (camera frame) errs against the truth.
+
+    ``axis_error_deg``: its angle to the true axis. ``position_error_mm``: the median,
+    over targets spread over the workspace, of the tool's positioning error the axis
+    error causes when the marker is servoed 0.2 m above each target (the tool ends along
+    the true axis, the calibration assumes along its own). ``axis_offset_mm``: how far the
+    estimated axis passes from the true one at the table, which costs servo iterations.
+    """
+    nan = {"axis_error_deg": float("nan"), "position_error_mm": float("nan"),
+           "axis_offset_mm": float("nan")}
+    if not (np.all(np.isfinite(axis)) and np.all(np.isfinite(point))):
+        return nan
+    T = sim.T_cam_robot
+    z_true, origin = T[:3, 2], T[:3, 3]
+    axis = axis / np.linalg.norm(axis)
+    axis = axis if axis @ z_true >= 0 else -axis
+    targets = _workspace_targets(sim) @ T[:3, :3].T + T[:3, 3]
+    markers = targets + MARKER_HEIGHT_ABOVE_TARGET * z_true
+    # Where the calibration believes the tool ends: below the marker along its own axis.
+    believed = markers - MARKER_HEIGHT_ABOVE_TARGET * axis
+    # The true axis at the table meets the estimated axis's line closest at:
+    offset = (origin - point) - ((origin - point) @ axis) * axis
+    return {"axis_error_deg": _angle_deg(axis, z_true),
+            "position_error_mm": float(1000 * np.median(np.linalg.norm(believed - targets,
+                                                                       axis=1))),
+            "axis_offset_mm": float(1000 * np.linalg.norm(offset))}
 
 
 def _summary(values: np.ndarray) -> dict:

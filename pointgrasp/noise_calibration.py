@@ -83,19 +83,22 @@ def calibrate_noise(robot: Robot, camera: Camera, detector: MarkerDetector, mark
     plane = segment_supporting_plane(cloud.valid_points())
     points = cloud.valid_points()[plane.inliers]
     sigma_d = sigma_depth_from_plane(points, plane.normal, plane.offset)
-    positions = []
-    for index in range(steps):
-        if index:
-            robot.move_joints({joint: step})
-        for _ in range(frames_per_step):
-            seen = detector.measure(camera.read()).markers.get(marker_id)
-            if seen is not None:
-                positions.append(seen.position_rgb)
+    positions, moved = [], step
+    try:
+        for index in range(steps):
+            if index:
+                robot.move_joints({joint: step})
+                moved += step
+            for _ in range(frames_per_step):
+                seen = detector.measure(camera.read()).markers.get(marker_id)
+                if seen is not None:
+                    positions.append(seen.position_rgb)
+    finally:
+        robot.move_joints({joint: -moved})      # back to where it started
     if len(positions) < max(5, steps // 2):
         raise PerceptionError(f"marker {marker_id} seen in only {len(positions)} of "
                               f"{steps * frames_per_step} frames along the line")
     positions = np.array(positions)
-    robot.move_joints({joint: -step * steps})   # back to where it started
     sigma_rgb = sigma_rgb_from_line(positions)
     marker_z = float(positions[:, 2].mean())
     plane_z = float(points[:, 2].mean())

@@ -391,10 +391,10 @@ class SimRig:
         object and marker carries ``visible_px``, the pixels of the image that show it
         (the arm may hide things).
         """
-        T = self.T_cam_robot
-        R, t = T[:3, :3], T[:3, 3]
-        visible = self.visible_pixels()
-        with self.lock:
+        with self.lock:      # one consistent state, whatever the firmware thread does
+            T = self.T_cam_robot
+            R, t = T[:3, :3], T[:3, 3]
+            visible = self.visible_pixels()
             normal_r, offset_r = self.table_plane_robot()
             normal = R @ normal_r
             offset = offset_r - float(normal @ t)

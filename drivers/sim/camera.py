@@ -53,12 +53,16 @@ class SimCamera:
         with sim.lock:
             rgb, depth = sim.render()
             timestamp = sim.time_s
+            frame_id = f"{self._count:06d}"
+            self._count += 1
+            # The noise draws too: frames stay reproducible whichever thread reads them.
+            seed = int(sim.noise_rng.integers(2**63))
         # Cropping the padded render off-centre puts the true principal point off-centre.
         dx, dy = sim.errors.principal_offset_px
         x0, y0 = sim.padding + dx, sim.padding + dy
         rgb = rgb[y0:y0 + cam.height, x0:x0 + cam.width]
         depth = depth[y0:y0 + cam.height, x0:x0 + cam.width] * self._depth_gain
-        rng = sim.noise_rng
+        rng = np.random.default_rng(seed)
         depth = apply_depth_noise(depth, self.noise, self._intrinsics, rng)
         profile = sim.profile
         if profile.blur_sigma > 0:
@@ -71,9 +75,7 @@ class SimCamera:
             cv2.randn(noise, 0.0, profile.color_noise)
             rgb = cv2.add(rgb, noise, dtype=cv2.CV_8U)
         rgb = np.ascontiguousarray(rgb)
-        frame = RGBDFrame(rgb, depth, self._intrinsics, timestamp, f"{self._count:06d}")
-        self._count += 1
-        return frame
+        return RGBDFrame(rgb, depth, self._intrinsics, timestamp, frame_id)
 
     def close(self) -> None:
         self._sim.close()

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.dataset import DatasetWriter, write_atomically
+from drivers.errors import DriverError
 from drivers.frames import Intrinsics
 from drivers.rig import RigSpec
 from drivers.sim.arm import SimRig
@@ -98,6 +99,9 @@ def record_sim(out: Path, rig: RigSpec, seed: int, frames: int,
                 if max(sim.visible_pixels()[g] for g in marker_geoms(sim)) >= MIN_MARKER_PX:
                     break
                 sim.robot.move_joints(random_pose(sim, rng), speed=0.4)
+            else:
+                raise DriverError(f"frame {index}: no pose of the {rig.name} arm shows a marker "
+                                  f"to the camera; check the rig file's camera pose")
             frame = sim.camera.read()
             frame_id = f"{index:06d}"
             if writer is None:

@@ -46,9 +46,9 @@ class SimRobot:
             steps[name] = (round(target[name] * joint.steps_per_unit)
                            - round(self.logical[name] * joint.steps_per_unit))
             duration = max(duration, abs(change) / (speed * joint.max_speed))
-        if not any(steps.values()):
-            return
-        self.arm.move_steps(steps, duration)
+        if any(steps.values()):
+            self.arm.move_steps(steps, duration)
+        # Kept even when no whole step was due, so that small moves add up.
         self.logical = target
 
     def rotate_tool(self, angle: float) -> None:

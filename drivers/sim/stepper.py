@@ -84,11 +84,6 @@ class Stepper:
         self.output = play(self.output, self.motor, self.width)
         return self.output
 
-    @property
-    def speed(self) -> float:
-        """Nominal joint speed of the current move, per unit of move fraction."""
-        return self._to - self._from
-
     def slip(self, joint_position: float) -> bool:
         """Let the rotor slip a pole pair back toward the load when it has fallen behind.
 

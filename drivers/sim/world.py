@@ -17,7 +17,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from drivers.rig import RigSpec
+from drivers.rig import TARGET_MARKERS_MAX, RigSpec
 from drivers.sim.profile import RigErrors
 
 TIMESTEP_S = 0.002
@@ -79,6 +79,8 @@ def random_object(rng: np.random.Generator, rig: RigSpec, xy: tuple[float, float
 def random_layout(rng: np.random.Generator, rig: RigSpec, n_objects: int, n_targets: int,
                   ) -> tuple[list[SceneObject], list[TargetMarker]]:
     """Objects and target markers at random, apart, inside the rig's workspace."""
+    if n_targets > TARGET_MARKERS_MAX:
+        raise ValueError(f"at most {TARGET_MARKERS_MAX} target markers, got {n_targets}")
     placed: list[tuple[np.ndarray, float]] = []
     objects: list[SceneObject] = []
     targets: list[TargetMarker] = []

@@ -32,7 +32,6 @@ from drivers.sim import (
     parse_rig,
 )
 from drivers.sim.stepper import play
-from drivers.sim.world import TIMESTEP_S
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -130,11 +129,14 @@ def test_bad_rig_file_is_one_line_exit_2(tmp_path):
 
 
 # --- rendering ---------------------------------------------------------------------------------
-def test_render_is_fast_enough_to_run(vicra):
+def test_frames_carry_the_nominal_intrinsics(vicra):
     sim = SimRig(vicra, seed=0)
     frame = sim.camera.read()
     assert frame.color.shape == (480, 640, 3) and frame.depth.dtype == np.float32
     assert frame.intrinsics.horizontal_fov_deg == pytest.approx(60.0)
+    # ... while the renders use the true ones, a little off.
+    assert sim.true_intrinsics().fx != pytest.approx(frame.intrinsics.fx, abs=1e-6)
+    assert (frame.id, sim.camera.read().id) == ("000000", "000001")
     sim.close()
 
 
@@ -405,8 +407,31 @@ def test_camera_pose_can_change_between_calibrations(vicra):
     assert detect(sim.camera.read())   # still in view
 
 
-def test_timestep_is_what_the_stepper_model_assumes():
-    assert TIMESTEP_S == pytest.approx(0.002)
+def test_moves_smaller_than_a_step_add_up(vicra):
+    sim = SimRig(vicra, seed=0, profile="ideal", objects=0, targets=0)
+    step = vicra.joint("shoulder").step
+    before = sim.joint_positions()["shoulder"]
+    for _ in range(10):
+        sim.robot.move_joints({"shoulder": 0.4 * step})
+    assert sim.arm.rig is vicra
+    assert sim.steppers[0].steps_sent == 4
+    assert sim.joint_positions()["shoulder"] - before == pytest.approx(4 * step, abs=2e-4)
+
+
+def test_rig_files_with_wrong_units_or_ids_are_refused():
+    for path, value, field in [(("joints", "shoulder", "unit"), "mm", "joints.shoulder.unit"),
+                               (("marker", "id"), 48, "marker.id"),
+                               (("marker", "dictionary"), "CORNER_REFINE_NONE",
+                                "marker.dictionary"),
+                               (("tool", "limits_deg"), [-360, 360], "tool.limits_deg"),
+                               (("workspace", "radius_mm"), [280, 900], "workspace.radius_mm")]:
+        raw = raw_rig("vicra")
+        node = raw
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+        with pytest.raises(RigError, match=f"vicra.yaml: {field}:"):
+            parse_rig(raw, source="vicra.yaml")
 
 
 def test_record_writes_dataset_and_truth(tmp_path):

@@ -90,9 +90,21 @@ def test_calibrate_command_writes_reuses_and_refreshes(tmp_path):
                 str(tmp_path / "d.json"), "--json")
     assert ideal.returncode == 0, ideal.stderr
     assert json.loads(ideal.stdout)["simulated_workspace_max_error_mm"] < 5.0
+    # Another rig's file, a newer or a damaged one is not overwritten unless --force.
+    dobot_file = tmp_path / "d.json"
+    vicra_over_dobot = run("calibrate", "--out", str(dobot_file))
+    assert vicra_over_dobot.returncode == 2 and "belongs to rig 'dobot'" in vicra_over_dobot.stderr
     (tmp_path / "bad.json").write_text('{"format": "pointgrasp-calibration", "version": 7}')
     newer = run("calibrate", "--out", str(tmp_path / "bad.json"), "--json")
-    assert newer.returncode == 0 and "newer" in newer.stderr
+    assert newer.returncode == 2 and "newer" in newer.stderr
+    damaged = json.loads(out.read_text())
+    damaged["measurements"] = {"plane_normal": [1, 2]}
+    (tmp_path / "damaged.json").write_text(json.dumps(damaged))
+    result = run("calibrate", "--out", str(tmp_path / "damaged.json"))
+    assert result.returncode == 2 and "malformed" in result.stderr
+    assert "Traceback" not in result.stderr
+    forced = run("calibrate", "--out", str(tmp_path / "damaged.json"), "--force", "--json")
+    assert json.loads(forced.stdout)["status"] == "calibrated"
 
 
 def test_calibration_experiment_reports_every_method():
@@ -105,7 +117,11 @@ def test_calibration_experiment_reports_every_method():
         assert methods[name]["failed"] == 0
         assert set(methods[name]["axis_error_deg"]) == {"median", "p95"}
         assert set(methods[name]["position_error_mm"]) == {"median", "p95"}
-    assert methods["least_squares"]["axis_error_deg"]["median"] < 0.5   # 0.26 over 20 trials
+    # OpenCV's solvers cannot place the axis from 4-DOF motion.
+    assert (methods["opencv_tsai"]["axis_offset_mm"]["median"]
+            > 5 * methods["least_squares"]["axis_offset_mm"]["median"])
+    # Two trials test the plumbing; the accuracy figures come from 20 (README).
+    assert methods["least_squares"]["axis_error_deg"]["median"] < 1.0
 
 
 def test_calibration_through_the_serial_driver_and_fake_firmware():
