@@ -26,6 +26,7 @@ from drivers.sim.world import (
     SceneObject,
     TargetMarker,
     random_layout,
+    table_point,
     table_rotation,
 )
 
@@ -124,6 +125,11 @@ class SimArm:
     def _check(self) -> None:
         if self.halted:
             raise SimHaltedError("the simulated arm is halted (emergency stop)")
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class SimRig:
@@ -307,6 +313,23 @@ class SimRig:
             mujoco.mju_mat2Quat(quat, R_mj.flatten())
             self.model.cam_pos[self.cam_id] = T[:3, 3]
             self.model.cam_quat[self.cam_id] = quat
+            mujoco.mj_forward(self.model, self.data)
+
+    def place_target(self, marker_id: int, xy: tuple[float, float], yaw: float = 0.0) -> None:
+        """Lay target marker ``marker_id`` at ``xy`` (robot frame, m) on the table."""
+        with self.lock:
+            index = next((k for k, t in enumerate(self.targets) if t.id == marker_id), None)
+            if index is None:
+                raise KeyError(f"no target marker {marker_id} in this scene")
+            body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"target{marker_id}")
+            R = table_rotation(self.errors) @ _rot_z(yaw)
+            quat = np.empty(4)
+            mujoco.mju_mat2Quat(quat, R.flatten())
+            # As the model builder lays them: just above the table top.
+            self.model.body_pos[body] = table_point(self.rig, self.errors, xy) + [0, 0, 2e-4]
+            self.model.body_quat[body] = quat
+            self.targets[index] = TargetMarker(marker_id, (float(xy[0]), float(xy[1])), yaw,
+                                               self.targets[index].size)
             mujoco.mj_forward(self.model, self.data)
 
     def render(self) -> tuple[np.ndarray, np.ndarray]:

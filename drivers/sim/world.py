@@ -145,6 +145,15 @@ def table_rotation(errors: RigErrors) -> np.ndarray:
     return cv2.Rodrigues(axis * errors.table_tilt)[0]
 
 
+def table_point(rig: RigSpec, errors: RigErrors, xy: tuple[float, float]) -> np.ndarray:
+    """Point of the (tilted) table top above or below robot-frame ``xy`` (m), shape (3,)."""
+    normal = table_rotation(errors)[:, 2]
+    center = np.array([sum(rig.workspace_radius) / 2, 0.0, 0.0])
+    p = np.array([xy[0], xy[1], 0.0])
+    p[2] = -normal[:2] @ (p[:2] - center[:2]) / normal[2]
+    return p
+
+
 class ModelBuilder:
     """Writes the MJCF of one rig with its objects and markers; ``assets`` holds the textures."""
 
@@ -220,13 +229,7 @@ class ModelBuilder:
                 f'rgba="{_fmt(TABLE_COLOR)} 1"/></body>')
 
     def table_point(self, xy: tuple[float, float]) -> np.ndarray:
-        """Point of the (tilted) table top above or below robot-frame ``xy`` (m), shape (3,)."""
-        R = table_rotation(self.errors)
-        center = np.array([sum(self.rig.workspace_radius) / 2, 0.0, 0.0])
-        normal = R[:, 2]
-        p = np.array([xy[0], xy[1], 0.0])
-        p[2] = -normal[:2] @ (p[:2] - center[:2]) / normal[2]
-        return p
+        return table_point(self.rig, self.errors, xy)
 
     def scene_objects(self) -> list[str]:
         out = []

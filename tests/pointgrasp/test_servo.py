@@ -1,0 +1,72 @@
+"""SCARA relative servoing (eqs 3-8) on the simulated rig, scored by its ground truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from calibration.scara import AxisCalibration
+from drivers.sim import SimRig, TargetMarker, load_rig
+from pointgrasp.calibrate import calibrate_least_squares, capture_scara
+from pointgrasp.marker import MarkerDetector
+from pointgrasp.servo import BacklashCompensator, ServoError, scara_step, servo_scara
+
+
+def test_one_step_is_exact_with_a_perfect_model():
+    """With the true axis and noise-free positions, eqs 3-8 land on the target at once."""
+    rig = load_rig("vicra")
+    a1, a2 = rig.links["a1"], rig.links["a2"]
+    axis = AxisCalibration(np.array([0.0, 0.0, 1.0]), np.zeros(3), "truth")
+    q = {"shoulder": 0.3, "elbow": 1.2, "z": 0.2}
+    q_target = {"shoulder": -0.4, "elbow": 0.7, "z": 0.1}
+    marker, target = rig.marker_position(q), rig.marker_position(q_target)
+    step = scara_step(axis, marker, target, a1, a2, elbow_sign=1.0)
+    assert step.delta_shoulder == pytest.approx(-0.7, abs=1e-9)
+    assert step.delta_elbow == pytest.approx(-0.5, abs=1e-9)
+    assert step.delta_z == pytest.approx(-0.1, abs=1e-12)
+    with pytest.raises(ServoError, match="out of the arm's reach"):
+        scara_step(axis, marker, np.array([0.9, 0.0, 0.3]), a1, a2, 1.0)
+
+
+def test_servoing_onto_a_table_marker_on_the_realistic_rig():
+    rig = load_rig("vicra")
+    sim = SimRig(rig, seed=0, objects=0, targets=[TargetMarker(1, (0.42, -0.15))])
+    detector = MarkerDetector(rig.marker.dictionary, rig.marker.size, sizes={1: 0.05})
+    calibration = calibrate_least_squares(capture_scara(sim.robot, sim.camera, detector, 0))
+    seen = detector.measure(sim.camera.read()).markers[1]
+    target = seen.position + 0.2 * calibration.z_axis        # marker 0.2 m above the target
+    sim.robot.move_joints({"shoulder": math.radians(-25)})      # the marker well in view
+    compensator = BacklashCompensator({j.name: j.backlash for j in rig.joints})
+    compensator.take_up(sim.robot, {"shoulder": math.radians(2), "elbow": math.radians(2),
+                                    "z": 0.005})
+    result = servo_scara(sim.robot, sim.camera, detector, rig, calibration, target,
+                         tolerance=0.001, compensator=compensator)
+    assert result.converged and result.iterations <= 8
+    # Scored as the paper does: where the tool axis meets the table, against the target.
+    T = sim.T_cam_robot
+    laser = T[:3, :3] @ sim.tool_axis_on_table() + T[:3, 3]
+    truth = next(m["center"] for m in sim.truth()["markers"] if m["id"] == 1)
+    assert np.linalg.norm(laser - truth) < 0.003
+
+
+def test_a_lost_marker_stops_the_robot():
+    rig = load_rig("vicra")
+    sim = SimRig(rig, seed=0, profile="ideal", objects=0, targets=0)
+    detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
+    axis = AxisCalibration(np.array([0.0, 0.0, -1.0]), np.zeros(3), "wrong")
+    sim.set_camera_pose(rig.camera.pan + math.radians(120), rig.camera.tilt)  # looks away
+    with pytest.raises(ServoError, match="not seen"):
+        servo_scara(sim.robot, sim.camera, detector, rig, axis, np.zeros(3))
+    assert sim.arm.halted
+
+
+def test_backlash_is_added_on_each_reversal_only():
+    compensator = BacklashCompensator({"shoulder": 0.01})
+    compensator.direction = {"shoulder": 1.0}
+    assert compensator.compensate({"shoulder": 0.1}) == {"shoulder": 0.1}
+    assert compensator.compensate({"shoulder": -0.1}) == {"shoulder": pytest.approx(-0.11)}
+    assert compensator.compensate({"shoulder": -0.1}) == {"shoulder": -0.1}
+    assert compensator.compensate({"shoulder": 0.0}) == {"shoulder": 0.0}
+    assert compensator.compensate({"shoulder": 0.2}) == {"shoulder": pytest.approx(0.21)}
