@@ -27,6 +27,7 @@ from pointgrasp.marker import MarkerDetector
 from pointgrasp.plane import Plane, segment_supporting_plane
 
 STALE_ANGLE_DEG = 1.0
+SEARCH_STEPS, SEARCH_STEP_DEG = 4, 8.0      # shoulder sweep that looks for the marker
 STALE_OFFSET_M = 0.01
 
 
@@ -102,7 +103,9 @@ def capture_scara(robot: Robot, camera: Camera, detector: MarkerDetector, marker
         When given, ``(logical joint positions, marker rotation)`` of every
         measurement are appended (for baselines that need poses).
 
-    The arm returns to where it started.
+    When the marker is not in view at the start, the shoulder first sweeps (up to
+    32 degrees, the way the rotations go) to find it. The arm returns to where it
+    started.
     """
     plane = supporting_plane(camera)
     step = math.radians(rotation_deg)
@@ -120,6 +123,11 @@ def capture_scara(robot: Robot, camera: Camera, detector: MarkerDetector, marker
             poses.append((dict(moved), rotation))
         return position
 
+    # Bring the marker into view first: the arm may start at the edge of the image.
+    for _ in range(SEARCH_STEPS):
+        if detector.measure(camera.read()).markers.get(marker_id) is not None:
+            break
+        move({"shoulder": sign * math.radians(SEARCH_STEP_DEG)})
     # Take up the backlash in the direction every later move goes.
     move({"shoulder": sign * math.radians(2), "elbow": sign * math.radians(2),
           "z": math.copysign(0.005, track_step)})

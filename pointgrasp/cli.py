@@ -324,14 +324,44 @@ def _calibrate_cartesian(rig, detector, args, camera_info):
 
 
 def cmd_experiment(args) -> int:
-    from pointgrasp.experiments import calibration_experiment
+    from pointgrasp.experiments import calibration_experiment, plot_cumulative, servo_experiment
 
-    with tqdm(total=args.trials, desc="calibration", unit="trial", disable=None,
+    trials = args.trials or {"calibration": 20, "servo": 75}[args.name]
+    with tqdm(total=trials, desc=args.name, unit="trial", disable=None,
               file=sys.stderr) as bar:
-        report = calibration_experiment(args.trials, args.seed, progress=bar.update)
+        if args.name == "calibration":
+            report = calibration_experiment(trials, args.seed, progress=bar.update)
+        else:
+            report = servo_experiment(trials, args.seed, progress=bar.update)
+    if args.plot:
+        if args.name != "servo":
+            raise UsageError("--plot draws the servo experiment's cumulative histogram")
+        plot_cumulative(report["errors_mm"], args.plot,
+                        f"{report['trials']} servo trials (paper 002, Figure 9)")
     if args.json:
         print(json.dumps(report))
-        return EXIT_OK
+    elif args.name == "servo":
+        _print_servo(report)
+    else:
+        _print_calibration(report)
+    return EXIT_OK
+
+
+def _print_servo(report: dict) -> None:
+    print(f"{report['trials']} servo trials over {report['calibrations']} calibrations "
+          f"(seed {report['seed']}), marker {report['marker_height_above_target_m'] * 1000:.0f} "
+          f"mm above the target, tolerance {report['tolerance_mm']:.1f} mm:")
+    if not report["trials"]:
+        print("no trial completed")
+        return
+    print(f"mean error {report['mean_error_mm']:.2f} mm (paper 002: 3.65), max "
+          f"{report['max_error_mm']:.2f} mm, under 5 mm {100 * report['fraction_under_5mm']:.1f} "
+          f"% (paper: 87.67 %), median iterations {report['median_iterations']:.0f}")
+    for failure in report["failures"]:
+        print(f"failed: {failure['reason']}")
+
+
+def _print_calibration(report: dict) -> None:
     print(f"{report['trials']} calibrations of the simulated {report['rig']} (seed "
           f"{report['seed']}), positioning error with the marker "
           f"{report['marker_height_above_target_m'] * 1000:.0f} mm above the target:")
@@ -344,7 +374,6 @@ def cmd_experiment(args) -> int:
             continue
         print(f"{name:20s} {axis['median']:9.3f}° {axis['p95']:8.3f}° {position['median']:8.2f}"
               f"mm {position['p95']:6.2f}mm {m['failed']}")
-    return EXIT_OK
 
 
 def cmd_bench(args) -> int:
@@ -542,9 +571,14 @@ def build_parser() -> argparse.ArgumentParser:
     experiment = commands.add_parser(
         "experiment", help="experiments on the simulated rig",
         description="calibration: the hand-eye methods side by side (paper 002's two-step, "
-                    "paper 001's three-point, the least-squares axis fit, OpenCV's solvers).")
-    experiment.add_argument("name", choices=("calibration",))
-    experiment.add_argument("--trials", type=_positive_int, default=20)
+                    "paper 001's three-point, the least-squares axis fit, OpenCV's solvers). "
+                    "servo: paper 002's Table 1 and Figure 9 (5 calibrations x 15 targets, the "
+                    "camera re-aimed between calibrations).")
+    experiment.add_argument("name", choices=("calibration", "servo"))
+    experiment.add_argument("--trials", type=_positive_int, default=None,
+                            help="trials (default: calibration 20, servo 75)")
+    experiment.add_argument("--plot", metavar="PNG",
+                            help="servo: write the cumulative error histogram (Figure 9)")
     experiment.add_argument("--seed", type=_seed, default=0)
     experiment.add_argument("--json", action="store_true")
     experiment.set_defaults(handler=cmd_experiment)

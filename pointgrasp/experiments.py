@@ -14,7 +14,7 @@ import numpy as np
 
 from calibration.cartesian import three_point
 from calibration.scara import CalibrationError
-from drivers.sim import SimRig, load_rig
+from drivers.sim import SimRig, TargetMarker, load_rig
 from pointgrasp.calibrate import (
     calibrate_least_squares,
     calibrate_two_step,
@@ -207,3 +207,125 @@ def _summary(values: np.ndarray) -> dict:
         return {"median": None, "p95": None}
     return {"median": round(float(np.median(values)), 4),
             "p95": round(float(np.percentile(values, 95)), 4)}
+
+
+def _aside(sim: SimRig, target_xy: np.ndarray) -> dict[str, float]:
+    """A shoulder move (rad) that swings the arm to the other side of the workspace from a
+    target it may hide, keeping its marker in view (from the firmware's joint belief)."""
+    q = sim.robot.logical
+    target_azimuth = math.atan2(target_xy[1], target_xy[0])
+    wanted = -math.copysign(math.radians(30), target_azimuth)
+    wrist_azimuth = q["shoulder"] + 0.5 * q["elbow"]
+    lo, hi = sim.rig.joint("shoulder").limits
+    goal = float(np.clip(q["shoulder"] + wanted - wrist_azimuth, lo + 0.05, hi - 0.05))
+    return {"shoulder": goal - q["shoulder"]}
+
+
+def servo_experiment(trials: int = 75, seed: int = 0, calibrations: int = 5,
+                     tolerance: float = 0.001, progress: Callable[[int], None] | None = None,
+                     ) -> dict:
+    """Paper 002's Table 1 on the simulated VICRA: calibrations x target markers.
+
+    Each calibration is a new rig (realistic profile) with the camera re-aimed by up to
+    4 degrees; after it, one target marker is laid at random spots of the workspace and
+    the end-effector marker is servoed 0.2 m above it (as in the paper, the tool tip is
+    not brought down). The error is the paper's: where the tool axis meets the table
+    (the laser point), against the target's centre, from the simulator's truth.
+    """
+    from pointgrasp.servo import BacklashCompensator, ServoError, servo_scara
+
+    rng = np.random.default_rng(seed)
+    rig = load_rig("vicra")
+    per_calibration = int(math.ceil(trials / calibrations))
+    errors, iterations, failures = [], [], []
+    done = 0
+    for _ in range(calibrations):
+        if done >= trials:
+            break
+        sim = SimRig(rig, seed=int(rng.integers(2**31)), objects=0,
+                     targets=[TargetMarker(rig.marker.id + 1, (0.45, -0.2))])
+        target_id = rig.marker.id + 1
+        try:
+            sim.set_camera_pose(rig.camera.pan + math.radians(rng.uniform(-4, 4)),
+                                rig.camera.tilt + math.radians(rng.uniform(-4, 4)))
+            detector = MarkerDetector(rig.marker.dictionary, rig.marker.size,
+                                      sizes={target_id: sim.targets[0].size})
+            sim.robot.move_joints({"shoulder": math.radians(-12)})   # the marker into view
+            try:
+                calibration = calibrate_least_squares(
+                    capture_scara(sim.robot, sim.camera, detector, rig.marker.id))
+            except (PerceptionError, CalibrationError) as exc:
+                failures.append({"reason": f"calibration: {exc}"})
+                continue
+            sim.robot.move_joints({"shoulder": math.radians(-13)})   # the marker in mid-view
+            compensator = BacklashCompensator({j.name: j.backlash for j in rig.joints})
+            compensator.take_up(sim.robot, {"shoulder": math.radians(2),
+                                            "elbow": math.radians(2), "z": 0.005})
+            for _ in range(per_calibration):
+                if done >= trials:
+                    break
+                done += 1
+                radius = rng.uniform(rig.workspace_radius[0] + 0.03, rig.workspace_radius[1])
+                angle = rng.uniform(*rig.workspace_angle)
+                xy = np.array([radius * math.cos(angle), radius * math.sin(angle)])
+                sim.place_target(target_id, tuple(xy))
+                seen = detector.measure(sim.camera.read()).markers.get(target_id)
+                if seen is None:                      # the arm hides it: swing aside, look
+                    sim.robot.move_joints(compensator.compensate(_aside(sim, xy)))
+                    seen = detector.measure(sim.camera.read()).markers.get(target_id)
+                if seen is None:
+                    failures.append({"reason": "target marker not seen"})
+                    continue
+                target = seen.position + MARKER_HEIGHT_ABOVE_TARGET * calibration.z_axis
+                try:
+                    result = servo_scara(sim.robot, sim.camera, detector, rig, calibration,
+                                         target, tolerance=tolerance, compensator=compensator,
+                                         elbow_sign=math.copysign(1.0,
+                                                                  sim.robot.logical["elbow"]))
+                except (ServoError, PerceptionError) as exc:
+                    failures.append({"reason": str(exc)})
+                    if sim.arm.halted:
+                        break                          # the robot was stopped
+                    continue
+                T = sim.T_cam_robot
+                laser = T[:3, :3] @ sim.tool_axis_on_table() + T[:3, 3]
+                truth = next(m["center"] for m in sim.truth()["markers"]
+                             if m["id"] == target_id)
+                errors.append(1000 * float(np.linalg.norm(laser - np.asarray(truth))))
+                iterations.append(result.iterations)
+                if progress is not None:
+                    progress(1)
+        finally:
+            sim.close()
+    errors_array = np.array(errors)
+    return {"trials": len(errors), "calibrations": calibrations, "seed": seed,
+            "tolerance_mm": 1000 * tolerance,
+            "marker_height_above_target_m": MARKER_HEIGHT_ABOVE_TARGET,
+            "mean_error_mm": round(float(errors_array.mean()), 3) if errors else None,
+            "max_error_mm": round(float(errors_array.max()), 3) if errors else None,
+            "fraction_under_5mm": round(float(np.mean(errors_array < 5.0)), 4) if errors
+            else None,
+            "median_iterations": float(np.median(iterations)) if iterations else None,
+            "errors_mm": [round(e, 3) for e in errors], "failures": failures,
+            "paper": {"mean_error_mm": 3.65, "fraction_under_5mm": 0.8767}}
+
+
+def plot_cumulative(errors_mm: list[float], path, title: str) -> None:
+    """Normalised cumulative histogram of errors (paper 002, Figure 9) as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    values = np.sort(np.asarray(errors_mm))
+    figure, axes = plt.subplots(figsize=(6, 4))
+    axes.step(values, 100 * np.arange(1, len(values) + 1) / len(values), where="post")
+    axes.axvline(5.0, color="grey", linestyle="--", linewidth=1)
+    axes.set_xlabel("distance error (mm)")
+    axes.set_ylabel("experiments with a smaller error (%)")
+    axes.set_title(title)
+    axes.set_ylim(0, 101)
+    axes.grid(alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)

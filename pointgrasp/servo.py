@@ -19,7 +19,7 @@ import numpy as np
 from calibration.scara import AxisCalibration
 from drivers.frames import Camera
 from drivers.rig import RigSpec
-from drivers.robot import Robot
+from drivers.robot import JointLimitError, Robot
 from pointgrasp.errors import PointgraspError
 from pointgrasp.marker import MarkerDetector
 from pointgrasp.tracker import MarkerTracker
@@ -129,7 +129,7 @@ class BacklashCompensator:
 
 def servo_scara(robot: Robot, camera: Camera, detector: MarkerDetector, rig: RigSpec,
                 calibration: AxisCalibration, target: np.ndarray, tolerance: float = 0.001,
-                max_iterations: int = 10, max_step: float = 0.3, elbow_sign: float = 1.0,
+                max_iterations: int = 10, max_step: float = 1.0, elbow_sign: float = 1.0,
                 compensator: BacklashCompensator | None = None, frames: int = 2,
                 ) -> ServoResult:
     """Servo the end-effector marker onto ``target`` (camera frame, m).
@@ -199,7 +199,10 @@ def servo_scara(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
             delta = {k: v * max_step / largest for k, v in delta.items()}
         if compensator is not None:
             delta = compensator.compensate(delta)
-        robot.move_joints(delta)
+        try:
+            robot.move_joints(delta)
+        except JointLimitError as exc:              # refused, nothing moved
+            raise ServoError(f"the target is out of reach: {exc}") from None
         tracker.commanded_move(None, sigma=max(0.005, 0.5 * error))
         result.iterations = iteration + 1
         marker = measure()

@@ -315,11 +315,11 @@ class ModelBuilder:
       <geom class="arm" type="box" pos="-0.06 0 0.03" size="0.05 0.05 0.04" mass="1"/>
       <body name="link1" gravcomp="1">
         {self.stepper_joint("shoulder", "hinge", "0 0 1", armature=0.05, damping=0.2)}
-        <geom class="arm" type="box" pos="{a1 / 2} 0 0.04" size="{a1 / 2 + 0.03} 0.03 0.015"
+        <geom class="arm" type="box" pos="{a1 / 2} 0 -0.025" size="{a1 / 2 + 0.03} 0.03 0.015"
               mass="0.8"/>
         <body name="link2" pos="{a1} 0 0" gravcomp="1">
           {self.stepper_joint("elbow", "hinge", "0 0 1", armature=0.03, damping=0.1)}
-          <geom class="arm" type="box" pos="{a2 / 2} 0 0.015" size="{a2 / 2 + 0.03} 0.028 0.012"
+          <geom class="arm" type="box" pos="{a2 / 2} 0 0.004" size="{a2 / 2 + 0.03} 0.028 0.012"
                 mass="0.6"/>
           <geom class="arm" type="cylinder" fromto="{a2} 0 0.02 {a2} 0 {marker_z - 0.001}"
                 size="0.008"/>

@@ -34,10 +34,11 @@ def test_servoing_onto_a_table_marker_on_the_realistic_rig():
     rig = load_rig("vicra")
     sim = SimRig(rig, seed=0, objects=0, targets=[TargetMarker(1, (0.42, -0.15))])
     detector = MarkerDetector(rig.marker.dictionary, rig.marker.size, sizes={1: 0.05})
+    sim.robot.move_joints({"shoulder": math.radians(-12)})      # the marker into view
     calibration = calibrate_least_squares(capture_scara(sim.robot, sim.camera, detector, 0))
     seen = detector.measure(sim.camera.read()).markers[1]
     target = seen.position + 0.2 * calibration.z_axis        # marker 0.2 m above the target
-    sim.robot.move_joints({"shoulder": math.radians(-25)})      # the marker well in view
+    sim.robot.move_joints({"shoulder": math.radians(-13)})      # the marker well in view
     compensator = BacklashCompensator({j.name: j.backlash for j in rig.joints})
     compensator.take_up(sim.robot, {"shoulder": math.radians(2), "elbow": math.radians(2),
                                     "z": 0.005})
@@ -70,3 +71,22 @@ def test_backlash_is_added_on_each_reversal_only():
     assert compensator.compensate({"shoulder": -0.1}) == {"shoulder": -0.1}
     assert compensator.compensate({"shoulder": 0.0}) == {"shoulder": 0.0}
     assert compensator.compensate({"shoulder": 0.2}) == {"shoulder": pytest.approx(0.21)}
+
+
+def test_servo_experiment_command(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    plot = tmp_path / "fig9.png"
+    result = subprocess.run([sys.executable, "-m", "pointgrasp.cli", "experiment", "servo",
+                             "--trials", "5", "--seed", "2", "--json", "--plot", str(plot)],
+                            capture_output=True, text=True, cwd=Path(__file__).parents[2])
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert {"trials", "mean_error_mm", "max_error_mm", "fraction_under_5mm",
+            "median_iterations"} <= set(report)
+    assert report["trials"] >= 3
+    assert report["mean_error_mm"] < 3.0 and report["median_iterations"] <= 4
+    assert plot.read_bytes()[:4] == b"\x89PNG"
