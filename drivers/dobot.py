@@ -67,7 +67,6 @@ from drivers.serial_robot import (
     RobotStoppedError,
     RobotTimeoutError,
     SerialArm,
-    open_serial,
 )
 
 if TYPE_CHECKING:
@@ -371,12 +370,7 @@ class DobotRobot(SerialArm):
         self._counters = self._steps_of(self.logical)
         self._io = threading.RLock()
         self._stops = 0
-        self._serial = open_serial(port, self.baudrate, _READ_POLL_S)
-        try:
-            self._connect()
-        except BaseException:
-            self._close_port()
-            raise
+        self._open(_READ_POLL_S)
 
     # --- the Robot protocol ---------------------------------------------------------------
     def move_joints(self, delta: Mapping[str, float], speed: float = 0.5) -> None:
@@ -717,8 +711,3 @@ class DobotRobot(SerialArm):
         self._serial.write(RESYNC + frame)
         self._serial.flush()
 
-    def _close_port(self) -> None:
-        try:
-            self._serial.close()
-        except Exception:
-            _log.warning("%s: closing the port failed", self.port, exc_info=True)

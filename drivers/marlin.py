@@ -115,7 +115,6 @@ from drivers.serial_robot import (
     RobotStoppedError,
     RobotTimeoutError,
     SerialArm,
-    open_serial,
     outside,
 )
 
@@ -339,12 +338,7 @@ class MarlinRobot(SerialArm):
         self._next_line = 0
         self._halted = False
         self._stop_requested = False
-        self._serial = open_serial(port, self.baudrate, _READ_POLL_S)
-        try:
-            self._connect()
-        except BaseException:
-            self._close_port()
-            raise
+        self._open(_READ_POLL_S)
 
     # --- the Robot protocol ---------------------------------------------------------------
     def move_joints(self, delta: Mapping[str, float], speed: float = 0.5) -> None:
@@ -628,8 +622,3 @@ class MarlinRobot(SerialArm):
         if not self._closed:
             self._write_raw(b"M112\n")
 
-    def _close_port(self) -> None:
-        try:
-            self._serial.close()
-        except Exception:
-            _log.warning("%s: closing the port failed", self.port, exc_info=True)

@@ -173,6 +173,22 @@ class SerialArm:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def _open(self, read_timeout_s: float) -> None:
+        """Open the port and run the driver's ``_connect``; the port is closed again if
+        connecting fails."""
+        self._serial = open_serial(self.port, self.baudrate, read_timeout_s)
+        try:
+            self._connect()
+        except BaseException:
+            self._close_port()
+            raise
+
+    def _close_port(self) -> None:
+        try:
+            self._serial.close()
+        except Exception:
+            _log.warning("%s: closing the port failed", self.port, exc_info=True)
+
     def close(self) -> None:  # pragma: no cover - overridden
         self._closed = True
 

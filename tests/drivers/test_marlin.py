@@ -45,34 +45,9 @@ from drivers.serial_robot import (
 )
 from drivers.sim import SimRig, load_rig
 from drivers.sim.firmware import FakeMarlin
+from tests.drivers.arm_probe import ArmProbe
 
 DEG = math.pi / 180
-
-
-class ArmProbe:
-    """The real SimArm, with a record of what the firmware asked of it."""
-
-    def __init__(self, arm):
-        self._arm = arm
-        self.calls: list[tuple] = []
-
-    def __getattr__(self, name):
-        return getattr(self._arm, name)
-
-    def move_steps(self, steps, duration_s, **options):
-        self.calls.append(("move_steps", dict(steps), duration_s))
-        self._arm.move_steps(steps, duration_s, **options)
-
-    def set_tool(self, angle):
-        self.calls.append(("set_tool", angle))
-        self._arm.set_tool(angle)
-
-    def set_gripper(self, width):
-        self.calls.append(("set_gripper", width))
-        self._arm.set_gripper(width)
-
-    def moves(self):
-        return [(c[1], c[2]) for c in self.calls if c[0] == "move_steps"]
 
 
 class FlakyPort:

@@ -93,6 +93,11 @@ def test_both_rigs_load_in_si_units(vicra, dobot):
     (("camera", "position_mm"), [-30, 0, 4000], "camera.position_mm/pan_deg/tilt_deg"),
     (("camera", "tilt_deg"), -30, "camera.position_mm/pan_deg/tilt_deg"),
     (("camera", "pan_deg"), 180, "camera.position_mm/pan_deg/tilt_deg"),
+    (("joints", "shoulder", "unit"), "mm", "joints.shoulder.unit"),
+    (("marker", "id"), 48, "marker.id"),
+    (("marker", "dictionary"), "CORNER_REFINE_NONE", "marker.dictionary"),
+    (("tool", "limits_deg"), [-360, 360], "tool.limits_deg"),
+    (("workspace", "radius_mm"), [280, 900], "workspace.radius_mm"),
 ])
 def test_impossible_values_name_their_field(path, value, field):
     raw = raw_rig("vicra")
@@ -416,22 +421,6 @@ def test_moves_smaller_than_a_step_add_up(vicra):
     assert sim.arm.rig is vicra
     assert sim.steppers[0].steps_sent == 4
     assert sim.joint_positions()["shoulder"] - before == pytest.approx(4 * step, abs=2e-4)
-
-
-def test_rig_files_with_wrong_units_or_ids_are_refused():
-    for path, value, field in [(("joints", "shoulder", "unit"), "mm", "joints.shoulder.unit"),
-                               (("marker", "id"), 48, "marker.id"),
-                               (("marker", "dictionary"), "CORNER_REFINE_NONE",
-                                "marker.dictionary"),
-                               (("tool", "limits_deg"), [-360, 360], "tool.limits_deg"),
-                               (("workspace", "radius_mm"), [280, 900], "workspace.radius_mm")]:
-        raw = raw_rig("vicra")
-        node = raw
-        for key in path[:-1]:
-            node = node[key]
-        node[path[-1]] = value
-        with pytest.raises(RigError, match=f"vicra.yaml: {field}:"):
-            parse_rig(raw, source="vicra.yaml")
 
 
 def test_record_writes_dataset_and_truth(tmp_path):
