@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibration.scara import AxisCalibration, CalibrationError, fit_axis, two_step
+from calibration.store import CalibrationFileError, CalibrationRecord, read_calibration
 from drivers.frames import Camera
 from drivers.robot import Robot
 from pointgrasp.cloud import organized_cloud
@@ -83,6 +84,27 @@ def measure_marker(camera: Camera, detector: MarkerDetector, marker_id: int,
     return np.mean(positions, axis=0), rotation
 
 
+def bring_into_view(robot: Robot, camera: Camera, detector: MarkerDetector, marker_id: int,
+                    direction: float = -1.0, margin: float = 0.15) -> float:
+    """Turn the shoulder in steps (up to 32 degrees, the way ``direction`` says) until the
+    marker is seen at least ``margin`` of the image's width inside its left and right
+    edges, so that small moves keep it in view; returns the rotation made (rad). The
+    marker may still be out of view after the last step: whoever measures next says so.
+    """
+    turned = 0.0
+    for _ in range(SEARCH_STEPS):
+        frame = camera.read()
+        seen = detector.measure(frame).markers.get(marker_id)
+        if seen is not None:
+            x = float(np.mean(seen.corners[:, 0])) / frame.intrinsics.width
+            if margin <= x <= 1 - margin:
+                break
+        step = math.copysign(math.radians(SEARCH_STEP_DEG), direction)
+        robot.move_joints({"shoulder": step})
+        turned += step
+    return turned
+
+
 def capture_scara(robot: Robot, camera: Camera, detector: MarkerDetector, marker_id: int,
                   rotation_deg: float = -6.0, rotations: int = 4,
                   elbow_offsets_deg: tuple[float, ...] = (0.0, -25.0),
@@ -124,10 +146,7 @@ def capture_scara(robot: Robot, camera: Camera, detector: MarkerDetector, marker
         return position
 
     # Bring the marker into view first: the arm may start at the edge of the image.
-    for _ in range(SEARCH_STEPS):
-        if detector.measure(camera.read()).markers.get(marker_id) is not None:
-            break
-        move({"shoulder": sign * math.radians(SEARCH_STEP_DEG)})
+    moved["shoulder"] += bring_into_view(robot, camera, detector, marker_id, sign)
     # Take up the backlash in the direction every later move goes.
     move({"shoulder": sign * math.radians(2), "elbow": sign * math.radians(2),
           "z": math.copysign(0.005, track_step)})
@@ -221,3 +240,114 @@ def capture_cartesian(robot: Robot, camera: Camera, detector: MarkerDetector, ri
     robot.move_joints({name: rig.start[name] - q[name] for name in q})
     return CartesianCapture(np.array(markers), np.array(tools), np.array(yaws), plane.normal,
                             float(plane.offset))
+
+
+# --- calibrating an open rig, and checking a stored calibration ---------------------------------
+def camera_info(rig) -> dict:
+    """What a calibration file records of ``rig``'s camera (model and intrinsics)."""
+    k = rig.camera.intrinsics
+    return {"model": rig.spec.camera.model, "width": k.width, "height": k.height,
+            "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}
+
+
+def check_stored(path, rig) -> tuple[CalibrationRecord | None, str]:
+    """The calibration stored at ``path`` if it still holds for ``rig``, else None and why.
+
+    Raises
+    ------
+    CalibrationFileError
+        The file is another rig's or camera's, of a newer format, or damaged: it is
+        not to be replaced unasked.
+    """
+    from pathlib import Path
+
+    if not Path(path).exists():
+        return None, "no calibration yet"
+    stored = read_calibration(path, rig=rig.spec.name, camera=camera_info(rig))
+    try:
+        normal = np.asarray(stored.measurements["plane_normal"], dtype=float)
+        offset = float(stored.measurements["plane_offset"])
+        if normal.shape != (3,) or not np.all(np.isfinite(normal)):
+            raise ValueError(normal)
+    except (KeyError, TypeError, ValueError):
+        raise CalibrationFileError(f"{path}: malformed calibration file (no valid plane): "
+                                   f"pass --force to replace it") from None
+    stale = plane_moved(normal, offset, supporting_plane(rig.camera))
+    return (stored, "still valid") if stale is None else (None, stale)
+
+
+def axis_from_record(record: CalibrationRecord) -> AxisCalibration:
+    """The SCARA shoulder axis (camera frame) a calibration file holds."""
+    try:
+        z_axis = np.asarray(record.result["z_axis"], dtype=float)
+        point = np.asarray(record.result["point"], dtype=float)
+        if z_axis.shape != (3,) or point.shape != (3,) or not (
+                np.all(np.isfinite(z_axis)) and np.all(np.isfinite(point))):
+            raise ValueError(z_axis)
+    except (KeyError, TypeError, ValueError):
+        raise CalibrationFileError(f"the {record.method} calibration holds no valid shoulder "
+                                   f"axis: recalibrate") from None
+    return AxisCalibration(z_axis / np.linalg.norm(z_axis), point, record.method,
+                           float(record.result.get("axis_sigma_deg", float("nan"))))
+
+
+def calibrate_rig(rig, detector: MarkerDetector, method: str = "least_squares", seed: int = 0
+                  ) -> tuple[CalibrationRecord, dict]:
+    """Calibrate an open rig (``pointgrasp.rigs.OpenRig``) by ``method``.
+
+    SCARA: ``least_squares`` or ``two_step`` (paper 002); Dobot: ``least_squares`` or
+    ``three_point`` (paper 001). Returns the record to store and a summary (with the
+    error against the simulator's truth when the rig is simulated).
+    """
+    calibrate = _calibrate_scara if rig.spec.kind == "scara" else _calibrate_cartesian
+    return calibrate(rig, detector, method, seed)
+
+
+def _calibrate_scara(rig, detector, method, seed):
+    spec = rig.spec
+    capture = capture_scara(rig.robot, rig.camera, detector, spec.marker.id)
+    axis = (calibrate_two_step(capture) if method == "two_step"
+            else calibrate_least_squares(capture, seed=seed))
+    quality = {"residual_rms_mm": 1000 * axis.residual_rms,
+               "axis_sigma_deg": axis.axis_sigma_deg,
+               "predicted_error_mm_at_200mm": 200 * math.radians(axis.axis_sigma_deg)
+               if math.isfinite(axis.axis_sigma_deg) else None}
+    record = CalibrationRecord(spec.name, camera_info(rig), axis.method, axis.to_dict(),
+                               capture.to_dict(), quality)
+    summary = {"method": axis.method, "z_axis": axis.z_axis.tolist(),
+               "point": axis.point.tolist(), "axis_sigma_deg": axis.axis_sigma_deg,
+               "residual_rms_mm": 1000 * axis.residual_rms}
+    if rig.sim is not None:
+        true_axis = rig.sim.T_cam_robot[:3, 2]
+        summary["simulated_axis_error_deg"] = math.degrees(math.acos(
+            min(1.0, float(axis.z_axis @ true_axis))))
+    return record, summary
+
+
+def _calibrate_cartesian(rig, detector, method, seed):
+    from calibration.cartesian import fit_least_squares, three_point
+
+    spec = rig.spec
+    capture = capture_cartesian(rig.robot, rig.camera, detector, spec)
+    offset = np.array([0.0, 0.0, spec.marker.height_above_tool_tip])
+    if method == "three_point":
+        T, scale, rms = three_point(capture.markers[:3], capture.tool_robot[0], offset), 1.0, None
+    else:
+        fit = fit_least_squares(capture.markers, capture.tool_robot, capture.yaw, offset,
+                                fit_depth_scale=True)
+        T, scale, rms = fit.T_cam_robot, fit.depth_scale, 1000 * fit.rms
+    record = CalibrationRecord(spec.name, camera_info(rig), method,
+                               {"T_cam_robot": T.tolist(), "depth_scale": scale},
+                               capture.to_dict(), {"residual_rms_mm": rms})
+    summary = {"method": method, "T_cam_robot": T.tolist(), "depth_scale": scale,
+               "residual_rms_mm": rms}
+    if rig.sim is not None:
+        # How far the calibration puts workspace points from where they are.
+        grid = np.stack(np.meshgrid(np.linspace(*spec.workspace_radius, 4),
+                                    np.linspace(-0.1, 0.1, 4), [0.0, 0.05]), -1).reshape(-1, 3)
+        T_true = rig.sim.T_cam_robot
+        errors = np.linalg.norm(grid @ (T[:3, :3] - T_true[:3, :3]).T + T[:3, 3]
+                                - T_true[:3, 3], axis=1)
+        summary["simulated_workspace_error_mm"] = float(1000 * np.median(errors))
+        summary["simulated_workspace_max_error_mm"] = float(1000 * errors.max())
+    return record, summary

@@ -214,8 +214,8 @@ def _record_sim(args, out: Path) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from calibration.store import CalibrationFileError, read_calibration, write_calibration
-    from pointgrasp.calibrate import plane_moved, supporting_plane
+    from calibration.store import write_calibration
+    from pointgrasp.calibrate import calibrate_rig, check_stored
     from pointgrasp.marker import MarkerDetector
     from pointgrasp.rigs import open_rig
 
@@ -227,35 +227,21 @@ def cmd_calibrate(args) -> int:
         if args.method not in methods:
             raise UsageError(f"--method {args.method}: the {spec.name} rig's methods are "
                              f"{', '.join(methods)}")
-        k = rig.camera.intrinsics
-        camera_info = {"model": spec.camera.model, "width": k.width, "height": k.height,
-                       "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}
         out = Path(args.out)
         reason = "no calibration yet"
         if out.exists() and not args.force:
             # Another rig's file, a newer format or a damaged one is not overwritten unasked.
-            old = read_calibration(out, rig=spec.name, camera=camera_info)
-            try:
-                normal = np.asarray(old.measurements["plane_normal"], dtype=float)
-                offset = float(old.measurements["plane_offset"])
-                if normal.shape != (3,) or not np.all(np.isfinite(normal)):
-                    raise ValueError(normal)
-            except (KeyError, TypeError, ValueError):
-                raise CalibrationFileError(f"{out}: malformed calibration file (no valid "
-                                           f"plane): pass --force to replace it") from None
-            stale = plane_moved(normal, offset, supporting_plane(rig.camera))
-            if stale is None:
+            stored, reason = check_stored(out, rig)
+            if stored is not None:
                 print(json.dumps({"calibration": str(out), "status": "valid"}) if args.json
                       else f"{out}: still valid (the supporting plane has not moved); "
                            f"--force recalibrates")
                 return EXIT_OK
-            reason = stale
-            print(f"pointgrasp: {stale}; recalibrating", file=sys.stderr)
+            print(f"pointgrasp: {reason}; recalibrating", file=sys.stderr)
         elif out.exists():
             reason = "forced"
         detector = MarkerDetector(spec.marker.dictionary, spec.marker.size)
-        calibrate = _calibrate_scara if spec.kind == "scara" else _calibrate_cartesian
-        record, summary = calibrate(rig, detector, args, camera_info)
+        record, summary = calibrate_rig(rig, detector, args.method, args.seed)
         write_calibration(out, record)
     summary = {"calibration": str(out), "status": "calibrated", "reason": reason, **summary}
     if args.json:
@@ -266,61 +252,6 @@ def cmd_calibrate(args) -> int:
         print(f"{out}: {summary['method']} calibration ({reason})"
               + (f"; on the simulated rig it is {truth}" if truth else ""))
     return EXIT_OK
-
-
-def _calibrate_scara(rig, detector, args, camera_info):
-    from calibration.store import CalibrationRecord
-    from pointgrasp.calibrate import calibrate_least_squares, calibrate_two_step, capture_scara
-
-    spec = rig.spec
-    capture = capture_scara(rig.robot, rig.camera, detector, spec.marker.id)
-    axis = (calibrate_two_step(capture) if args.method == "two_step"
-            else calibrate_least_squares(capture, seed=args.seed))
-    quality = {"residual_rms_mm": 1000 * axis.residual_rms,
-               "axis_sigma_deg": axis.axis_sigma_deg,
-               "predicted_error_mm_at_200mm": 200 * math.radians(axis.axis_sigma_deg)
-               if math.isfinite(axis.axis_sigma_deg) else None}
-    record = CalibrationRecord(spec.name, camera_info, axis.method, axis.to_dict(),
-                               capture.to_dict(), quality)
-    summary = {"method": axis.method, "z_axis": axis.z_axis.tolist(),
-               "point": axis.point.tolist(), "axis_sigma_deg": axis.axis_sigma_deg,
-               "residual_rms_mm": 1000 * axis.residual_rms}
-    if rig.sim is not None:
-        true_axis = rig.sim.T_cam_robot[:3, 2]
-        summary["simulated_axis_error_deg"] = math.degrees(math.acos(
-            min(1.0, float(axis.z_axis @ true_axis))))
-    return record, summary
-
-
-def _calibrate_cartesian(rig, detector, args, camera_info):
-    from calibration.cartesian import fit_least_squares, three_point
-    from calibration.store import CalibrationRecord
-    from pointgrasp.calibrate import capture_cartesian
-
-    spec = rig.spec
-    capture = capture_cartesian(rig.robot, rig.camera, detector, spec)
-    offset = np.array([0.0, 0.0, spec.marker.height_above_tool_tip])
-    if args.method == "three_point":
-        T, scale, rms = three_point(capture.markers[:3], capture.tool_robot[0], offset), 1.0, None
-    else:
-        fit = fit_least_squares(capture.markers, capture.tool_robot, capture.yaw, offset,
-                                fit_depth_scale=True)
-        T, scale, rms = fit.T_cam_robot, fit.depth_scale, 1000 * fit.rms
-    record = CalibrationRecord(spec.name, camera_info, args.method,
-                               {"T_cam_robot": T.tolist(), "depth_scale": scale},
-                               capture.to_dict(), {"residual_rms_mm": rms})
-    summary = {"method": args.method, "T_cam_robot": T.tolist(), "depth_scale": scale,
-               "residual_rms_mm": rms}
-    if rig.sim is not None:
-        # How far the calibration puts workspace points from where they are.
-        grid = np.stack(np.meshgrid(np.linspace(*spec.workspace_radius, 4),
-                                    np.linspace(-0.1, 0.1, 4), [0.0, 0.05]), -1).reshape(-1, 3)
-        T_true = rig.sim.T_cam_robot
-        errors = np.linalg.norm(grid @ (T[:3, :3] - T_true[:3, :3]).T + T[:3, 3]
-                                - T_true[:3, 3], axis=1)
-        summary["simulated_workspace_error_mm"] = float(1000 * np.median(errors))
-        summary["simulated_workspace_max_error_mm"] = float(1000 * errors.max())
-    return record, summary
 
 
 def cmd_experiment(args) -> int:

@@ -45,3 +45,53 @@ def dobot_ik(rig: RigSpec, tip: np.ndarray, guess: dict[str, float] | None = Non
     if np.max(np.abs(solution.fun)) > 1e-6:
         raise ParameterError(f"({tip[0]:.3f}, {tip[1]:.3f}, {tip[2]:.3f}) m is out of reach")
     return {"base": base, "rear_arm": float(solution.x[0]), "forearm": float(solution.x[1])}
+
+
+def scara_tool_angle(z_axis: np.ndarray, axis_point: np.ndarray, marker: np.ndarray,
+                     closing: np.ndarray, a1: float, a2: float, elbow_sign: float,
+                     limits: tuple[float, float] = (0.0, math.pi)) -> float:
+    """Paper 002's eq 14: the tool rotation q4 (rad) that closes the fingers along ``closing``.
+
+    The elbow A lies ``a1`` from the shoulder axis and ``a2`` from the marker M (which
+    sits on the joint-4 axis); ``x_M`` runs from A to M along link 2. At q4 = 0 the
+    fingers close along ``y_M = z_R x x_M``, so q4 is the angle from ``y_M`` to the
+    closing direction, taken in ``limits`` (a closing direction has no sign).
+
+    Parameters
+    ----------
+    z_axis, axis_point : ndarray, shape (3,)
+        Calibrated shoulder axis (unit, up) and a point on it, camera frame (m).
+    marker : ndarray, shape (3,)
+        Marker centre where the tool will turn, camera frame (m).
+    closing : ndarray, shape (3,)
+        Direction the fingers must close along (camera frame).
+    a1, a2 : float
+        Link lengths (m).
+    elbow_sign : float
+        The side the elbow bends to (+1: the wrist is counter-clockwise of link 1).
+    """
+    offset = marker - axis_point
+    radial = offset - (offset @ z_axis) * z_axis
+    radius = float(np.linalg.norm(radial))
+    cos_elbow = (radius * radius - a1 * a1 - a2 * a2) / (2 * a1 * a2)
+    if abs(cos_elbow) > 1 + 1e-9:
+        raise ParameterError(f"a marker {radius * 1000:.0f} mm from the shoulder axis is out of "
+                             f"reach")
+    elbow = math.copysign(math.acos(min(1.0, max(-1.0, cos_elbow))), elbow_sign)
+    alpha = math.atan2(a2 * math.sin(elbow), a1 + a2 * math.cos(elbow))   # link 1 to the wrist
+    y_r = np.cross(z_axis, radial)
+    link1 = (math.cos(alpha) * radial - math.sin(alpha) * y_r) / radius
+    elbow_point = axis_point + (offset @ z_axis) * z_axis + a1 * link1   # eq 14's A
+    x_m = marker - elbow_point
+    x_m -= (x_m @ z_axis) * z_axis
+    x_m /= np.linalg.norm(x_m)
+    y_m = np.cross(z_axis, x_m)
+    u = closing - (closing @ z_axis) * z_axis
+    angle = math.atan2(float(np.cross(y_m, u) @ z_axis), float(y_m @ u)) % math.pi
+    low, high = limits
+    if angle < low:
+        angle += math.pi
+    if angle > high:
+        raise ParameterError(f"the tool cannot turn to {math.degrees(angle):.0f} deg (limits "
+                             f"{math.degrees(low):.0f}-{math.degrees(high):.0f} deg)")
+    return angle

@@ -35,14 +35,16 @@ class OpenRig:
 
 def open_rig(name: str, seed: int = 0, profile: str = "realistic", port: str | None = None,
              camera: str | None = None, baudrate: int | None = None,
-             camera_options: dict | None = None) -> OpenRig:
-    """``sim`` / ``sim:dobot`` / ``sim:FILE.yaml``: a simulated rig (no objects or targets);
-    ``vicra`` / ``dobot`` / ``FILE.yaml``: hardware, which needs ``port`` and ``camera``."""
+             camera_options: dict | None = None, objects: int = 0, targets: int = 0
+             ) -> OpenRig:
+    """``sim`` / ``sim:dobot`` / ``sim:FILE.yaml``: a simulated rig with ``objects`` random
+    objects and ``targets`` target markers on its table; ``vicra`` / ``dobot`` /
+    ``FILE.yaml``: hardware, which needs ``port`` and ``camera``."""
     if name == "sim" or name.startswith("sim:"):
         from drivers.sim import SimRig
 
         sim = SimRig(load_rig(name.partition(":")[2] or "vicra"), seed=seed, profile=profile,
-                     objects=0, targets=0)
+                     objects=objects, targets=targets)
         return OpenRig(sim.rig, sim.robot, sim.camera, sim)
     spec = load_rig(name)
     if port is None or camera is None:

@@ -332,6 +332,18 @@ class SimRig:
                                                self.targets[index].size)
             mujoco.mj_forward(self.model, self.data)
 
+    def remove_object(self, index: int) -> None:
+        """Take object ``index`` off the table, as a person clearing the workspace would:
+        it floats far out of view from then on."""
+        with self.lock:
+            body = self.object_bodies[index]
+            joint = self.model.body_jntadr[body]
+            qadr, dofadr = self.model.jnt_qposadr[joint], self.model.jnt_dofadr[joint]
+            self.data.qpos[qadr:qadr + 7] = [10.0 + index, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0]
+            self.data.qvel[dofadr:dofadr + 6] = 0.0
+            self.model.body_gravcomp[body] = 1.0
+            mujoco.mj_forward(self.model, self.data)
+
     def render(self) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free colour and depth with the true intrinsics (padded by the principal offset)."""
         with self.lock:

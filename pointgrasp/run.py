@@ -1,0 +1,551 @@
+"""Grasp runs on a SCARA rig: calibrate, perceive, servo, grasp, lift, check, carry, place.
+
+A :class:`GraspRun` drives any open rig (the simulated one or hardware through the
+drivers) with the camera as its only sensor. For each object on the table it parks
+the arm out of the camera's view, perceives the scene, plans a top grasp (paper 002,
+section 4), servoes the marker above the grasp point (eqs 3-8), turns the tool by q4
+(eq 14), opens to the planned width plus a margin, descends, closes and lifts. Vision
+then checks that the object left its place on the table (one retry when it did not),
+and the object is carried to a free target marker and released; the next perception
+checks that it arrived.
+
+Everything is kept in the run folder as it happens: the frames (dataset layout),
+overlays of what was detected, the calibration and a log.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from calibration.scara import AxisCalibration, CalibrationError
+from calibration.store import CalibrationRecord, write_calibration
+from drivers.dataset import DatasetWriter
+from drivers.errors import DriverError
+from drivers.robot import JointLimitError
+from pointgrasp.calibrate import (
+    axis_from_record,
+    bring_into_view,
+    calibrate_rig,
+    check_stored,
+)
+from pointgrasp.cloud import organized_cloud
+from pointgrasp.errors import ParameterError, PerceptionError, PointgraspError
+from pointgrasp.kinematics import scara_tool_angle
+from pointgrasp.marker import MarkerDetector, MarkerFrame
+from pointgrasp.patches import PatchParams
+from pointgrasp.rigs import OpenRig
+from pointgrasp.scene import DetectedObject, PerceptionParams, Scene, perceive
+from pointgrasp.servo import BacklashCompensator, ServoError, servo_scara
+from pointgrasp.viz import draw_markers, draw_overlay, write_image
+
+# Small objects at the far edge of the table (a 32 mm cube 1 m away) make side patches of
+# 10-25 grid pixels, which the general default of 25 drops.
+RUN_PERCEPTION = PerceptionParams(patches=PatchParams(min_patch_pixels=10))
+
+
+class RunError(PointgraspError):
+    """The run stopped: the robot faulted or was stopped, and cannot go on."""
+
+
+@dataclass(frozen=True)
+class RunParams:
+    """How a grasp run moves (lengths in m, angles in rad).
+
+    Attributes
+    ----------
+    tolerance : float
+        Servo tolerance on the marker position.
+    max_iterations : int
+        Servo moves per approach.
+    clearance : float
+        Height of the fingertips above the tallest object while moving over the table.
+    grip_depth : float
+        Share of the finger length that reaches down the object's side.
+    min_tip_height : float
+        The fingertips never go lower than this above the table.
+    opening_margin : float
+        The gripper opens this much wider than the planned grasp width.
+    place_gap : float
+        Height of the held object's base above the table when it is released.
+    park_margin : float
+        For perception the shoulder turns to this short of its lower limit, which takes
+        the arm out of the camera's view.
+    max_object_height : float
+        Taller "objects", and those not standing on the table, are parts of the arm or
+        the room, not things to grasp.
+    lifted_fraction : float
+        The object has left the table when fewer than this share of the points it had
+        remain in its former volume.
+    retries : int
+        Further attempts at an object that vision saw still on the table.
+    """
+
+    tolerance: float = 0.001
+    max_iterations: int = 10
+    clearance: float = 0.03
+    grip_depth: float = 0.75
+    min_tip_height: float = 0.006
+    opening_margin: float = 0.015
+    place_gap: float = 0.004
+    park_margin: float = math.radians(4.0)
+    max_object_height: float = 0.25
+    lifted_fraction: float = 0.3
+    retries: int = 1
+
+
+@dataclass
+class Pick:
+    """One object's pick: what was planned, how the servo went, and what vision saw.
+
+    ``object`` numbers the objects in the order they were picked (largest first).
+
+    ``final_error_mm`` is the servo's last marker error above the object (vision);
+    ``grasped``: vision saw the object leave the table; ``placed``: vision saw it on
+    its target marker afterwards.
+    """
+
+    object: int
+    center: list[float]          # the object's box centre when planned, camera frame (m)
+    shape_mm: list[float]
+    width_mm: float
+    target_marker: int | None
+    servo_iterations: int = 0
+    final_error_mm: float | None = None
+    tool_angle_deg: float | None = None
+    attempts: int = 0
+    grasped: bool = False
+    placed: bool = False
+    reason: str = ""
+
+    def to_dict(self) -> dict:
+        return {k: (round(v, 3) if isinstance(v, float) else v) for k, v in asdict(self).items()}
+
+
+@dataclass
+class _Planned:
+    """A grasp in the run's terms: camera-frame points on the table and heights above it."""
+
+    obj: DetectedObject
+    table_point: np.ndarray      # the grasp point dropped onto the table, camera frame (m)
+    top: float                   # object's top above the table (m)
+    grasp_tip: float             # fingertip height when closing (m)
+    opening: float               # gripper opening (m)
+
+
+@dataclass
+class _Seen:
+    """One look at the parked scene: perception and the target markers on the table."""
+
+    frame_id: str
+    scene: Scene
+    objects: list[DetectedObject]
+    targets: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+class GraspRun:
+    """A grasp run on an open SCARA rig, writing its record into ``folder``.
+
+    Parameters
+    ----------
+    rig : OpenRig
+        The rig (``pointgrasp.rigs.open_rig``); its arm must start with the marker in view.
+    folder : path
+        The run folder: ``frames/`` (dataset layout), ``overlays/``, ``calibration.json``,
+        ``log.txt``, and ``run.json`` when the run ends.
+    params : RunParams, optional
+    perception : PerceptionParams, optional
+        Defaults to ``RUN_PERCEPTION``; the gripper's opening comes from the rig file.
+    seed : int
+        Seeds perception and calibration.
+    progress : callable, optional
+        Called with each log line (a progress display).
+    """
+
+    def __init__(self, rig: OpenRig, folder: str | Path, params: RunParams | None = None,
+                 perception: PerceptionParams | None = None, seed: int = 0, progress=None):
+        if rig.spec.kind != "scara":
+            raise ParameterError(f"grasp runs drive SCARA rigs; {rig.spec.name} is a "
+                                 f"{rig.spec.kind} (its servoing is `experiment dobot`)")
+        self.rig, self.spec = rig, rig.spec
+        self.params = params or RunParams()
+        base = perception or RUN_PERCEPTION
+        self.perception = replace(base, grasp=replace(
+            base.grasp, max_width=self.spec.gripper_max_width,
+            clearance=self.params.opening_margin))
+        self.seed = seed
+        self.progress = progress
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self._log = (self.folder / "log.txt").open("a", buffering=1)
+        self._frames: DatasetWriter | None = None
+        self._frame_count = 0
+        target_sizes = {i: 0.05 for i in range(self.spec.marker.id + 1, self.spec.marker.id + 6)}
+        self.detector = MarkerDetector(self.spec.marker.dictionary, self.spec.marker.size,
+                                       sizes=target_sizes)
+        self.calibration: AxisCalibration | None = None
+        self.calibration_summary: dict = {}
+        self.compensator = BacklashCompensator({j.name: j.backlash for j in self.spec.joints})
+        self.picks: list[Pick] = []
+        self.stopped = ""
+        self._view_pose: dict[str, float] | None = None
+        self._used_targets: dict[int, np.ndarray] = {}
+
+    # --- the record --------------------------------------------------------------------------
+    def log(self, message: str) -> None:
+        line = f"{time.strftime('%H:%M:%S')} {message}"
+        self._log.write(line + "\n")
+        if self.progress is not None:
+            self.progress(message)
+
+    def _capture(self, name: str):
+        """Read a frame, store it in ``frames/`` and return it with its id."""
+        frame = self.rig.camera.read()
+        frame_id = f"{self._frame_count:04d}-{name}"
+        self._frame_count += 1
+        if self._frames is None:
+            from drivers.record import camera_depth_scale
+
+            self._frames = DatasetWriter(self.folder / "frames", frame.intrinsics,
+                                         camera_depth_scale(self.rig.camera))
+        frame = replace(frame, id=frame_id)
+        self._frames.write(frame)
+        return frame
+
+    def report(self) -> dict:
+        """``run --json``: the calibration, the picks and why the run stopped (if it did)."""
+        return {"calibration": self.calibration_summary,
+                "picks": [p.to_dict() for p in self.picks], "stopped": self.stopped or None,
+                "folder": str(self.folder)}
+
+    def close(self) -> None:
+        (self.folder / "run.json").write_text(json.dumps(self.report(), indent=1) + "\n")
+        self._log.close()
+
+    # --- calibration -------------------------------------------------------------------------
+    def calibrate(self, stored: str | Path | None = None, method: str = "least_squares") -> None:
+        """Load the calibration at ``stored`` if it still holds, else calibrate (and store it
+        there too). The calibration used is copied into the run folder."""
+        record: CalibrationRecord | None = None
+        if stored is not None:
+            record, reason = check_stored(stored, self.rig)
+            self.log(f"calibration {stored}: {reason}")
+        status = "loaded"
+        if record is None:
+            self.log(f"calibrating ({method})")
+            try:
+                record, summary = calibrate_rig(self.rig, self.detector, method, self.seed)
+            except CalibrationError as exc:
+                raise PerceptionError(f"calibration failed: {exc}") from None
+            if stored is not None:
+                write_calibration(stored, record)
+            status = "calibrated"
+            self.calibration_summary = summary
+        self.calibration = axis_from_record(record)
+        write_calibration(self.folder / "calibration.json", record)
+        self.calibration_summary = {"status": status, "method": record.method,
+                                    **self.calibration_summary,
+                                    "z_axis": self.calibration.z_axis.tolist(),
+                                    "point": self.calibration.point.tolist()}
+        self.log(f"calibration {status}: {record.method}")
+
+    # --- moves -------------------------------------------------------------------------------
+    def _move(self, delta: dict[str, float]) -> None:
+        """A joint move with backlash compensation; refused moves say which limit."""
+        self.rig.robot.move_joints(self.compensator.compensate(delta))
+
+    def _take_up_backlash(self) -> None:
+        """Paper 002: a first move of every joint the positive way, so directions are known."""
+        self.compensator.take_up(self.rig.robot, {"shoulder": math.radians(2),
+                                                  "elbow": math.radians(2), "z": 0.005})
+
+    def _servo(self, target: np.ndarray):
+        elbow_sign = self._elbow_sign()
+        return servo_scara(self.rig.robot, self.rig.camera, self.detector, self.spec,
+                           self.calibration, target, tolerance=self.params.tolerance,
+                           max_iterations=self.params.max_iterations,
+                           compensator=self.compensator, elbow_sign=elbow_sign)
+
+    def _elbow_sign(self) -> float:
+        logical = getattr(self.rig.robot, "logical", None)
+        return math.copysign(1.0, logical["elbow"]) if logical else 1.0
+
+    def _park(self) -> None:
+        """Swing the arm to its shoulder limit, out of the camera's view (remembering where
+        it was)."""
+        logical = getattr(self.rig.robot, "logical", None)
+        lo, _ = self.spec.joint("shoulder").limits
+        shoulder = logical["shoulder"] if logical else 0.0
+        move = min(0.0, lo + self.params.park_margin - shoulder)
+        self._view_pose = {"shoulder": -move}
+        self._move({"shoulder": move})
+
+    def _unpark(self) -> None:
+        if self._view_pose is not None:
+            self._move(self._view_pose)
+            self._view_pose = None
+
+    # --- vision ------------------------------------------------------------------------------
+    def _height(self, points: np.ndarray, scene: Scene) -> np.ndarray:
+        return points @ scene.plane.normal + scene.plane.offset
+
+    def look(self, name: str) -> _Seen:
+        """Park, read a frame, perceive the objects and the target markers on the table."""
+        self._park()
+        try:
+            frame = self._capture(name)
+            scene = perceive(frame, self.perception, seed=self.seed)
+            markers = self.detector.measure(frame)
+            targets = {i: m.position for i, m in markers.markers.items()
+                       if i != self.spec.marker.id}
+            objects = [obj for obj in scene.objects if self._graspable(obj, scene)]
+            self._overlay(frame, scene, markers, name)
+        finally:
+            self._unpark()
+        return _Seen(frame.id, scene, objects, targets)
+
+    def _graspable(self, obj: DetectedObject, scene: Scene) -> bool:
+        """Whether a detected object stands on the table and is not too tall to be one."""
+        heights = self._height(obj.box.corners(), scene)
+        return heights.min() < self.perception.grasp.base_snap and \
+            heights.max() < self.params.max_object_height
+
+    def _overlay(self, frame, scene: Scene, markers: MarkerFrame, name: str) -> None:
+        image = draw_overlay(frame, scene)
+        marked = draw_markers(replace(frame, color=image), markers)
+        write_image(self.folder / "overlays" / f"{frame.id}.png", marked)
+
+    def _points_in(self, frame, planned: _Planned, scene: Scene) -> int:
+        """Cloud points of ``frame`` inside the object's former volume (its box, trimmed
+        at the table)."""
+        box = planned.obj.box
+        cloud = organized_cloud(frame, self.perception.stride,
+                                self.perception.z_range).valid_points()
+        local = (cloud - box.center) @ box.rotation
+        half = box.size / 2
+        inside = np.all(np.abs(local[:, :2]) <= half[:2] * 0.9, axis=1)
+        height = self._height(cloud, scene)
+        inside &= (height > 0.015) & (height < planned.top - 0.005)
+        return int(np.count_nonzero(inside))
+
+    def _still_on_table(self, planned: _Planned, scene: Scene, before: int) -> bool:
+        """Vision: are the object's points still where it stood (after lifting)?"""
+        after = self._points_in(self._capture("check"), planned, scene)
+        self.log(f"lift check: {after} of {before} points remain where the object stood")
+        return after >= self.params.lifted_fraction * max(before, 1)
+
+    # --- planning ----------------------------------------------------------------------------
+    def plan(self, obj: DetectedObject, scene: Scene) -> _Planned:
+        """Heights and the opening for a grasp of ``obj``; why not, as a ParameterError."""
+        grasp, params = obj.grasp, self.params
+        if not grasp.feasible:
+            raise ParameterError(f"the object is {grasp.width * 1000:.0f} mm across its "
+                                 f"narrowest grasp: wider than the gripper opens "
+                                 f"({self.spec.gripper_max_width * 1000:.0f} mm less a "
+                                 f"{params.opening_margin * 1000:.0f} mm margin)")
+        n = scene.plane.normal
+        table_point = grasp.position - self._height(grasp.position[None], scene)[0] * n
+        radial = self.calibration.radial(table_point)
+        radius = float(np.linalg.norm(radial))
+        a1, a2 = self.spec.links["a1"], self.spec.links["a2"]
+        if not abs(a1 - a2) + 0.01 <= radius <= a1 + a2 - 0.01:
+            raise ParameterError(f"the object is {radius * 1000:.0f} mm from the shoulder axis: "
+                                 f"outside the workspace ({abs(a1 - a2) * 1000 + 10:.0f}-"
+                                 f"{(a1 + a2) * 1000 - 10:.0f} mm)")
+        top = float(self._height(obj.box.corners(), scene).max())
+        grasp_tip = max(params.min_tip_height, top - params.grip_depth * self.spec.finger_length)
+        opening = min(self.spec.gripper_max_width, grasp.width + params.opening_margin)
+        return _Planned(obj, table_point, top, grasp_tip, opening)
+
+    def _marker_target(self, table_point: np.ndarray, tip_height: float) -> np.ndarray:
+        """Where the marker must be for the fingertips to be ``tip_height`` above
+        ``table_point`` (camera frame, m)."""
+        return table_point + (tip_height + self.spec.marker.height_above_tool_tip) * \
+            self.calibration.z_axis
+
+    def _z_move(self, change: float) -> None:
+        """Move the vertical joint by ``change`` (m), stopping short of the lower limit the
+        firmware keeps: its belief of z is off by the unknown start, so a grasp planned
+        low may end a little higher than planned."""
+        logical = getattr(self.rig.robot, "logical", None)
+        if logical is not None and change < 0:
+            floor = self.spec.joint("z").limits[0] + 0.001
+            if logical["z"] + change < floor:
+                self.log(f"z stops {(floor - logical['z'] - change) * 1000:.1f} mm short of "
+                         f"the planned height at the firmware's lower limit")
+                change = min(0.0, floor - logical["z"])
+        self._move({"z": change})
+
+    # --- one pick ----------------------------------------------------------------------------
+    def pick(self, index: int, seen: _Seen, planned: _Planned, target_id: int,
+             target: np.ndarray, pick: Pick) -> bool:
+        """Approach, grasp, lift and check; True when vision saw the object leave the table."""
+        scene, params = seen.scene, self.params
+        tallest = max([self._height(o.box.corners(), scene).max() for o in seen.objects]
+                      + [planned.top])
+        approach_tip = tallest + params.clearance
+        robot = self.rig.robot
+        self.log(f"object {index}: servo above it (tip {approach_tip * 1000:.0f} mm up)")
+        robot.set_gripper(planned.opening)
+        marker_target = self._marker_target(planned.table_point, approach_tip)
+        result = self._servo(marker_target)
+        pick.servo_iterations += result.iterations
+        pick.final_error_mm = 1000 * result.final_error
+        if not result.converged:
+            self.log(f"object {index}: {result.reason}; grasping anyway")
+        angle = scara_tool_angle(self.calibration.z_axis, self.calibration.point,
+                                 marker_target, planned.obj.grasp.closing,
+                                 self.spec.links["a1"], self.spec.links["a2"],
+                                 self._elbow_sign(), self.spec.tool_limits)
+        pick.tool_angle_deg = math.degrees(angle)
+        robot.rotate_tool(angle)                              # eq 14
+        self._z_move(planned.grasp_tip - approach_tip)
+        robot.set_gripper(0.0)
+        carry_tip = tallest + params.clearance + planned.grasp_tip
+        self._z_move(carry_tip - planned.grasp_tip)
+        before = int(len(planned.obj.points))
+        if self._still_on_table(planned, scene, before):
+            self.log(f"object {index}: still on the table after lifting")
+            robot.set_gripper(self.spec.gripper_max_width)
+            self._z_move(approach_tip - carry_tip)
+            return False
+        self.log(f"object {index}: lifted; carrying it to marker {target_id}")
+        place_tip = planned.grasp_tip + params.place_gap
+        result = self._servo(self._marker_target(target, carry_tip))
+        self._z_move(place_tip - carry_tip)
+        robot.set_gripper(self.spec.gripper_max_width)
+        self._z_move(carry_tip - place_tip)
+        robot.rotate_tool(self.spec.tool_limits[0])
+        return True
+
+    def _on_target(self, seen: _Seen, target: np.ndarray, height: float) -> bool:
+        """Vision: an object of about ``height`` stands on the target marker."""
+        n = seen.scene.plane.normal
+        for obj in seen.objects:
+            offset = obj.box.center - target
+            offset -= (offset @ n) * n
+            top = self._height(obj.box.corners(), seen.scene).max()
+            if np.linalg.norm(offset) < 0.03 and abs(top - height) < 0.02:
+                return True
+        return False
+
+    def run(self, after_place=None) -> list[Pick]:
+        """Pick every object on the table and place each on a free target marker.
+
+        Parameters
+        ----------
+        after_place : callable, optional
+            Called with each placed :class:`Pick` once vision has checked it; returning
+            True says its target marker was cleared for the next object (an experiment
+            taking the object away).
+
+        Returns the picks; a robot fault or a stop ends the run early (``stopped`` says
+        why) with the robot stopped and everything recorded so far kept.
+        """
+        if self.calibration is None:
+            raise RunError("calibrate (or load a calibration) before running")
+        bring_into_view(self.rig.robot, self.rig.camera, self.detector, self.spec.marker.id)
+        self._take_up_backlash()
+        seen = self.look("scene")
+        self.log(f"{len(seen.objects)} objects and target markers "
+                 f"{sorted(seen.targets)} in view")
+        attempted: list[np.ndarray] = []
+        index = 0
+        last: tuple[Pick, np.ndarray, float] | None = None
+        try:
+            while True:
+                if last is not None:
+                    pick, target, height = last
+                    pick.placed = self._on_target(seen, target, height)
+                    self.log(f"object {pick.object}: "
+                             f"{'placed' if pick.placed else 'not seen on its target'}")
+                    last = None
+                    if after_place is not None and after_place(pick):
+                        del self._used_targets[pick.target_marker]
+                        seen = self.look("scene")
+                obj = self._next_object(seen, attempted)
+                if obj is None:
+                    break
+                attempted.append(obj.box.center)
+                pick = Pick(index, [round(float(v), 4) for v in obj.box.center],
+                            [round(1000 * s, 1) for s in obj.box.size],
+                            round(1000 * obj.grasp.width, 1), None)
+                self.picks.append(pick)
+                index += 1
+                free = {i: p for i, p in seen.targets.items() if i not in self._used_targets}
+                try:
+                    planned = self.plan(obj, seen.scene)
+                    if not free:
+                        raise ParameterError("no free target marker to place it on")
+                except ParameterError as exc:
+                    pick.reason = str(exc)
+                    self.log(f"object {pick.object}: skipped: {exc}")
+                    continue
+                target_id = min(free)
+                pick.target_marker = target_id
+                seen = self._grasp_with_retry(pick, seen, planned, target_id, free[target_id])
+                if pick.grasped:
+                    self._used_targets[target_id] = free[target_id]
+                    last = (pick, free[target_id], planned.top)
+                seen = self.look("scene")
+        except (ServoError, DriverError, JointLimitError, PerceptionError,
+                ParameterError) as exc:
+            self.stopped = str(exc)
+            if self.picks and not self.picks[-1].reason:
+                self.picks[-1].reason = str(exc)
+            try:
+                self.rig.robot.stop()
+            except DriverError:
+                pass
+            self.log(f"stopped: {exc}")
+        return self.picks
+
+    def _grasp_with_retry(self, pick: Pick, seen: _Seen, planned: _Planned, target_id: int,
+                          target: np.ndarray) -> _Seen:
+        """Grasp, and when vision sees the object still on the table, look and try again."""
+        for attempt in range(1 + self.params.retries):
+            pick.attempts = attempt + 1
+            if self.pick(pick.object, seen, planned, target_id, target, pick):
+                pick.grasped = True
+                return seen
+            if attempt == self.params.retries:
+                break
+            seen = self.look("retry")
+            again = self._nearest(seen.objects, planned.obj.box.center)
+            if again is None:
+                pick.reason = "the object was no longer seen after a failed grasp"
+                return seen
+            try:
+                planned = self.plan(again, seen.scene)
+            except ParameterError as exc:
+                pick.reason = f"after a failed grasp: {exc}"
+                return seen
+        pick.reason = f"still on the table after {pick.attempts} attempts"
+        return seen
+
+    @staticmethod
+    def _nearest(objects: list[DetectedObject], center: np.ndarray, within: float = 0.04):
+        best = min(objects, key=lambda o: np.linalg.norm(o.box.center - center), default=None)
+        if best is None or np.linalg.norm(best.box.center - center) > within:
+            return None
+        return best
+
+    def _next_object(self, seen: _Seen, attempted: list[np.ndarray]) -> DetectedObject | None:
+        """The largest object not yet attempted and not standing on a used target."""
+        for obj in seen.objects:
+            if any(np.linalg.norm(obj.box.center - c) < 0.04 for c in attempted):
+                continue
+            n = seen.scene.plane.normal
+            on_target = False
+            for target in self._used_targets.values():
+                offset = obj.box.center - target
+                if np.linalg.norm(offset - (offset @ n) * n) < 0.05:
+                    on_target = True
+            if not on_target:
+                return obj
+        return None
