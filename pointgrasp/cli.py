@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +23,7 @@ from calibration.store import CalibrationFileError
 from drivers.errors import DriverError
 from pointgrasp.errors import PointgraspError, UsageError
 
-EXIT_OK, EXIT_BAD_INPUT = 0, 2
+EXIT_OK, EXIT_INCOMPLETE, EXIT_BAD_INPUT = 0, 1, 2
 
 
 class _Parser(argparse.ArgumentParser):
@@ -254,28 +256,139 @@ def cmd_calibrate(args) -> int:
     return EXIT_OK
 
 
-def cmd_experiment(args) -> int:
-    from pointgrasp.experiments import calibration_experiment, plot_cumulative, servo_experiment
+def cmd_run(args) -> int:
+    from pointgrasp.rigs import open_rig
+    from pointgrasp.run import GraspRun
 
-    trials = args.trials or {"calibration": 20, "servo": 75}[args.name]
-    with tqdm(total=trials, desc=args.name, unit="trial", disable=None,
-              file=sys.stderr) as bar:
-        if args.name == "calibration":
-            report = calibration_experiment(trials, args.seed, progress=bar.update)
-        else:
-            report = servo_experiment(trials, args.seed, progress=bar.update)
-    if args.plot:
-        if args.name != "servo":
-            raise UsageError("--plot draws the servo experiment's cumulative histogram")
-        plot_cumulative(report["errors_mm"], args.plot,
-                        f"{report['trials']} servo trials (paper 002, Figure 9)")
+    out = Path(args.out or time.strftime("runs/%Y%m%d-%H%M%S"))
+    if out.exists() and any(out.iterdir()) and not args.overwrite:
+        raise UsageError(f"{out} is not empty: choose another --out, or --overwrite")
+    if out.exists() and args.overwrite:
+        shutil.rmtree(out)
+    simulated = args.rig == "sim" or args.rig.startswith("sim:")
+    if not simulated and (args.objects is not None or args.targets is not None):
+        raise UsageError("--objects and --targets lay out the simulated table (--rig sim)")
+    objects = 3 if args.objects is None else args.objects
+    targets = objects if args.targets is None else args.targets
+    if simulated and targets > 5:
+        raise UsageError(f"the simulated table holds at most 5 target markers (one per "
+                         f"object), got {targets}: use --objects 5 or fewer, or --targets")
+
+    def progress(message: str) -> None:
+        if not args.quiet:
+            print(f"pointgrasp: {message}", file=sys.stderr)
+
+    with open_rig(args.rig, args.seed, args.profile, port=args.port, camera=args.camera,
+                  baudrate=args.baudrate, objects=objects, targets=targets) as rig:
+        run = GraspRun(rig, out, seed=args.seed, progress=progress)
+        try:
+            run.calibrate(args.calibration, args.method)
+            run.run()
+        except BaseException as exc:   # a fault before or between picks: keep the record
+            run.stopped = run.stopped or str(exc) or type(exc).__name__
+            raise
+        finally:
+            run.close()
+    report = run.report()
     if args.json:
         print(json.dumps(report))
-    elif args.name == "servo":
-        _print_servo(report)
     else:
-        _print_calibration(report)
+        _print_picks(report)
+    if run.stopped:
+        print(f"pointgrasp: the run stopped: {run.stopped}", file=sys.stderr)
+    placed = sum(p["placed"] for p in report["picks"])
+    return EXIT_OK if report["picks"] and placed == len(report["picks"]) and not run.stopped \
+        else EXIT_INCOMPLETE
+
+
+def _print_picks(report: dict) -> None:
+    print(f"{'object':>6s} {'size (mm)':>18s} {'width':>6s} {'iter':>4s} {'error':>8s} "
+          f"{'tool':>6s} {'grasped':>7s} {'placed':>6s}  reason")
+    for p in report["picks"]:
+        error = "-" if p["final_error_mm"] is None else f"{p['final_error_mm']:.2f}mm"
+        tool = "-" if p["tool_angle_deg"] is None else f"{p['tool_angle_deg']:.0f}°"
+        size = "x".join(f"{v:.0f}" for v in p["shape_mm"])
+        print(f"{p['object']:6d} {size:>18s} {p['width_mm']:6.1f} {p['servo_iterations']:4d} "
+              f"{error:>8s} {tool:>6s} {'yes' if p['grasped'] else 'no':>7s} "
+              f"{'yes' if p['placed'] else 'no':>6s}  {p['reason']}")
+    if not report["picks"]:
+        print("no object to pick was found")
+    print(f"run folder: {report['folder']}")
+
+
+def cmd_experiment(args) -> int:
+    from pointgrasp import experiments
+
+    trials = args.trials or {"calibration": 20, "servo": 75, "grasp": 60, "dobot": 30}[
+        args.name]
+    if args.out and args.name == "grasp" and Path(args.out).is_dir() and \
+            any(Path(args.out).iterdir()):
+        raise UsageError(f"{args.out} is not empty: choose another --out")
+    if args.plot and args.name == "calibration":
+        raise UsageError("--plot draws the servo, grasp and dobot experiments")
+    grid = 10
+    total = grid * grid + trials if args.name == "dobot" else trials
+    with tqdm(total=total, desc=args.name, unit="trial", disable=None,
+              file=sys.stderr) as bar:
+        if args.name == "calibration":
+            report = experiments.calibration_experiment(trials, args.seed, progress=bar.update)
+        elif args.name == "servo":
+            report = experiments.servo_experiment(trials, args.seed, progress=bar.update)
+        elif args.name == "grasp":
+            report = experiments.grasp_experiment(trials, args.seed, folder=args.out,
+                                                  progress=bar.update)
+        else:
+            report = experiments.dobot_experiment(args.seed, grid, trials,
+                                                  progress=bar.update)
+    if args.plot:
+        if args.name == "grasp":
+            experiments.plot_outcomes(report, args.plot)
+        else:
+            errors = report["errors_mm"] if args.name == "servo" else \
+                report.get("servo", {}).get("errors_mm", [])
+            paper = "paper 002, Figure 9" if args.name == "servo" else "paper 001, Table III"
+            experiments.plot_cumulative(errors, args.plot,
+                                        f"{len(errors)} {args.name} servo trials ({paper})")
+    if args.json:
+        print(json.dumps(report))
+    else:
+        {"servo": _print_servo, "calibration": _print_calibration, "grasp": _print_grasp,
+         "dobot": _print_dobot}[args.name](report)
     return EXIT_OK
+
+
+def _print_grasp(report: dict) -> None:
+    paper = report["paper"]
+    print(f"{report['trials']} grasps in {report['sets']} sets (a calibration each, seed "
+          f"{report['seed']}): {report['successes']} placed on the target, success rate "
+          f"{100 * (report['success_rate'] or 0):.1f} % (paper 002: {paper['successes']} of "
+          f"{paper['trials']}, {100 * paper['success_rate']:.2f} %, recognition failures "
+          f"excluded)")
+    for failure in report["failures"]:
+        print(f"failed (set {failure['set']}, {failure['object']} "
+              f"{'x'.join(f'{v:.0f}' for v in failure['size_mm'])} mm): {failure['reason']}")
+    print(f"run folders: {report['folder']}")
+
+
+def _print_dobot(report: dict) -> None:
+    paper = report["paper"]
+    grid = report.get("grid")
+    if grid:
+        before, after = grid["before"], grid["after"]
+        print(f"Table I, vision against truth over a {grid['size']}x{grid['size']} grid: max "
+              f"{before['max_mm']:.2f} mm before the linear correction, {after['max_mm']:.2f} "
+              f"mm after (held-out points; paper 001: "
+              f"{paper['table_I_vision']['before']['max_mm']:.2f} and "
+              f"{paper['table_I_vision']['after']['max_mm']:.2f} mm)")
+    servo = report.get("servo")
+    if servo and servo["trials"]:
+        print(f"Table III, {servo['trials']} servo targets: mean {servo['mean_error_mm']:.2f} "
+              f"mm, max {servo['max_error_mm']:.2f} mm, under 5 mm "
+              f"{100 * servo['fraction_under_5mm']:.0f} %, median iterations "
+              f"{servo['median_iterations']:.0f} (paper 001: max "
+              f"{paper['table_III_servo']['max_error_mm']:.0f} mm)")
+    for failure in report["failures"]:
+        print(f"failed ({failure.get('stage', '?')}): {failure['reason']}")
 
 
 def _print_servo(report: dict) -> None:
@@ -499,17 +612,60 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--json", action="store_true")
     calibrate.set_defaults(handler=cmd_calibrate)
 
+    run = commands.add_parser(
+        "run", help="grasp every object on the table and place each on a target marker",
+        description="Calibrate (or load a calibration that still holds), perceive the "
+                    "objects, and for each: servo above its grasp point, turn the tool, "
+                    "open, descend, close, lift, check by vision that it left the table "
+                    "(one retry), carry it to a free target marker and release it. Writes "
+                    "a run folder (frames, overlays, the calibration, log.txt, run.json). "
+                    "Exit 0 when every object was placed, 1 when some were not or the robot "
+                    "was stopped (the reason is printed), 2 for bad input.")
+    run.add_argument("--rig", default="sim",
+                     help="sim (the simulated VICRA, default), sim:FILE.yaml, or vicra, "
+                          "FILE.yaml (hardware: with --port and --camera)")
+    run.add_argument("--port", help="hardware: the arm's serial port")
+    run.add_argument("--baudrate", type=_positive_int, help="hardware: baud rate")
+    run.add_argument("--camera", help="hardware: realsense, astra or orbbec")
+    run.add_argument("--calibration", metavar="FILE",
+                     help="use this calibration while it holds; calibrate and write it "
+                          "otherwise (default: calibrate for this run only)")
+    run.add_argument("--method", choices=("least_squares", "two_step"),
+                     default="least_squares", help="calibration method (default least_squares)")
+    run.add_argument("--out", metavar="DIR", help="run folder (default runs/DATE-TIME)")
+    run.add_argument("--overwrite", action="store_true", help="replace a run folder")
+    run.add_argument("--seed", type=_seed, default=0,
+                     help="simulated rig and perception seed (default 0)")
+    run.add_argument("--profile", choices=("realistic", "ideal"), default="realistic",
+                     help="simulated error sources (default realistic)")
+    run.add_argument("--objects", type=int, choices=range(1, 6), metavar="{1..5}",
+                     help="objects on the simulated table (default 3)")
+    run.add_argument("--targets", type=int, choices=range(0, 6), metavar="{0..5}",
+                     help="target markers on the simulated table (default: one per object)")
+    run.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    run.add_argument("--json", action="store_true",
+                     help='print {"calibration", "picks", "stopped", "folder"}')
+    run.set_defaults(handler=cmd_run)
+
     experiment = commands.add_parser(
         "experiment", help="experiments on the simulated rig",
         description="calibration: the hand-eye methods side by side (paper 002's two-step, "
                     "paper 001's three-point, the least-squares axis fit, OpenCV's solvers). "
                     "servo: paper 002's Table 1 and Figure 9 (5 calibrations x 15 targets, the "
-                    "camera re-aimed between calibrations).")
-    experiment.add_argument("name", choices=("calibration", "servo"))
+                    "camera re-aimed between calibrations). grasp: paper 002's Table 2 (12 "
+                    "sets of a calibration and 5 grasps). dobot: paper 001's Tables I-III "
+                    "on the simulated Dobot (a 10x10 grid before and after the linear "
+                    "correction, 30 servo targets).")
+    experiment.add_argument("name", choices=("calibration", "servo", "grasp", "dobot"))
     experiment.add_argument("--trials", type=_positive_int, default=None,
-                            help="trials (default: calibration 20, servo 75)")
+                            help="trials (default: calibration 20, servo 75, grasp 60, "
+                                 "dobot 30 servo targets)")
     experiment.add_argument("--plot", metavar="PNG",
-                            help="servo: write the cumulative error histogram (Figure 9)")
+                            help="servo, dobot: the cumulative error histogram (paper 002's "
+                                 "Figure 9); grasp: the outcomes")
+    experiment.add_argument("--out", metavar="DIR",
+                            help="grasp: keep the run folders here (default: a temporary "
+                                 "folder)")
     experiment.add_argument("--seed", type=_seed, default=0)
     experiment.add_argument("--json", action="store_true")
     experiment.set_defaults(handler=cmd_experiment)

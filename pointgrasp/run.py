@@ -74,8 +74,8 @@ class RunParams:
     place_gap : float
         Height of the held object's base above the table when it is released.
     park_margin : float
-        For perception the shoulder turns to this short of its lower limit, which takes
-        the arm out of the camera's view.
+        For perception the arm folds behind the camera, the shoulder this short of its
+        limit.
     max_object_height : float
         Taller "objects", and those not standing on the table, are parts of the arm or
         the room, not things to grasp.
@@ -142,7 +142,7 @@ class _Planned:
 class _Seen:
     """One look at the parked scene: perception and the target markers on the table."""
 
-    frame_id: str
+    frame: object               # the RGBDFrame perceived
     scene: Scene
     objects: list[DetectedObject]
     targets: dict[int, np.ndarray] = field(default_factory=dict)
@@ -276,14 +276,25 @@ class GraspRun:
         return math.copysign(1.0, logical["elbow"]) if logical else 1.0
 
     def _park(self) -> None:
-        """Swing the arm to its shoulder limit, out of the camera's view (remembering where
-        it was)."""
+        """Fold the arm behind the camera for perception (remembering where it was).
+
+        The shoulder turns to near its limit on the elbow's side and link 2 points back
+        (shoulder + elbow = 180 degrees), so no part of the arm is in view or hides the
+        table; the elbow keeps its side, so the servo's elbow sign still holds.
+        """
         logical = getattr(self.rig.robot, "logical", None)
-        lo, _ = self.spec.joint("shoulder").limits
-        shoulder = logical["shoulder"] if logical else 0.0
-        move = min(0.0, lo + self.params.park_margin - shoulder)
-        self._view_pose = {"shoulder": -move}
-        self._move({"shoulder": move})
+        if logical is None:           # a robot that keeps no joint belief is not parked
+            self._view_pose = None
+            return
+        sign = self._elbow_sign()
+        shoulder_limits = self.spec.joint("shoulder").limits
+        shoulder = sign * (max(sign * v for v in shoulder_limits) - self.params.park_margin)
+        lo, hi = self.spec.joint("elbow").limits
+        elbow = float(np.clip(sign * math.pi - shoulder, lo + self.params.park_margin,
+                              hi - self.params.park_margin))
+        move = {"shoulder": shoulder - logical["shoulder"], "elbow": elbow - logical["elbow"]}
+        self._view_pose = {name: -value for name, value in move.items()}
+        self._move(move)
 
     def _unpark(self) -> None:
         if self._view_pose is not None:
@@ -307,7 +318,7 @@ class GraspRun:
             self._overlay(frame, scene, markers, name)
         finally:
             self._unpark()
-        return _Seen(frame.id, scene, objects, targets)
+        return _Seen(frame, scene, objects, targets)
 
     def _graspable(self, obj: DetectedObject, scene: Scene) -> bool:
         """Whether a detected object stands on the table and is not too tall to be one."""
@@ -333,9 +344,16 @@ class GraspRun:
         inside &= (height > 0.015) & (height < planned.top - 0.005)
         return int(np.count_nonzero(inside))
 
-    def _still_on_table(self, planned: _Planned, scene: Scene, before: int) -> bool:
-        """Vision: are the object's points still where it stood (after lifting)?"""
-        after = self._points_in(self._capture("check"), planned, scene)
+    def _still_on_table(self, planned: _Planned, seen: _Seen) -> bool:
+        """Vision: are the object's points still where it stood (after lifting)? The arm
+        is parked for the look, else the gripper above the spot hides it."""
+        scene = seen.scene
+        before = self._points_in(seen.frame, planned, scene)
+        self._park()
+        try:
+            after = self._points_in(self._capture("check"), planned, scene)
+        finally:
+            self._unpark()
         self.log(f"lift check: {after} of {before} points remain where the object stood")
         return after >= self.params.lifted_fraction * max(before, 1)
 
@@ -408,8 +426,7 @@ class GraspRun:
         robot.set_gripper(0.0)
         carry_tip = tallest + params.clearance + planned.grasp_tip
         self._z_move(carry_tip - planned.grasp_tip)
-        before = int(len(planned.obj.points))
-        if self._still_on_table(planned, scene, before):
+        if self._still_on_table(planned, seen):
             self.log(f"object {index}: still on the table after lifting")
             robot.set_gripper(self.spec.gripper_max_width)
             self._z_move(approach_tip - carry_tip)
@@ -449,15 +466,16 @@ class GraspRun:
         """
         if self.calibration is None:
             raise RunError("calibrate (or load a calibration) before running")
-        bring_into_view(self.rig.robot, self.rig.camera, self.detector, self.spec.marker.id)
-        self._take_up_backlash()
-        seen = self.look("scene")
-        self.log(f"{len(seen.objects)} objects and target markers "
-                 f"{sorted(seen.targets)} in view")
         attempted: list[np.ndarray] = []
         index = 0
         last: tuple[Pick, np.ndarray, float] | None = None
         try:
+            bring_into_view(self.rig.robot, self.rig.camera, self.detector,
+                            self.spec.marker.id)
+            self._take_up_backlash()
+            seen = self.look("scene")
+            self.log(f"{len(seen.objects)} objects and target markers "
+                     f"{sorted(seen.targets)} in view")
             while True:
                 if last is not None:
                     pick, target, height = last

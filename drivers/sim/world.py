@@ -210,6 +210,11 @@ class ModelBuilder:
     {scene}
     {arm}
   </worldbody>
+  <equality>
+    <!-- the fingers are geared together, as in a parallel gripper: an object held between
+         them cannot slide along the closing direction -->
+    <joint joint1="finger_left" joint2="finger_right"/>
+  </equality>
   <actuator>
     {actuators}
   </actuator>
@@ -475,5 +480,18 @@ class Renderer:
         return lookup[segment]
 
     def close(self) -> None:
+        """Free the GL resources in this renderer's own context. Left to the garbage
+        collector, they would be freed in whichever context is current then, deleting
+        another renderer's framebuffers (its frames then freeze)."""
+        if self.gl is None:
+            return
+        self.context.make_current()
         self.gl.free()
         self.context.free()
+        self.gl = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:          # interpreter shutdown: GL may already be gone
+            pass
