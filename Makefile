@@ -15,9 +15,8 @@ REALDATA := ../shared/realdata
 .PHONY: demo test bench lint system-packages clean
 
 demo: $(STAMP)
-	$(BIN)/pointgrasp record --camera sim --seed 0 --frames 4 --out out/demo-sim --overwrite
-	$(BIN)/pointgrasp perceive out/demo-sim --overlay out/demo
-	@echo "overlays written to out/demo/"
+	$(BIN)/pointgrasp run --rig sim --seed 0 --out out/demo --overwrite
+	@echo "the run folder (frames, overlays, calibration, log) is out/demo/"
 
 test: $(STAMP)
 	$(BIN)/ruff check .

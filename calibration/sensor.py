@@ -1,11 +1,13 @@
-"""Sensor uncertainty: sigma_RGB of the marker tracker and sigma_d of the depth sensor.
+"""Sensor errors: sigma_RGB of the marker tracker, sigma_d and the radial bend of the depth.
 
-Paper 002, section 3.1. Both are pure functions on camera-frame points (m):
+Paper 002, section 3.1, and a depth bend the papers do not model. Pure functions on
+camera-frame points (m) or depth images:
 
 - :func:`sigma_rgb_from_line`: the marker is moved along a vertical line by the
   translational joint; an orthogonal-distance-regression line is fitted to the
   ArUco centres, and each centre's z is compared with the z of the point of its
   optical ray closest to that line.
+- :func:`fit_depth_bend`: the radial bend of the depth, from one view of a plane.
 - :func:`sigma_depth_from_plane`: the points of a plane (found by RANSAC and refitted
   by least squares, see ``pointgrasp.plane``) deviate from it along their optical
   rays; the deviations' spread is sigma_d.
@@ -13,6 +15,7 @@ Paper 002, section 3.1. Both are pure functions on camera-frame points (m):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -120,3 +123,63 @@ def sigma_depth_from_plane(points: np.ndarray, normal: np.ndarray, offset: float
     robust = 1.4826 * np.median(np.abs(deviations - np.median(deviations)))
     kept = deviations[np.abs(deviations - np.median(deviations)) <= trim * max(robust, 1e-6)]
     return float(np.std(kept))
+
+
+def radius2_image(shape: tuple[int, int], cx: float, cy: float) -> np.ndarray:
+    """Squared distance of each pixel from (cx, cy), 1 at the corners of a centred image,
+    shape (H, W): the variable of the depth bend."""
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w]
+    return ((u - cx) ** 2 + (v - cy) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+
+
+@dataclass(frozen=True)
+class DepthBend:
+    """A radial depth bend, ``depth_measured = depth_true * (1 + k r^2)``.
+
+    ``rms_before`` and ``rms_after``: the plane's residual RMS (m) before and after it is
+    taken out.
+    """
+
+    k: float
+    rms_before: float
+    rms_after: float
+
+
+def fit_depth_bend(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+                   plane_mask: np.ndarray, bound: float = 0.05) -> DepthBend:
+    """The radial bend of a depth camera from one view of a plane.
+
+    A wrong focal length, principal point or depth scale map a plane to a plane (they are
+    linear in the points); a bend ``1 + k r^2`` does not. So ``k`` is the value that
+    makes the plane's pixels, divided by the bend, most planar (the least eigenvalue
+    of their scatter), searched within ``+-bound``.
+
+    Parameters
+    ----------
+    depth : ndarray, shape (H, W)
+        Depth along the optical axis (m), 0 where none.
+    fx, fy, cx, cy : float
+        The intrinsics (px).
+    plane_mask : ndarray of bool, shape (H, W)
+        Pixels of the plane (RANSAC inliers); they should cover much of the image.
+    """
+    from scipy.optimize import minimize_scalar
+
+    mask = np.asarray(plane_mask, bool) & (depth > 0)
+    if np.count_nonzero(mask) < 1000:
+        raise SensorCalibrationError(f"need at least 1000 plane pixels, got "
+                                     f"{np.count_nonzero(mask)}")
+    v, u = np.nonzero(mask)
+    z = depth[mask].astype(float)
+    points = np.column_stack([(u - cx) / fx * z, (v - cy) / fy * z, z])
+    r2 = radius2_image(depth.shape, cx, cy)[mask]
+
+    def residual_ms(k: float) -> float:
+        corrected = points / (1.0 + k * r2)[:, None]
+        corrected -= corrected.mean(axis=0)
+        return float(np.linalg.svd(corrected, compute_uv=False)[-1] ** 2 / len(corrected))
+
+    best = minimize_scalar(residual_ms, bounds=(-bound, bound), method="bounded",
+                           options={"xatol": 1e-6})
+    return DepthBend(float(best.x), math.sqrt(residual_ms(0.0)), math.sqrt(best.fun))

@@ -14,11 +14,12 @@ recorded no longer matches the one in view (:func:`plane_moved`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from calibration.scara import AxisCalibration, CalibrationError, fit_axis, two_step
+from calibration.sensor import DepthBend, SensorCalibrationError, fit_depth_bend, radius2_image
 from calibration.store import CalibrationFileError, CalibrationRecord, read_calibration
 from drivers.frames import Camera
 from drivers.robot import Robot
@@ -58,6 +59,52 @@ class ScaraCapture:
         return {"plane_normal": self.plane_normal.tolist(), "plane_offset": self.plane_offset,
                 "arcs": [a.tolist() for a in self.arcs], "track": self.track.tolist(),
                 "rotation_deg": math.degrees(self.rotation)}
+
+
+class BendCorrectedCamera:
+    """A camera whose depth is divided by its measured radial bend ``1 + k r^2``
+    (:func:`calibration.sensor.fit_depth_bend`); everything else passes through."""
+
+    def __init__(self, camera: Camera, bend: float):
+        self.camera, self.bend = camera, float(bend)
+        k = camera.intrinsics
+        self._gain = (1.0 + self.bend * radius2_image((k.height, k.width), k.cx, k.cy)
+                      ).astype(np.float32)
+
+    @property
+    def intrinsics(self):
+        return self.camera.intrinsics
+
+    def read(self):
+        frame = self.camera.read()
+        return replace(frame, depth=(frame.depth / self._gain).astype(frame.depth.dtype))
+
+    def close(self) -> None:
+        self.camera.close()
+
+
+def measure_depth_bend(camera: Camera) -> DepthBend:
+    """The camera's radial depth bend from the supporting plane in a fresh frame."""
+    frame = camera.read()
+    plane = segment_supporting_plane(organized_cloud(frame, stride=2).valid_points())
+    k = frame.intrinsics
+    v, u = np.mgrid[0:k.height, 0:k.width]
+    z = frame.depth
+    distance = np.abs(((u - k.cx) / k.fx * plane.normal[0] + (v - k.cy) / k.fy *
+                       plane.normal[1] + plane.normal[2]) * z + plane.offset)
+    try:
+        return fit_depth_bend(z, k.fx, k.fy, k.cx, k.cy, (z > 0) & (distance < 0.01))
+    except SensorCalibrationError as exc:
+        raise PerceptionError(f"the depth bend cannot be measured: {exc}") from None
+
+
+def corrected_camera(camera: Camera, record: CalibrationRecord) -> Camera:
+    """``camera`` with the depth bend a calibration file holds taken out (if any)."""
+    bend = record.result.get("depth_bend")
+    if isinstance(bend, int | float) and not isinstance(bend, bool) and math.isfinite(bend) \
+            and bend != 0:
+        return BendCorrectedCamera(camera, bend)
+    return camera
 
 
 def supporting_plane(camera: Camera) -> Plane:
@@ -272,7 +319,7 @@ def check_stored(path, rig) -> tuple[CalibrationRecord | None, str]:
     except (KeyError, TypeError, ValueError):
         raise CalibrationFileError(f"{path}: malformed calibration file (no valid plane): "
                                    f"pass --force to replace it") from None
-    stale = plane_moved(normal, offset, supporting_plane(rig.camera))
+    stale = plane_moved(normal, offset, supporting_plane(corrected_camera(rig.camera, stored)))
     return (stored, "still valid") if stale is None else (None, stale)
 
 
@@ -305,18 +352,23 @@ def calibrate_rig(rig, detector: MarkerDetector, method: str = "least_squares", 
 
 def _calibrate_scara(rig, detector, method, seed):
     spec = rig.spec
-    capture = capture_scara(rig.robot, rig.camera, detector, spec.marker.id)
+    bend = measure_depth_bend(rig.camera)
+    camera = BendCorrectedCamera(rig.camera, bend.k)
+    capture = capture_scara(rig.robot, camera, detector, spec.marker.id)
     axis = (calibrate_two_step(capture) if method == "two_step"
             else calibrate_least_squares(capture, seed=seed))
     quality = {"residual_rms_mm": 1000 * axis.residual_rms,
                "axis_sigma_deg": axis.axis_sigma_deg,
                "predicted_error_mm_at_200mm": 200 * math.radians(axis.axis_sigma_deg)
                if math.isfinite(axis.axis_sigma_deg) else None}
-    record = CalibrationRecord(spec.name, camera_info(rig), axis.method, axis.to_dict(),
-                               capture.to_dict(), quality)
+    quality["plane_rms_mm"] = {"before_bend": 1000 * bend.rms_before,
+                               "after_bend": 1000 * bend.rms_after}
+    record = CalibrationRecord(spec.name, camera_info(rig), axis.method,
+                               {**axis.to_dict(), "depth_bend": bend.k}, capture.to_dict(),
+                               quality)
     summary = {"method": axis.method, "z_axis": axis.z_axis.tolist(),
                "point": axis.point.tolist(), "axis_sigma_deg": axis.axis_sigma_deg,
-               "residual_rms_mm": 1000 * axis.residual_rms}
+               "residual_rms_mm": 1000 * axis.residual_rms, "depth_bend": bend.k}
     if rig.sim is not None:
         true_axis = rig.sim.T_cam_robot[:3, 2]
         summary["simulated_axis_error_deg"] = math.degrees(math.acos(
@@ -351,3 +403,86 @@ def _calibrate_cartesian(rig, detector, method, seed):
         summary["simulated_workspace_error_mm"] = float(1000 * np.median(errors))
         summary["simulated_workspace_max_error_mm"] = float(1000 * errors.max())
     return record, summary
+
+
+# --- the vertical joint's zero from vision ------------------------------------------------------
+def rezero_height(robot: Robot, camera: Camera, detector: MarkerDetector, rig,
+                  frames: int = 4) -> tuple[float, float] | None:
+    """Tell the firmware where the vertical joint is, as vision sees it (a homing).
+
+    The fingertips' height above the table is the marker's distance from the supporting
+    plane less its height above them; the firmware's belief is off by the unknown start,
+    which would put its lower limit off the table by as much. Returns (believed, seen)
+    heights (m), or None for a robot that cannot be re-zeroed (``set_position``).
+    """
+    set_position = getattr(robot, "set_position", None)
+    logical = getattr(robot, "logical", None)
+    if set_position is None or logical is None:
+        return None
+    plane = supporting_plane(camera)
+    marker = measure_marker(camera, detector, rig.marker.id, frames)[0]
+    seen = float(marker @ plane.normal + plane.offset) - rig.marker.height_above_tool_tip
+    lo, hi = rig.joint("z").limits
+    seen = min(max(seen, lo), hi)
+    believed = float(logical["z"])
+    set_position({"z": seen})
+    return believed, seen
+
+
+# --- backlash from the marker track -----------------------------------------------------------
+BACKLASH_CYCLE = (1, 1, -1, -1, 1, 1, -1, -1, 1)    # moves in units of the step: 4 reversals
+
+
+def estimate_backlash(robot: Robot, camera: Camera, detector: MarkerDetector, rig,
+                      calibration: AxisCalibration, step: float = math.radians(3.0),
+                      frames: int = 4) -> dict[str, dict]:
+    """The backlash of a SCARA's shoulder and elbow as the camera sees it (rad).
+
+    Each joint moves by ``step`` in the cycle ``BACKLASH_CYCLE``. A move that goes the
+    same way as the one before turns the joint by the full step; one that reverses
+    loses the play first. Both kinds are measured the same way (the marker's angle
+    about the calibrated shoulder axis, or the elbow angle its distance from the axis
+    implies), so the backlash is the mean difference, free of the scale of either
+    measurement. The arm ends where it started, the last move of each joint positive
+    (as ``BacklashCompensator.take_up`` leaves it).
+
+    Returns
+    -------
+    dict
+        Per joint: ``backlash`` (rad, not below 0) and ``sigma`` (its standard error).
+    """
+    from pointgrasp.servo import elbow_from_radius
+
+    a1, a2 = rig.links["a1"], rig.links["a2"]
+    elbow_sign = math.copysign(1.0, getattr(robot, "logical", {}).get("elbow", 1.0))
+
+    def angle(joint: str) -> float:
+        position = measure_marker(camera, detector, rig.marker.id, frames)[0]
+        radial = calibration.radial(position)
+        if joint == "elbow":
+            return elbow_from_radius(float(np.linalg.norm(radial)), a1, a2, elbow_sign)
+        reference = np.cross(calibration.z_axis, [1.0, 0.0, 0.0])
+        reference = np.cross(reference, calibration.z_axis)
+        return math.atan2(float(np.cross(reference, radial) @ calibration.z_axis),
+                          float(reference @ radial))
+
+    result = {}
+    for joint in ("shoulder", "elbow"):
+        robot.move_joints({joint: step})             # take up the play the positive way
+        previous, last_sign = angle(joint), 1
+        full, reversed_ = [], []
+        for sign in BACKLASH_CYCLE:
+            robot.move_joints({joint: sign * step})
+            now = angle(joint)
+            turned = sign * ((now - previous + math.pi) % (2 * math.pi) - math.pi)
+            (full if sign == last_sign else reversed_).append(turned)
+            previous, last_sign = now, sign
+        # Back to the start (2 steps up), ending with a positive move: the two reversals'
+        # losses cancel, and the play is taken up the positive way as it was.
+        robot.move_joints({joint: -3 * step})
+        robot.move_joints({joint: step})
+        difference = float(np.mean(full) - np.mean(reversed_))
+        sigma = float(math.sqrt(np.var(full, ddof=1) / len(full)
+                                + np.var(reversed_, ddof=1) / len(reversed_)))
+        result[joint] = {"backlash": max(0.0, difference), "sigma": sigma}
+    return result

@@ -18,10 +18,13 @@ from calibration.cartesian import three_point
 from calibration.scara import CalibrationError
 from drivers.sim import SimRig, TargetMarker, load_rig
 from pointgrasp.calibrate import (
+    BendCorrectedCamera,
     calibrate_least_squares,
     calibrate_two_step,
     capture_scara,
+    measure_depth_bend,
     measure_marker,
+    rezero_height,
 )
 from pointgrasp.errors import ParameterError, PerceptionError
 from pointgrasp.kinematics import scara_ik
@@ -211,16 +214,12 @@ def _summary(values: np.ndarray) -> dict:
             "p95": round(float(np.percentile(values, 95)), 4)}
 
 
-def _aside(sim: SimRig, target_xy: np.ndarray) -> dict[str, float]:
-    """A shoulder move (rad) that swings the arm to the other side of the workspace from a
-    target it may hide, keeping its marker in view (from the firmware's joint belief)."""
-    q = sim.robot.logical
-    target_azimuth = math.atan2(target_xy[1], target_xy[0])
-    wanted = -math.copysign(math.radians(30), target_azimuth)
-    wrist_azimuth = q["shoulder"] + 0.5 * q["elbow"]
-    lo, hi = sim.rig.joint("shoulder").limits
-    goal = float(np.clip(q["shoulder"] + wanted - wrist_azimuth, lo + 0.05, hi - 0.05))
-    return {"shoulder": goal - q["shoulder"]}
+def _target_position(camera, detector: MarkerDetector, target_id: int, frames: int = 4):
+    """The target marker's mean centre over ``frames`` frames (camera frame, m), or None."""
+    try:
+        return measure_marker(camera, detector, target_id, frames)[0]
+    except PerceptionError:
+        return None
 
 
 def servo_experiment(trials: int = 75, seed: int = 0, calibrations: int = 5,
@@ -234,6 +233,7 @@ def servo_experiment(trials: int = 75, seed: int = 0, calibrations: int = 5,
     not brought down). The error is the paper's: where the tool axis meets the table
     (the laser point), against the target's centre, from the simulator's truth.
     """
+    from pointgrasp.run import fold_away
     from pointgrasp.servo import BacklashCompensator, ServoError, servo_scara
 
     rng = np.random.default_rng(seed)
@@ -254,12 +254,14 @@ def servo_experiment(trials: int = 75, seed: int = 0, calibrations: int = 5,
                                       sizes={target_id: sim.targets[0].size})
             sim.robot.move_joints({"shoulder": math.radians(-12)})   # the marker into view
             try:
+                camera = BendCorrectedCamera(sim.camera, measure_depth_bend(sim.camera).k)
                 calibration = calibrate_least_squares(
-                    capture_scara(sim.robot, sim.camera, detector, rig.marker.id))
+                    capture_scara(sim.robot, camera, detector, rig.marker.id))
             except (PerceptionError, CalibrationError) as exc:
                 failures.append({"reason": f"calibration: {exc}"})
                 continue
             sim.robot.move_joints({"shoulder": math.radians(-13)})   # the marker in mid-view
+            rezero_height(sim.robot, camera, detector, rig)
             compensator = BacklashCompensator({j.name: j.backlash for j in rig.joints})
             compensator.take_up(sim.robot, {"shoulder": math.radians(2),
                                             "elbow": math.radians(2), "z": 0.005})
@@ -271,16 +273,19 @@ def servo_experiment(trials: int = 75, seed: int = 0, calibrations: int = 5,
                 angle = rng.uniform(*rig.workspace_angle)
                 xy = np.array([radius * math.cos(angle), radius * math.sin(angle)])
                 sim.place_target(target_id, tuple(xy))
-                seen = detector.measure(sim.camera.read()).markers.get(target_id)
-                if seen is None:                      # the arm hides it: swing aside, look
-                    sim.robot.move_joints(compensator.compensate(_aside(sim, xy)))
-                    seen = detector.measure(sim.camera.read()).markers.get(target_id)
+                seen = _target_position(camera, detector, target_id)
+                if seen is None:                      # the arm hides it: fold it away, look
+                    fold = fold_away(rig, sim.robot.logical)
+                    sim.robot.move_joints(compensator.compensate(fold))
+                    seen = _target_position(camera, detector, target_id)
+                    sim.robot.move_joints(compensator.compensate({k: -v for k, v in
+                                                                  fold.items()}))
                 if seen is None:
                     failures.append({"reason": "target marker not seen"})
                     continue
-                target = seen.position + MARKER_HEIGHT_ABOVE_TARGET * calibration.z_axis
+                target = seen + MARKER_HEIGHT_ABOVE_TARGET * calibration.z_axis
                 try:
-                    result = servo_scara(sim.robot, sim.camera, detector, rig, calibration,
+                    result = servo_scara(sim.robot, camera, detector, rig, calibration,
                                          target, tolerance=tolerance, compensator=compensator,
                                          elbow_sign=math.copysign(1.0,
                                                                   sim.robot.logical["elbow"]))

@@ -189,6 +189,10 @@ class MarkerDetector:
         self.distortion = None if distortion is None else np.asarray(distortion, float)
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = self.REFINE[refine]
+        # Bits read from 8x8 px per cell (OpenCV: 4) with a wider margin: a 40 mm marker seen
+        # obliquely at 1.2 m (about 40 px across) was found but its bits misread.
+        params.perspectiveRemovePixelPerCell = 8
+        params.perspectiveRemoveIgnoredMarginPerCell = 0.2
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
 
     def detect_corners(self, image: np.ndarray) -> tuple[list[int], list[np.ndarray]]:

@@ -3,7 +3,8 @@
 A :class:`GraspRun` drives any open rig (the simulated one or hardware through the
 drivers) with the camera as its only sensor. For each object on the table it parks
 the arm out of the camera's view, perceives the scene, plans a top grasp (paper 002,
-section 4), servoes the marker above the grasp point (eqs 3-8), turns the tool by q4
+section 4), servoes the marker above the grasp point (eqs 3-8, with the backlash the
+camera measured compensated on each reversal), turns the tool by q4
 (eq 14), opens to the planned width plus a margin, descends, closes and lifts. Vision
 then checks that the object left its place on the table (one retry when it did not),
 and the object is carried to a free target marker and released; the next perception
@@ -27,12 +28,16 @@ from calibration.scara import AxisCalibration, CalibrationError
 from calibration.store import CalibrationRecord, write_calibration
 from drivers.dataset import DatasetWriter
 from drivers.errors import DriverError
+from drivers.rig import RigSpec
 from drivers.robot import JointLimitError
 from pointgrasp.calibrate import (
     axis_from_record,
     bring_into_view,
     calibrate_rig,
     check_stored,
+    corrected_camera,
+    estimate_backlash,
+    rezero_height,
 )
 from pointgrasp.cloud import organized_cloud
 from pointgrasp.errors import ParameterError, PerceptionError, PointgraspError
@@ -43,6 +48,23 @@ from pointgrasp.rigs import OpenRig
 from pointgrasp.scene import DetectedObject, PerceptionParams, Scene, perceive
 from pointgrasp.servo import BacklashCompensator, ServoError, servo_scara
 from pointgrasp.viz import draw_markers, draw_overlay, write_image
+
+
+def fold_away(rig: RigSpec, logical: dict[str, float], margin: float = math.radians(4.0)
+              ) -> dict[str, float]:
+    """Joint moves (rad) that fold a SCARA behind its camera, from the joint belief
+    ``logical``.
+
+    The shoulder turns to ``margin`` short of its limit on the elbow's side and link 2
+    points back (shoulder + elbow = 180 degrees), so no part of the arm is in view or
+    hides the table; the elbow keeps its side, so the servo's elbow sign still holds.
+    """
+    sign = math.copysign(1.0, logical["elbow"])
+    shoulder = sign * (max(sign * v for v in rig.joint("shoulder").limits) - margin)
+    lo, hi = rig.joint("elbow").limits
+    elbow = float(np.clip(sign * math.pi - shoulder, lo + margin, hi - margin))
+    return {"shoulder": shoulder - logical["shoulder"], "elbow": elbow - logical["elbow"]}
+
 
 # Small objects at the far edge of the table (a 32 mm cube 1 m away) make side patches of
 # 10-25 grid pixels, which the general default of 25 drops.
@@ -84,6 +106,9 @@ class RunParams:
         remain in its former volume.
     retries : int
         Further attempts at an object that vision saw still on the table.
+    reach_margin : float
+        Kept from the elbow's limits when judging what is in reach: the firmware's joint
+        belief is off by the unknown start.
     """
 
     tolerance: float = 0.001
@@ -97,6 +122,7 @@ class RunParams:
     max_object_height: float = 0.25
     lifted_fraction: float = 0.3
     retries: int = 1
+    reach_margin: float = math.radians(12.0)
 
 
 @dataclass
@@ -173,6 +199,7 @@ class GraspRun:
             raise ParameterError(f"grasp runs drive SCARA rigs; {rig.spec.name} is a "
                                  f"{rig.spec.kind} (its servoing is `experiment dobot`)")
         self.rig, self.spec = rig, rig.spec
+        self.camera = rig.camera          # with the calibrated depth bend taken out, later
         self.params = params or RunParams()
         base = perception or RUN_PERCEPTION
         self.perception = replace(base, grasp=replace(
@@ -205,7 +232,7 @@ class GraspRun:
 
     def _capture(self, name: str):
         """Read a frame, store it in ``frames/`` and return it with its id."""
-        frame = self.rig.camera.read()
+        frame = self.camera.read()
         frame_id = f"{self._frame_count:04d}-{name}"
         self._frame_count += 1
         if self._frames is None:
@@ -247,6 +274,7 @@ class GraspRun:
             status = "calibrated"
             self.calibration_summary = summary
         self.calibration = axis_from_record(record)
+        self.camera = corrected_camera(self.rig.camera, record)
         write_calibration(self.folder / "calibration.json", record)
         self.calibration_summary = {"status": status, "method": record.method,
                                     **self.calibration_summary,
@@ -264,9 +292,33 @@ class GraspRun:
         self.compensator.take_up(self.rig.robot, {"shoulder": math.radians(2),
                                                   "elbow": math.radians(2), "z": 0.005})
 
+    def _rezero_height(self) -> None:
+        heights = rezero_height(self.rig.robot, self.camera, self.detector, self.spec)
+        if heights is not None:
+            believed, seen = heights
+            self.calibration_summary["z_rezeroed_mm"] = {"believed": 1000 * believed,
+                                                         "seen": 1000 * seen}
+            self.log(f"z re-zeroed by vision: the firmware believed the fingertips "
+                     f"{believed * 1000:.1f} mm up, the camera sees {seen * 1000:.1f} mm")
+
+    def _measure_backlash(self) -> None:
+        """Replace the rig file's backlash of the shoulder and elbow by what the camera
+        sees (paper 002 configures it; it grows as the gears wear)."""
+        measured = estimate_backlash(self.rig.robot, self.camera, self.detector, self.spec,
+                                     self.calibration)
+        report = {}
+        for name, estimate in measured.items():
+            self.compensator.backlash[name] = estimate["backlash"]
+            report[name] = {"measured": math.degrees(estimate["backlash"]),
+                            "sigma": math.degrees(estimate["sigma"]),
+                            "rig_file": math.degrees(self.spec.joint(name).backlash)}
+        self.calibration_summary["backlash_deg"] = report
+        self.log("backlash " + ", ".join(f"{n} {r['measured']:.2f}° (rig file "
+                                         f"{r['rig_file']:.2f}°)" for n, r in report.items()))
+
     def _servo(self, target: np.ndarray):
         elbow_sign = self._elbow_sign()
-        return servo_scara(self.rig.robot, self.rig.camera, self.detector, self.spec,
+        return servo_scara(self.rig.robot, self.camera, self.detector, self.spec,
                            self.calibration, target, tolerance=self.params.tolerance,
                            max_iterations=self.params.max_iterations,
                            compensator=self.compensator, elbow_sign=elbow_sign)
@@ -276,23 +328,13 @@ class GraspRun:
         return math.copysign(1.0, logical["elbow"]) if logical else 1.0
 
     def _park(self) -> None:
-        """Fold the arm behind the camera for perception (remembering where it was).
-
-        The shoulder turns to near its limit on the elbow's side and link 2 points back
-        (shoulder + elbow = 180 degrees), so no part of the arm is in view or hides the
-        table; the elbow keeps its side, so the servo's elbow sign still holds.
-        """
+        """Fold the arm out of the camera's view for perception (see :func:`fold_away`),
+        remembering where it was."""
         logical = getattr(self.rig.robot, "logical", None)
         if logical is None:           # a robot that keeps no joint belief is not parked
             self._view_pose = None
             return
-        sign = self._elbow_sign()
-        shoulder_limits = self.spec.joint("shoulder").limits
-        shoulder = sign * (max(sign * v for v in shoulder_limits) - self.params.park_margin)
-        lo, hi = self.spec.joint("elbow").limits
-        elbow = float(np.clip(sign * math.pi - shoulder, lo + self.params.park_margin,
-                              hi - self.params.park_margin))
-        move = {"shoulder": shoulder - logical["shoulder"], "elbow": elbow - logical["elbow"]}
+        move = fold_away(self.spec, logical, self.params.park_margin)
         self._view_pose = {name: -value for name, value in move.items()}
         self._move(move)
 
@@ -368,17 +410,28 @@ class GraspRun:
                                  f"{params.opening_margin * 1000:.0f} mm margin)")
         n = scene.plane.normal
         table_point = grasp.position - self._height(grasp.position[None], scene)[0] * n
-        radial = self.calibration.radial(table_point)
-        radius = float(np.linalg.norm(radial))
-        a1, a2 = self.spec.links["a1"], self.spec.links["a2"]
-        if not abs(a1 - a2) + 0.01 <= radius <= a1 + a2 - 0.01:
-            raise ParameterError(f"the object is {radius * 1000:.0f} mm from the shoulder axis: "
-                                 f"outside the workspace ({abs(a1 - a2) * 1000 + 10:.0f}-"
-                                 f"{(a1 + a2) * 1000 - 10:.0f} mm)")
+        self._check_reach(table_point, "the object")
         top = float(self._height(obj.box.corners(), scene).max())
         grasp_tip = max(params.min_tip_height, top - params.grip_depth * self.spec.finger_length)
         opening = min(self.spec.gripper_max_width, grasp.width + params.opening_margin)
         return _Planned(obj, table_point, top, grasp_tip, opening)
+
+    def reach(self) -> tuple[float, float]:
+        """Distances (m) from the shoulder axis the wrist can reach: the elbow's limits,
+        less what the firmware's belief may be off by, bound the near side."""
+        a1, a2 = self.spec.links["a1"], self.spec.links["a2"]
+        lo, hi = self.spec.joint("elbow").limits
+        elbow = min(abs(lo), abs(hi)) - self.params.reach_margin
+        near = math.sqrt(a1 * a1 + a2 * a2 + 2 * a1 * a2 * math.cos(elbow))
+        return near, a1 + a2 - 0.01
+
+    def _check_reach(self, table_point: np.ndarray, what: str) -> None:
+        radius = float(np.linalg.norm(self.calibration.radial(table_point)))
+        near, far = self.reach()
+        if not near <= radius <= far:
+            raise ParameterError(f"{what} is {radius * 1000:.0f} mm from the shoulder axis: "
+                                 f"outside the workspace ({near * 1000:.0f}-{far * 1000:.0f} "
+                                 f"mm)")
 
     def _marker_target(self, table_point: np.ndarray, tip_height: float) -> np.ndarray:
         """Where the marker must be for the fingertips to be ``tip_height`` above
@@ -470,9 +523,11 @@ class GraspRun:
         index = 0
         last: tuple[Pick, np.ndarray, float] | None = None
         try:
-            bring_into_view(self.rig.robot, self.rig.camera, self.detector,
+            bring_into_view(self.rig.robot, self.camera, self.detector,
                             self.spec.marker.id)
+            self._rezero_height()
             self._take_up_backlash()
+            self._measure_backlash()
             seen = self.look("scene")
             self.log(f"{len(seen.objects)} objects and target markers "
                      f"{sorted(seen.targets)} in view")
@@ -495,11 +550,19 @@ class GraspRun:
                             round(1000 * obj.grasp.width, 1), None)
                 self.picks.append(pick)
                 index += 1
-                free = {i: p for i, p in seen.targets.items() if i not in self._used_targets}
+                free = {}
+                for i, p in seen.targets.items():
+                    try:
+                        self._check_reach(p, f"target marker {i}")
+                    except ParameterError as exc:
+                        self.log(str(exc))
+                        continue
+                    if i not in self._used_targets:
+                        free[i] = p
                 try:
                     planned = self.plan(obj, seen.scene)
                     if not free:
-                        raise ParameterError("no free target marker to place it on")
+                        raise ParameterError("no free target marker in reach to place it on")
                 except ParameterError as exc:
                     pick.reason = str(exc)
                     self.log(f"object {pick.object}: skipped: {exc}")

@@ -51,6 +51,19 @@ class SimRobot:
         # Kept even when no whole step was due, so that small moves add up.
         self.logical = target
 
+    def set_position(self, q: Mapping[str, float]) -> None:
+        """Re-zero: declare that joints are at ``q`` (rad or m), as ``G92`` does; nothing
+        moves. Refused (:class:`JointLimitError`) for a position outside the limits."""
+        unknown = set(q) - set(self.joint_names)
+        if unknown:
+            raise KeyError(f"unknown joints {sorted(unknown)}")
+        for name, value in q.items():
+            lo, hi = self.arm.joint(name).limits
+            if not (math.isfinite(value) and lo <= value <= hi):
+                raise JointLimitError(f"set_position refused: {name} = {value:g} is outside "
+                                      f"its limits {lo:g}..{hi:g}")
+        self.logical = {**self.logical, **{k: float(v) for k, v in q.items()}}
+
     def rotate_tool(self, angle: float) -> None:
         self.arm.set_tool(angle)
 

@@ -90,3 +90,34 @@ def test_servo_experiment_command(tmp_path):
     assert report["trials"] >= 3
     assert report["mean_error_mm"] < 3.0 and report["median_iterations"] <= 4
     assert plot.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_backlash_is_measured_from_the_marker_track():
+    """A rig whose gears have worn to 0.6 deg of play: the camera measures it, whatever
+    the rig file says, and the arm ends where it started."""
+    from dataclasses import replace
+
+    from pointgrasp.calibrate import (
+        bring_into_view,
+        calibrate_least_squares,
+        capture_scara,
+        estimate_backlash,
+    )
+
+    base = load_rig("vicra")
+    worn = replace(base, joints=tuple(replace(j, backlash=math.radians(0.6))
+                                      if j.unit == "rad" else j for j in base.joints))
+    sim = SimRig(worn, seed=0, objects=0, targets=0)
+    try:
+        detector = MarkerDetector(base.marker.dictionary, base.marker.size)
+        calibration = calibrate_least_squares(capture_scara(sim.robot, sim.camera, detector, 0))
+        bring_into_view(sim.robot, sim.camera, detector, 0)
+        sim.robot.move_joints({"shoulder": 0.03, "elbow": 0.03})   # the play taken up
+        before = sim.joint_positions()
+        measured = estimate_backlash(sim.robot, sim.camera, detector, base, calibration)
+        for joint in ("shoulder", "elbow"):
+            assert math.degrees(measured[joint]["backlash"]) == pytest.approx(0.6, abs=0.15)
+            assert sim.joint_positions()[joint] == pytest.approx(before[joint],
+                                                                 abs=math.radians(0.05))
+    finally:
+        sim.close()
