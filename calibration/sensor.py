@@ -182,4 +182,7 @@ def fit_depth_bend(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float
 
     best = minimize_scalar(residual_ms, bounds=(-bound, bound), method="bounded",
                            options={"xatol": 1e-6})
-    return DepthBend(float(best.x), math.sqrt(residual_ms(0.0)), math.sqrt(best.fun))
+    flat = residual_ms(0.0)
+    if flat <= best.fun:                   # no bend: the search stops within xatol of 0
+        return DepthBend(0.0, math.sqrt(flat), math.sqrt(flat))
+    return DepthBend(float(best.x), math.sqrt(flat), math.sqrt(best.fun))

@@ -24,6 +24,7 @@ JOINTS = {"scara": ("shoulder", "elbow", "z"), "dobot": ("base", "rear_arm", "fo
 JOINT_UNITS = {"shoulder": "deg", "elbow": "deg", "z": "mm", "base": "deg", "rear_arm": "deg",
                "forearm": "deg"}
 TARGET_MARKERS_MAX = 5       # ids marker.id + 1 ... + 5 are kept for markers on the table
+TARGET_MARKER_SIZE = 0.05     # m, printed size of the target markers laid on the table
 LINKS = {"scara": ("a1", "a2"),
          "dobot": ("base_height", "rear_arm", "forearm", "tool_reach", "tool_drop")}
 

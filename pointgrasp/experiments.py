@@ -698,7 +698,7 @@ def dobot_experiment(seed: int = 0, grid: int = 10, servo_targets: int = 30,
     """
     import time
 
-    from drivers.sim.world import TARGET_MARKER_SIZE
+    from drivers.rig import TARGET_MARKER_SIZE
 
     started = time.perf_counter()
     rng = np.random.default_rng(seed)

@@ -28,7 +28,8 @@ from calibration.scara import AxisCalibration, CalibrationError
 from calibration.store import CalibrationRecord, write_calibration
 from drivers.dataset import DatasetWriter
 from drivers.errors import DriverError
-from drivers.rig import RigSpec
+from drivers.frames import RGBDFrame
+from drivers.rig import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
 from drivers.robot import JointLimitError
 from pointgrasp.calibrate import (
     axis_from_record,
@@ -122,7 +123,7 @@ class RunParams:
     max_object_height: float = 0.25
     lifted_fraction: float = 0.3
     retries: int = 1
-    reach_margin: float = math.radians(12.0)
+    reach_margin: float = math.radians(10.0)
 
 
 @dataclass
@@ -168,7 +169,7 @@ class _Planned:
 class _Seen:
     """One look at the parked scene: perception and the target markers on the table."""
 
-    frame: object               # the RGBDFrame perceived
+    frame: RGBDFrame
     scene: Scene
     objects: list[DetectedObject]
     targets: dict[int, np.ndarray] = field(default_factory=dict)
@@ -212,7 +213,8 @@ class GraspRun:
         self._log = (self.folder / "log.txt").open("a", buffering=1)
         self._frames: DatasetWriter | None = None
         self._frame_count = 0
-        target_sizes = {i: 0.05 for i in range(self.spec.marker.id + 1, self.spec.marker.id + 6)}
+        target_sizes = {self.spec.marker.id + 1 + k: TARGET_MARKER_SIZE
+                        for k in range(TARGET_MARKERS_MAX)}
         self.detector = MarkerDetector(self.spec.marker.dictionary, self.spec.marker.size,
                                        sizes=target_sizes)
         self.calibration: AxisCalibration | None = None
@@ -357,7 +359,7 @@ class GraspRun:
             targets = {i: m.position for i, m in markers.markers.items()
                        if i != self.spec.marker.id}
             objects = [obj for obj in scene.objects if self._graspable(obj, scene)]
-            self._overlay(frame, scene, markers, name)
+            self._overlay(frame, scene, markers)
         finally:
             self._unpark()
         return _Seen(frame, scene, objects, targets)
@@ -368,7 +370,7 @@ class GraspRun:
         return heights.min() < self.perception.grasp.base_snap and \
             heights.max() < self.params.max_object_height
 
-    def _overlay(self, frame, scene: Scene, markers: MarkerFrame, name: str) -> None:
+    def _overlay(self, frame: RGBDFrame, scene: Scene, markers: MarkerFrame) -> None:
         image = draw_overlay(frame, scene)
         marked = draw_markers(replace(frame, color=image), markers)
         write_image(self.folder / "overlays" / f"{frame.id}.png", marked)

@@ -17,7 +17,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from drivers.rig import TARGET_MARKERS_MAX, RigSpec
+from drivers.rig import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
 from drivers.sim.profile import RigErrors
 
 TIMESTEP_S = 0.002
@@ -25,7 +25,6 @@ TABLE_COLOR = (0.62, 0.52, 0.42)
 OBJECT_COLORS = [(0.80, 0.25, 0.18), (0.18, 0.45, 0.80), (0.90, 0.78, 0.15),
                  (0.25, 0.65, 0.30), (0.60, 0.28, 0.65), (0.95, 0.50, 0.12)]
 MARKER_BORDER_CELLS = 1      # white quiet zone around the black border, in marker cells
-TARGET_MARKER_SIZE = 0.05    # m, printed size of the markers lying on the table
 
 
 @dataclass(frozen=True)

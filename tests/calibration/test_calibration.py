@@ -324,3 +324,25 @@ def test_calibration_file_round_trip_and_refusals(tmp_path):
     with pytest.raises(CalibrationFileError, match="no such calibration"):
         read_calibration(tmp_path / "missing.json")
     assert not list(tmp_path.glob(".cal.json*"))       # no temporary file left behind
+
+
+# --- depth bend ---------------------------------------------------------------------------------
+@settings(max_examples=40, deadline=None)
+@given(k=st.floats(-0.02, 0.02), tilt=st.floats(0.3, 1.1), offset=st.floats(0.5, 1.5),
+       scale=st.floats(0.97, 1.03))
+def test_depth_bend_is_recovered_from_a_plane(k, tilt, offset, scale):
+    """A plane seen by a camera whose depth bends by 1 + k r^2 (and has a scale error,
+    which keeps a plane planar): the bend comes back, and taking it out flattens the plane."""
+    from calibration.sensor import fit_depth_bend, radius2_image
+
+    h, w, f = 120, 160, 140.0
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    normal = np.array([0.0, -math.sin(tilt), -math.cos(tilt)])     # toward the camera
+    v, u = np.mgrid[0:h, 0:w]
+    rays = np.stack([(u - cx) / f, (v - cy) / f, np.ones_like(u, float)], -1)
+    depth = -offset / (rays @ normal)            # where each ray meets n . p + offset = 0
+    depth = depth * scale * (1 + k * radius2_image((h, w), cx, cy))
+    bend = fit_depth_bend(depth, f, f, cx, cy, np.ones((h, w), bool))
+    assert bend.k == pytest.approx(k, abs=2e-5)
+    assert bend.rms_after <= bend.rms_before + 1e-12
+    assert bend.rms_after < 1e-5

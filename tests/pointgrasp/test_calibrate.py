@@ -13,9 +13,11 @@ import pytest
 
 from drivers.sim import SimRig, load_rig
 from pointgrasp.calibrate import (
+    BendCorrectedCamera,
     calibrate_least_squares,
     calibrate_two_step,
     capture_scara,
+    measure_depth_bend,
     plane_moved,
     supporting_plane,
 )
@@ -35,7 +37,8 @@ def test_least_squares_beats_the_two_step_method_on_a_tilted_table():
     sim = SimRig(rig, seed=0, objects=0, targets=0)       # realistic: the table tilts 0.3-0.6 deg
     detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
     start = sim.joint_positions()
-    capture = capture_scara(sim.robot, sim.camera, detector, rig.marker.id)
+    camera = BendCorrectedCamera(sim.camera, measure_depth_bend(sim.camera).k)
+    capture = capture_scara(sim.robot, camera, detector, rig.marker.id)
     true_axis = sim.T_cam_robot[:3, 2]
     errors = {}
     for calibration in (calibrate_two_step(capture), calibrate_least_squares(capture)):
@@ -134,6 +137,26 @@ def test_calibration_through_the_serial_driver_and_fake_firmware():
     detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
     with FakeMarlin(sim.arm, time_scale=0, boot_delay_s=0.05) as firmware, \
             MarlinRobot(rig, firmware.port, banner_quiet_s=0.05) as robot:
-        capture = capture_scara(robot, sim.camera, detector, rig.marker.id)
+        camera = BendCorrectedCamera(sim.camera, measure_depth_bend(sim.camera).k)
+        capture = capture_scara(robot, camera, detector, rig.marker.id)
     axis = calibrate_least_squares(capture)
     assert math.degrees(math.acos(axis.z_axis @ sim.T_cam_robot[:3, 2])) < 0.5
+
+
+def test_vision_rezeroes_the_vertical_joint():
+    """The firmware believes z is at the rig file's start; the arm started up to 20 mm off.
+    After the vision homing its belief is within a few mm of the fingertips' true height."""
+    from pointgrasp.calibrate import rezero_height
+
+    rig = load_rig("vicra")
+    sim = SimRig(rig, seed=4, objects=0, targets=0)
+    try:
+        detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
+        camera = BendCorrectedCamera(sim.camera, measure_depth_bend(sim.camera).k)
+        true_tip = float(sim.tool_tip_robot()[2])
+        believed, seen = rezero_height(sim.robot, camera, detector, rig)
+        assert abs(believed - true_tip) > 0.005        # the unknown start
+        assert sim.robot.logical["z"] == seen
+        assert abs(seen - true_tip) < 0.008
+    finally:
+        sim.close()
