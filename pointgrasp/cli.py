@@ -479,6 +479,13 @@ def _add_perception_options(parser: argparse.ArgumentParser) -> None:
                         help="largest gripper opening, m (0.15)")
 
 
+def _add_rig_options(parser: argparse.ArgumentParser, rig_help: str) -> None:
+    parser.add_argument("--rig", default="sim", help=rig_help)
+    parser.add_argument("--port", help="hardware: the arm's serial port")
+    parser.add_argument("--baudrate", type=_positive_int, help="hardware: baud rate")
+    parser.add_argument("--camera", help="hardware: realsense, astra or orbbec")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="pointgrasp", description="Vision-only grasping for low-cost "
                      "robot arms with an RGB-D camera.")
@@ -595,12 +602,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "shoulder axis in the camera frame and write a calibration file. An "
                     "existing file is kept while the supporting plane has not moved in the "
                     "camera's view; when it has (the camera was moved), it recalibrates.")
-    calibrate.add_argument("--rig", default="sim",
-                           help="sim, sim:dobot, sim:FILE.yaml (simulated; default sim), or "
+    _add_rig_options(calibrate, "sim, sim:dobot, sim:FILE.yaml (simulated; default sim), or "
                                 "vicra, dobot, FILE.yaml (hardware: with --port and --camera)")
-    calibrate.add_argument("--port", help="hardware: the arm's serial port")
-    calibrate.add_argument("--baudrate", type=_positive_int, help="hardware: baud rate")
-    calibrate.add_argument("--camera", help="hardware: realsense, astra or orbbec")
     calibrate.add_argument("--method", choices=("least_squares", "two_step", "three_point"),
                            default="least_squares",
                            help="SCARA: least_squares or two_step; Dobot: least_squares or "
@@ -621,12 +624,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "a run folder (frames, overlays, the calibration, log.txt, run.json). "
                     "Exit 0 when every object was placed, 1 when some were not or the robot "
                     "was stopped (the reason is printed), 2 for bad input.")
-    run.add_argument("--rig", default="sim",
-                     help="sim (the simulated VICRA, default), sim:FILE.yaml, or vicra, "
+    _add_rig_options(run, "sim (the simulated VICRA, default), sim:FILE.yaml, or vicra, "
                           "FILE.yaml (hardware: with --port and --camera)")
-    run.add_argument("--port", help="hardware: the arm's serial port")
-    run.add_argument("--baudrate", type=_positive_int, help="hardware: baud rate")
-    run.add_argument("--camera", help="hardware: realsense, astra or orbbec")
     run.add_argument("--calibration", metavar="FILE",
                      help="use this calibration while it holds; calibrate and write it "
                           "otherwise (default: calibrate for this run only)")

@@ -67,9 +67,10 @@ def fold_away(rig: RigSpec, logical: dict[str, float], margin: float = math.radi
     return {"shoulder": shoulder - logical["shoulder"], "elbow": elbow - logical["elbow"]}
 
 
-# Small objects at the far edge of the table (a 32 mm cube 1 m away) make side patches of
-# 10-25 grid pixels, which the general default of 25 drops.
-RUN_PERCEPTION = PerceptionParams(patches=PatchParams(min_patch_pixels=10))
+# Small objects at the far edge of the table (a 32 mm cube or a 34 mm cylinder 1.2 m away)
+# make side patches smaller than the general defaults keep: a run perceives at full
+# resolution (about 40 ms a frame) and keeps patches from 10 grid pixels.
+RUN_PERCEPTION = PerceptionParams(stride=1, patches=PatchParams(min_patch_pixels=10))
 
 
 class RunError(PointgraspError):

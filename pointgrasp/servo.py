@@ -98,6 +98,27 @@ class ServoResult:
     final_error: float
     errors: list[float] = field(default_factory=list)
     reason: str = ""
+    grew: int = 0                  # measurements in a row whose error grew
+
+    def add(self, error: float, tolerance: float, robot: Robot) -> bool:
+        """Record a measured error (m); True once it is within ``tolerance``.
+
+        Raises
+        ------
+        ServoError
+            When the error has grown three measurements in a row; the robot is stopped.
+        """
+        self.errors.append(error)
+        self.final_error = error
+        if error <= tolerance:
+            self.converged = True
+            return True
+        self.grew = self.grew + 1 if len(self.errors) > 1 and error > self.errors[-2] else 0
+        if self.grew >= 3:
+            robot.stop()
+            raise ServoError(f"the servo error grew three times in a row (now "
+                             f"{error * 1000:.1f} mm): the robot was stopped")
+        return False
 
 
 class BacklashCompensator:
@@ -181,27 +202,14 @@ def servo_scara(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
     tracker = MarkerTracker()
     result = ServoResult(False, 0, math.inf)
     a1, a2 = rig.links["a1"], rig.links["a2"]
-    grew = 0
 
     def measure() -> np.ndarray:
         return measure_tracked(robot, camera, detector, rig.marker.id, tracker, frames)
 
     marker = measure()
     for iteration in range(max_iterations + 1):
-        error = float(np.linalg.norm(marker - target))
-        result.errors.append(error)
-        result.final_error = error
-        if error <= tolerance:
-            result.converged = True
+        if result.add(float(np.linalg.norm(marker - target)), tolerance, robot):
             break
-        if len(result.errors) > 1 and error > result.errors[-2]:
-            grew += 1
-            if grew >= 3:
-                robot.stop()
-                raise ServoError(f"the servo error grew three times in a row (now "
-                                 f"{error * 1000:.1f} mm): the robot was stopped")
-        else:
-            grew = 0
         if iteration == max_iterations:
             result.reason = f"not within {tolerance * 1000:.1f} mm after {max_iterations} moves"
             break
@@ -220,7 +228,7 @@ def servo_scara(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
             robot.move_joints(delta)
         except JointLimitError as exc:              # refused, nothing moved
             raise ServoError(f"the target is out of reach: {exc}") from None
-        tracker.commanded_move(None, sigma=max(0.005, 0.5 * error))
+        tracker.commanded_move(None, sigma=max(0.005, 0.5 * result.final_error))
         result.iterations = iteration + 1
         marker = measure()
     return result
@@ -390,23 +398,10 @@ def servo_dobot(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
 
     # Section IV: the first move by IK from where the firmware believes the joints are.
     move({name: goal[name] - robot.logical[name] for name in goal})
-    grew = 0
     while True:
         marker = measure()
-        error = float(np.linalg.norm(marker - target_cam))
-        result.errors.append(error)
-        result.final_error = error
-        if error <= tolerance:
-            result.converged = True
+        if result.add(float(np.linalg.norm(marker - target_cam)), tolerance, robot):
             break
-        if len(result.errors) > 1 and error > result.errors[-2]:
-            grew += 1
-            if grew >= 3:
-                robot.stop()
-                raise ServoError(f"the servo error grew three times in a row (now "
-                                 f"{error * 1000:.1f} mm): the robot was stopped")
-        else:
-            grew = 0
         if result.iterations >= max_iterations:
             result.reason = f"not within {tolerance * 1000:.1f} mm after {max_iterations} moves"
             break
