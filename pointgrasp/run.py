@@ -68,9 +68,8 @@ def fold_away(rig: RigSpec, logical: dict[str, float], margin: float = math.radi
 
 
 # Small objects at the far edge of the table (a 32 mm cube or a 34 mm cylinder 1.2 m away)
-# make side patches smaller than the general defaults keep: a run perceives at full
-# resolution (about 40 ms a frame) and keeps patches from 10 grid pixels.
-RUN_PERCEPTION = PerceptionParams(stride=1, patches=PatchParams(min_patch_pixels=10))
+# make side patches of 5-25 grid pixels, which the general default of 25 drops.
+RUN_PERCEPTION = PerceptionParams(patches=PatchParams(min_patch_pixels=5))
 
 
 class RunError(PointgraspError):
