@@ -44,7 +44,8 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return math.degrees(math.acos(float(np.clip(a @ b, -1.0, 1.0))))
 
 
-def three_point_scara(sim: SimRig, detector: MarkerDetector, step: float = 0.05) -> np.ndarray:
+def three_point_scara(sim: SimRig, detector: MarkerDetector, step: float = 0.05,
+                      camera=None) -> np.ndarray:
     """Paper 001's 3-point method on a SCARA: from a pose in the middle of the view, the
     tool moves along robot x, then y, by inverse kinematics from where the firmware
     believes the joints are (which an encoder-less arm gets wrong by its unknown start)."""
@@ -56,7 +57,7 @@ def three_point_scara(sim: SimRig, detector: MarkerDetector, step: float = 0.05)
     for target in (tip0, tip0 + [step, 0, 0], tip0 + [step, step, 0]):
         q = scara_ik(rig, target, elbow_sign)
         robot.move_joints({name: q[name] - robot.logical[name] for name in q})
-        markers.append(measure_marker(sim.camera, detector, rig.marker.id)[0])
+        markers.append(measure_marker(camera or sim.camera, detector, rig.marker.id)[0])
     robot.move_joints({name: home[name] - robot.logical[name] for name in home})
     # At position 0 the tool's x is not the robot's: the marker sits on the wrist axis,
     # so its offset from the tool tip is vertical and turns with nothing.
@@ -125,7 +126,8 @@ def calibration_experiment(trials: int = 10, seed: int = 0, rig_name: str = "vic
             detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
             poses: list = []
             try:
-                capture = capture_scara(sim.robot, sim.camera, detector, rig.marker.id,
+                camera = BendCorrectedCamera(sim.camera, measure_depth_bend(sim.camera).k)
+                capture = capture_scara(sim.robot, camera, detector, rig.marker.id,
                                         poses=poses)
             except PerceptionError:
                 lost_captures += 1            # the re-aimed camera lost the marker
@@ -141,7 +143,7 @@ def calibration_experiment(trials: int = 10, seed: int = 0, rig_name: str = "vic
                 except CalibrationError:
                     axes[name] = failed
             try:
-                T = three_point_scara(sim, detector)
+                T = three_point_scara(sim, detector, camera=camera)
                 axes["three_point"] = (T[:3, 2], T[:3, 3])
             except (CalibrationError, ParameterError, PerceptionError):
                 axes["three_point"] = failed
