@@ -346,9 +346,9 @@ def cmd_experiment(args) -> int:
         else:
             errors = report["errors_mm"] if args.name == "servo" else \
                 report.get("servo", {}).get("errors_mm", [])
-            paper = "paper 002, Figure 9" if args.name == "servo" else "paper 001, Table III"
-            experiments.plot_cumulative(errors, args.plot,
-                                        f"{len(errors)} {args.name} servo trials ({paper})")
+            title = ("servo trials (paper 002, Figure 9)" if args.name == "servo"
+                     else "Dobot servo targets (paper 001, Table III)")
+            experiments.plot_cumulative(errors, args.plot, f"{len(errors)} {title}")
     if args.json:
         print(json.dumps(report))
     else:
