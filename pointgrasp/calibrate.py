@@ -24,7 +24,7 @@ from calibration.store import CalibrationFileError, CalibrationRecord, read_cali
 from drivers.frames import Camera
 from drivers.robot import Robot
 from pointgrasp.cloud import organized_cloud
-from pointgrasp.errors import PerceptionError
+from pointgrasp.errors import ParameterError, PerceptionError
 from pointgrasp.marker import MarkerDetector
 from pointgrasp.plane import Plane, segment_supporting_plane
 
@@ -318,7 +318,8 @@ def check_stored(path, rig) -> tuple[CalibrationRecord | None, str]:
             raise ValueError(normal)
     except (KeyError, TypeError, ValueError):
         raise CalibrationFileError(f"{path}: malformed calibration file (no valid plane): "
-                                   f"pass --force to replace it") from None
+                                   f"recalibrate into another file, or replace it "
+                                   f"(calibrate --force)") from None
     stale = plane_moved(normal, offset, supporting_plane(corrected_camera(rig.camera, stored)))
     return (stored, "still valid") if stale is None else (None, stale)
 
@@ -346,6 +347,11 @@ def calibrate_rig(rig, detector: MarkerDetector, method: str = "least_squares", 
     ``three_point`` (paper 001). Returns the record to store and a summary (with the
     error against the simulator's truth when the rig is simulated).
     """
+    methods = ("least_squares", "two_step") if rig.spec.kind == "scara" else (
+        "least_squares", "three_point")
+    if method not in methods:
+        raise ParameterError(f"method {method}: the {rig.spec.name} rig's methods are "
+                             f"{', '.join(methods)}")
     calibrate = _calibrate_scara if rig.spec.kind == "scara" else _calibrate_cartesian
     return calibrate(rig, detector, method, seed)
 
@@ -423,7 +429,10 @@ def rezero_height(robot: Robot, camera: Camera, detector: MarkerDetector, rig,
     marker = measure_marker(camera, detector, rig.marker.id, frames)[0]
     seen = float(marker @ plane.normal + plane.offset) - rig.marker.height_above_tool_tip
     lo, hi = rig.joint("z").limits
-    seen = min(max(seen, lo), hi)
+    if not lo <= seen <= hi:
+        raise PerceptionError(f"vision puts the fingertips {seen * 1000:.0f} mm above the "
+                              f"table, outside the z joint's {lo * 1000:.0f}-"
+                              f"{hi * 1000:.0f} mm: is the table the plane in view?")
     believed = float(logical["z"])
     set_position({"z": seen})
     return believed, seen
@@ -442,7 +451,7 @@ def estimate_backlash(robot: Robot, camera: Camera, detector: MarkerDetector, ri
     same way as the one before turns the joint by the full step; one that reverses
     loses the play first. Both kinds are measured the same way (the marker's angle
     about the calibrated shoulder axis, or the elbow angle its distance from the axis
-    implies), so the backlash is the mean difference, free of the scale of either
+    implies), so the backlash is the mean difference, free of any offset in either
     measurement. The arm ends where it started, the last move of each joint positive
     (as ``BacklashCompensator.take_up`` leaves it).
 

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from calibration.scara import CalibrationError
 from calibration.store import CalibrationFileError
 from drivers.errors import DriverError
-from pointgrasp.errors import PointgraspError, UsageError
+from pointgrasp.errors import PerceptionError, PointgraspError, UsageError
 
 EXIT_OK, EXIT_INCOMPLETE, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -220,6 +220,7 @@ def cmd_calibrate(args) -> int:
     from pointgrasp.calibrate import calibrate_rig, check_stored
     from pointgrasp.marker import MarkerDetector
     from pointgrasp.rigs import open_rig
+    from pointgrasp.run import json_ready
 
     with open_rig(args.rig, args.seed, args.profile, port=args.port, camera=args.camera,
                   baudrate=args.baudrate) as rig:
@@ -247,7 +248,7 @@ def cmd_calibrate(args) -> int:
         write_calibration(out, record)
     summary = {"calibration": str(out), "status": "calibrated", "reason": reason, **summary}
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(json_ready(summary)))
     else:
         truth = ", ".join(f"{k.removeprefix('simulated_')} {v:.3f}" for k, v in summary.items()
                           if k.startswith("simulated_"))
@@ -261,18 +262,16 @@ def cmd_run(args) -> int:
     from pointgrasp.run import GraspRun
 
     out = Path(args.out or time.strftime("runs/%Y%m%d-%H%M%S"))
-    if out.exists() and any(out.iterdir()) and not args.overwrite:
-        raise UsageError(f"{out} is not empty: choose another --out, or --overwrite")
-    if out.exists() and args.overwrite:
-        shutil.rmtree(out)
+    if out.exists() and any(out.iterdir()):
+        if not args.overwrite:
+            raise UsageError(f"{out} is not empty: choose another --out, or --overwrite")
+        if not (out / "run.json").exists() and not (out / "log.txt").exists():
+            raise UsageError(f"{out} is not a run folder: --overwrite replaces only those")
     simulated = args.rig == "sim" or args.rig.startswith("sim:")
     if not simulated and (args.objects is not None or args.targets is not None):
         raise UsageError("--objects and --targets lay out the simulated table (--rig sim)")
     objects = 3 if args.objects is None else args.objects
     targets = objects if args.targets is None else args.targets
-    if simulated and targets > 5:
-        raise UsageError(f"the simulated table holds at most 5 target markers (one per "
-                         f"object), got {targets}: use --objects 5 or fewer, or --targets")
 
     def progress(message: str) -> None:
         if not args.quiet:
@@ -280,12 +279,23 @@ def cmd_run(args) -> int:
 
     with open_rig(args.rig, args.seed, args.profile, port=args.port, camera=args.camera,
                   baudrate=args.baudrate, objects=objects, targets=targets) as rig:
+        if out.exists() and args.overwrite:
+            shutil.rmtree(out)
         run = GraspRun(rig, out, seed=args.seed, progress=progress)
         try:
-            run.calibrate(args.calibration, args.method)
-            run.run()
-        except BaseException as exc:   # a fault before or between picks: keep the record
+            try:
+                run.calibrate(args.calibration, args.method)
+            except (DriverError, PerceptionError, CalibrationError) as exc:
+                run.stopped = f"calibration: {exc}"      # a fault, not bad input: exit 1
+                rig.robot.stop()
+            else:
+                run.run()
+        except BaseException as exc:   # Ctrl-C, a bad file: stop the arm, keep the record
             run.stopped = run.stopped or str(exc) or type(exc).__name__
+            try:
+                rig.robot.stop()
+            except DriverError:
+                pass
             raise
         finally:
             run.close()
@@ -318,6 +328,7 @@ def _print_picks(report: dict) -> None:
 
 def cmd_experiment(args) -> int:
     from pointgrasp import experiments
+    from pointgrasp.run import json_ready
 
     trials = args.trials or {"calibration": 20, "servo": 75, "grasp": 60, "dobot": 30}[
         args.name]
@@ -350,7 +361,7 @@ def cmd_experiment(args) -> int:
                      else "Dobot servo targets (paper 001, Table III)")
             experiments.plot_cumulative(errors, args.plot, f"{len(errors)} {title}")
     if args.json:
-        print(json.dumps(report))
+        print(json.dumps(json_ready(report)))
     else:
         {"servo": _print_servo, "calibration": _print_calibration, "grasp": _print_grasp,
          "dobot": _print_dobot}[args.name](report)
@@ -367,7 +378,8 @@ def _print_grasp(report: dict) -> None:
     for failure in report["failures"]:
         print(f"failed (set {failure['set']}, {failure['object']} "
               f"{'x'.join(f'{v:.0f}' for v in failure['size_mm'])} mm): {failure['reason']}")
-    print(f"run folders: {report['folder']}")
+    if report["folder"]:
+        print(f"run folders: {report['folder']}")
 
 
 def _print_dobot(report: dict) -> None:

@@ -259,11 +259,11 @@ def servo_experiment(trials: int = 75, seed: int = 0, calibrations: int = 5,
                 camera = BendCorrectedCamera(sim.camera, measure_depth_bend(sim.camera).k)
                 calibration = calibrate_least_squares(
                     capture_scara(sim.robot, camera, detector, rig.marker.id))
+                sim.robot.move_joints({"shoulder": math.radians(-13)})   # marker in mid-view
+                rezero_height(sim.robot, camera, detector, rig)
             except (PerceptionError, CalibrationError) as exc:
                 failures.append({"reason": f"calibration: {exc}"})
                 continue
-            sim.robot.move_joints({"shoulder": math.radians(-13)})   # the marker in mid-view
-            rezero_height(sim.robot, camera, detector, rig)
             compensator = BacklashCompensator({j.name: j.backlash for j in rig.joints})
             compensator.take_up(sim.robot, {"shoulder": math.radians(2),
                                             "elbow": math.radians(2), "z": 0.005})
@@ -278,10 +278,9 @@ def servo_experiment(trials: int = 75, seed: int = 0, calibrations: int = 5,
                 seen = _target_position(camera, detector, target_id)
                 if seen is None:                      # the arm hides it: fold it away, look
                     fold = fold_away(rig, sim.robot.logical)
-                    sim.robot.move_joints(compensator.compensate(fold))
+                    compensator.move(sim.robot, fold)
                     seen = _target_position(camera, detector, target_id)
-                    sim.robot.move_joints(compensator.compensate({k: -v for k, v in
-                                                                  fold.items()}))
+                    compensator.move(sim.robot, {k: -v for k, v in fold.items()})
                 if seen is None:
                     failures.append({"reason": "target marker not seen"})
                     continue
@@ -337,7 +336,8 @@ def grasp_experiment(trials: int = 60, seed: int = 0, per_set: int = 5,
     rig = load_rig("vicra")
     sets = int(math.ceil(trials / per_set))
     done, successes, failures, picks = 0, 0, [], []
-    root = Path(folder) if folder is not None else Path(tempfile.mkdtemp(prefix="grasp-"))
+    scratch = None if folder is not None else tempfile.TemporaryDirectory(prefix="grasp-")
+    root = Path(folder) if folder is not None else Path(scratch.name)
     for set_index in range(sets):
         count = min(per_set, trials - done)
         sim = SimRig(rig, seed=int(rng.integers(2**31)), objects=count, targets=1)
@@ -390,11 +390,13 @@ def grasp_experiment(trials: int = 60, seed: int = 0, per_set: int = 5,
             if progress is not None:
                 progress(count)
     errors = [p["final_error_mm"] for p in picks if p["final_error_mm"] is not None]
+    if scratch is not None:
+        scratch.cleanup()
     return {"trials": done, "successes": successes,
             "success_rate": round(successes / done, 4) if done else None,
             "failures": failures, "sets": sets, "seed": seed,
             "servo_final_error_mm_mean": round(float(np.mean(errors)), 3) if errors else None,
-            "folder": str(root),
+            "folder": str(root) if scratch is None else None,
             "paper": {"trials": 56, "successes": 53, "success_rate": 0.9464}}
 
 

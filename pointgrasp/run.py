@@ -72,8 +72,22 @@ def fold_away(rig: RigSpec, logical: dict[str, float], margin: float = math.radi
 RUN_PERCEPTION = PerceptionParams(patches=PatchParams(min_patch_pixels=5))
 
 
+def json_ready(value):
+    """``value`` with NaN and infinities as None: JSON has no NaN."""
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_ready(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+MIN_CHECK_POINTS = 20    # object points in view below which the lift cannot be checked
+
+
 class RunError(PointgraspError):
-    """The run stopped: the robot faulted or was stopped, and cannot go on."""
+    """The run cannot start: it has no calibration yet."""
 
 
 @dataclass(frozen=True)
@@ -110,6 +124,9 @@ class RunParams:
     reach_margin : float
         Kept from the elbow's limits when judging what is in reach: the firmware's joint
         belief is off by the unknown start.
+    max_grasp_error : float
+        A servo that ends further than this from the approach point (vision) is not
+        grasped from.
     """
 
     tolerance: float = 0.001
@@ -124,6 +141,7 @@ class RunParams:
     lifted_fraction: float = 0.3
     retries: int = 1
     reach_margin: float = math.radians(10.0)
+    max_grasp_error: float = 0.004
 
 
 @dataclass
@@ -248,9 +266,9 @@ class GraspRun:
 
     def report(self) -> dict:
         """``run --json``: the calibration, the picks and why the run stopped (if it did)."""
-        return {"calibration": self.calibration_summary,
-                "picks": [p.to_dict() for p in self.picks], "stopped": self.stopped or None,
-                "folder": str(self.folder)}
+        return json_ready({"calibration": self.calibration_summary,
+                           "picks": [p.to_dict() for p in self.picks],
+                           "stopped": self.stopped or None, "folder": str(self.folder)})
 
     def close(self) -> None:
         (self.folder / "run.json").write_text(json.dumps(self.report(), indent=1) + "\n")
@@ -287,7 +305,7 @@ class GraspRun:
     # --- moves -------------------------------------------------------------------------------
     def _move(self, delta: dict[str, float]) -> None:
         """A joint move with backlash compensation; refused moves say which limit."""
-        self.rig.robot.move_joints(self.compensator.compensate(delta))
+        self.compensator.move(self.rig.robot, delta)
 
     def _take_up_backlash(self) -> None:
         """Paper 002: a first move of every joint the positive way, so directions are known."""
@@ -398,8 +416,13 @@ class GraspRun:
             after = self._points_in(self._capture("check"), planned, scene)
         finally:
             self._unpark()
+        if before < MIN_CHECK_POINTS:
+            # Too little of the object was in view to compare: the check after placing
+            # (is it on the target?) is then the only one.
+            self.log(f"lift check not possible: {before} points of the object in view")
+            return False
         self.log(f"lift check: {after} of {before} points remain where the object stood")
-        return after >= self.params.lifted_fraction * max(before, 1)
+        return after >= self.params.lifted_fraction * before
 
     # --- planning ----------------------------------------------------------------------------
     def plan(self, obj: DetectedObject, scene: Scene) -> _Planned:
@@ -457,7 +480,11 @@ class GraspRun:
     # --- one pick ----------------------------------------------------------------------------
     def pick(self, index: int, seen: _Seen, planned: _Planned, target_id: int,
              target: np.ndarray, pick: Pick) -> bool:
-        """Approach, grasp, lift and check; True when vision saw the object leave the table."""
+        """Approach, grasp, lift, check, and when the object left the table carry it to
+        the target marker and release it; True when vision saw it leave the table.
+
+        An approach that ends more than ``max_grasp_error`` off (vision) is not grasped
+        from: the attempt fails and the run looks again."""
         scene, params = seen.scene, self.params
         tallest = max([self._height(o.box.corners(), scene).max() for o in seen.objects]
                       + [planned.top])
@@ -470,7 +497,12 @@ class GraspRun:
         pick.servo_iterations += result.iterations
         pick.final_error_mm = 1000 * result.final_error
         if not result.converged:
-            self.log(f"object {index}: {result.reason}; grasping anyway")
+            if result.final_error > params.max_grasp_error:
+                self.log(f"object {index}: {result.reason}: not grasping from "
+                         f"{result.final_error * 1000:.1f} mm off")
+                return False
+            self.log(f"object {index}: {result.reason}; grasping from "
+                     f"{result.final_error * 1000:.1f} mm off")
         angle = scara_tool_angle(self.calibration.z_axis, self.calibration.point,
                                  marker_target, planned.obj.grasp.closing,
                                  self.spec.links["a1"], self.spec.links["a2"],
@@ -489,6 +521,10 @@ class GraspRun:
         self.log(f"object {index}: lifted; carrying it to marker {target_id}")
         place_tip = planned.grasp_tip + params.place_gap
         result = self._servo(self._marker_target(target, carry_tip))
+        pick.servo_iterations += result.iterations
+        if not result.converged:
+            self.log(f"object {index}: {result.reason}; placing from "
+                     f"{result.final_error * 1000:.1f} mm off")
         self._z_move(place_tip - carry_tip)
         robot.set_gripper(self.spec.gripper_max_width)
         self._z_move(carry_tip - place_tip)
@@ -524,6 +560,7 @@ class GraspRun:
         attempted: list[np.ndarray] = []
         index = 0
         last: tuple[Pick, np.ndarray, float] | None = None
+        active: Pick | None = None            # the pick under way, which a fault ends
         try:
             bring_into_view(self.rig.robot, self.camera, self.detector,
                             self.spec.marker.id)
@@ -571,7 +608,9 @@ class GraspRun:
                     continue
                 target_id = min(free)
                 pick.target_marker = target_id
+                active = pick
                 seen = self._grasp_with_retry(pick, seen, planned, target_id, free[target_id])
+                active = None
                 if pick.grasped:
                     self._used_targets[target_id] = free[target_id]
                     last = (pick, free[target_id], planned.top)
@@ -579,8 +618,8 @@ class GraspRun:
         except (ServoError, DriverError, JointLimitError, PerceptionError,
                 ParameterError) as exc:
             self.stopped = str(exc)
-            if self.picks and not self.picks[-1].reason:
-                self.picks[-1].reason = str(exc)
+            if active is not None and not active.reason:
+                active.reason = str(exc)
             try:
                 self.rig.robot.stop()
             except DriverError:

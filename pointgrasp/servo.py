@@ -106,14 +106,17 @@ class ServoResult:
         Raises
         ------
         ServoError
-            When the error has grown three measurements in a row; the robot is stopped.
+            When the error has grown, by more than ``tolerance`` each time, three
+            measurements in a row; the robot is stopped.
         """
         self.errors.append(error)
         self.final_error = error
         if error <= tolerance:
             self.converged = True
             return True
-        self.grew = self.grew + 1 if len(self.errors) > 1 and error > self.errors[-2] else 0
+        # Growth within the tolerance is measurement noise near the goal, not divergence.
+        grew = len(self.errors) > 1 and error > self.errors[-2] + tolerance
+        self.grew = self.grew + 1 if grew else 0
         if self.grew >= 3:
             robot.stop()
             raise ServoError(f"the servo error grew three times in a row (now "
@@ -148,6 +151,16 @@ class BacklashCompensator:
                 self.direction[name] = sign
             out[name] = value + extra
         return out
+
+    def move(self, robot: Robot, delta: dict[str, float], speed: float = 0.5) -> None:
+        """``robot.move_joints`` of ``delta`` compensated; the directions are kept only
+        once the move is made (a refused move changes nothing)."""
+        saved = dict(self.direction)
+        try:
+            robot.move_joints(self.compensate(delta), speed)
+        except BaseException:
+            self.direction = saved
+            raise
 
 
 def measure_tracked(robot: Robot, camera: Camera, detector: MarkerDetector, marker_id: int,
@@ -222,10 +235,11 @@ def servo_scara(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
         largest = max(abs(v) for v in delta.values())
         if largest > max_step:
             delta = {k: v * max_step / largest for k, v in delta.items()}
-        if compensator is not None:
-            delta = compensator.compensate(delta)
         try:
-            robot.move_joints(delta)
+            if compensator is not None:
+                compensator.move(robot, delta)
+            else:
+                robot.move_joints(delta)
         except JointLimitError as exc:              # refused, nothing moved
             raise ServoError(f"the target is out of reach: {exc}") from None
         tracker.commanded_move(None, sigma=max(0.005, 0.5 * result.final_error))

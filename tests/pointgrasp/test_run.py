@@ -243,3 +243,17 @@ def test_run_command_json_and_exit_codes(tmp_path, capsys):
     assert main(["run", "--objects", "1", "--calibration", str(stored), "--out",
                  str(tmp_path / "b"), "--json", "--quiet"]) == 0
     assert json.loads(capsys.readouterr().out)["calibration"]["status"] == "loaded"
+
+
+def test_grasp_experiment_reports_the_contract(tmp_path):
+    """One set of two grasps: the contract's keys, and each success is the truth's."""
+    from pointgrasp.experiments import grasp_experiment, plot_outcomes
+
+    report = grasp_experiment(trials=2, seed=3, per_set=2, folder=tmp_path / "sets")
+    assert set(report) >= {"trials", "successes", "success_rate", "failures"}
+    assert report["trials"] == 2
+    assert report["successes"] + len(report["failures"]) == 2
+    assert all("reason" in f for f in report["failures"])
+    assert (tmp_path / "sets" / "set00" / "run.json").exists()
+    plot_outcomes(report, tmp_path / "outcomes.png")
+    assert (tmp_path / "outcomes.png").stat().st_size > 1000

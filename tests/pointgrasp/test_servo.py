@@ -121,3 +121,26 @@ def test_backlash_is_measured_from_the_marker_track():
                                                                  abs=math.radians(0.05))
     finally:
         sim.close()
+
+
+def test_only_real_growth_of_the_error_stops_the_robot():
+    """Errors wobbling within the tolerance near the goal are noise; growing by more than
+    the tolerance three times in a row is divergence, and stops the arm."""
+    from pointgrasp.servo import ServoResult
+
+    sim = SimRig(load_rig("vicra"), seed=0, objects=0, targets=0)
+    try:
+        noisy = ServoResult(False, 0, math.inf)
+        for error in (0.0050, 0.0012, 0.0015, 0.0018, 0.0020, 0.0022):
+            assert not noisy.add(error, 0.001, sim.robot)
+        assert not sim.arm.halted
+        assert noisy.add(0.0009, 0.001, sim.robot) and noisy.converged
+        diverging = ServoResult(False, 0, math.inf)
+        diverging.add(0.004, 0.001, sim.robot)
+        diverging.add(0.008, 0.001, sim.robot)
+        diverging.add(0.016, 0.001, sim.robot)
+        with pytest.raises(ServoError, match="grew three times"):
+            diverging.add(0.032, 0.001, sim.robot)
+        assert sim.arm.halted
+    finally:
+        sim.close()
