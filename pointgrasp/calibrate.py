@@ -460,7 +460,7 @@ def estimate_backlash(robot: Robot, camera: Camera, detector: MarkerDetector, ri
     dict
         Per joint: ``backlash`` (rad, not below 0) and ``sigma`` (its standard error).
     """
-    from pointgrasp.servo import elbow_from_radius
+    from pointgrasp.kinematics import elbow_from_radius
 
     a1, a2 = rig.links["a1"], rig.links["a2"]
     elbow_sign = math.copysign(1.0, getattr(robot, "logical", {}).get("elbow", 1.0))

@@ -17,6 +17,17 @@ from drivers.rig import RigSpec
 from pointgrasp.errors import ParameterError
 
 
+def elbow_from_radius(radius: float, a1: float, a2: float, sign: float) -> float:
+    """The elbow angle q3 (rad) that puts the wrist ``radius`` (m) from the shoulder axis,
+    on the side ``sign`` (+1/-1); a ParameterError when the arm cannot reach it."""
+    c = (radius * radius - a1 * a1 - a2 * a2) / (2 * a1 * a2)
+    if abs(c) > 1 + 1e-9:
+        raise ParameterError(f"a point {radius * 1000:.0f} mm from the shoulder axis is out of "
+                             f"the arm's reach ({abs(a1 - a2) * 1000:.0f}-"
+                             f"{(a1 + a2) * 1000:.0f} mm)")
+    return math.copysign(math.acos(max(-1.0, min(1.0, c))), sign)
+
+
 def scara_ik(rig: RigSpec, tip: np.ndarray, elbow_sign: float = 1.0) -> dict[str, float]:
     """Joint positions (rad, m) that put a SCARA's tool tip at ``tip`` (robot frame, m)."""
     a1, a2 = rig.links["a1"], rig.links["a2"]
@@ -73,18 +84,13 @@ def scara_tool_angle(z_axis: np.ndarray, axis_point: np.ndarray, marker: np.ndar
     offset = marker - axis_point
     radial = offset - (offset @ z_axis) * z_axis
     radius = float(np.linalg.norm(radial))
-    cos_elbow = (radius * radius - a1 * a1 - a2 * a2) / (2 * a1 * a2)
-    if abs(cos_elbow) > 1 + 1e-9:
-        raise ParameterError(f"a marker {radius * 1000:.0f} mm from the shoulder axis is out of "
-                             f"reach")
-    elbow = math.copysign(math.acos(min(1.0, max(-1.0, cos_elbow))), elbow_sign)
+    elbow = elbow_from_radius(radius, a1, a2, elbow_sign)
     alpha = math.atan2(a2 * math.sin(elbow), a1 + a2 * math.cos(elbow))   # link 1 to the wrist
-    y_r = np.cross(z_axis, radial)
-    link1 = (math.cos(alpha) * radial - math.sin(alpha) * y_r) / radius
-    elbow_point = axis_point + (offset @ z_axis) * z_axis + a1 * link1   # eq 14's A
-    x_m = marker - elbow_point
-    x_m -= (x_m @ z_axis) * z_axis
-    x_m /= np.linalg.norm(x_m)
+    # Link 1 is the radial direction turned back by alpha; link 2 (A to M, x_M) is link 1
+    # turned on by the elbow angle.
+    turn = elbow - alpha
+    r_hat = radial / radius
+    x_m = math.cos(turn) * r_hat + math.sin(turn) * np.cross(z_axis, r_hat)
     y_m = np.cross(z_axis, x_m)
     u = closing - (closing @ z_axis) * z_axis
     angle = math.atan2(float(np.cross(y_m, u) @ z_axis), float(y_m @ u)) % math.pi

@@ -22,7 +22,7 @@ from drivers.frames import Camera
 from drivers.rig import RigSpec
 from drivers.robot import JointLimitError, Robot
 from pointgrasp.errors import ParameterError, PointgraspError
-from pointgrasp.kinematics import dobot_ik
+from pointgrasp.kinematics import dobot_ik, elbow_from_radius
 from pointgrasp.marker import MarkerDetector
 from pointgrasp.tracker import MarkerTracker
 
@@ -48,15 +48,6 @@ def _signed_angle(a: np.ndarray, b: np.ndarray, axis: np.ndarray) -> float:
     return math.atan2(float(np.cross(a, b) @ axis), float(a @ b))
 
 
-def elbow_from_radius(radius: float, a1: float, a2: float, sign: float) -> float:
-    """The elbow angle q3 (rad) that puts the wrist ``radius`` (m) from the shoulder axis."""
-    c = (radius * radius - a1 * a1 - a2 * a2) / (2 * a1 * a2)
-    if abs(c) > 1 + 1e-9:
-        raise ServoError(f"a point {radius * 1000:.0f} mm from the shoulder axis is out of the "
-                         f"arm's reach ({abs(a1 - a2) * 1000:.0f}-{(a1 + a2) * 1000:.0f} mm)")
-    return math.copysign(math.acos(max(-1.0, min(1.0, c))), sign)
-
-
 def scara_step(calibration: AxisCalibration, marker: np.ndarray, target: np.ndarray,
                a1: float, a2: float, elbow_sign: float) -> ScaraStep:
     """Eqs 3-8: joint changes that move the marker from ``marker`` to ``target``.
@@ -71,6 +62,11 @@ def scara_step(calibration: AxisCalibration, marker: np.ndarray, target: np.ndar
         Link lengths (m); the marker sits on the joint-4 axis at the end of ``a2``.
     elbow_sign : float
         Which side the elbow bends to (+1 or -1): vision cannot tell the mirror pose.
+
+    Raises
+    ------
+    ParameterError
+        When the marker or the target is out of the arm's reach.
     """
     z_axis, t = calibration.z_axis, calibration.point
     z = float(z_axis @ (marker - t))                                # eq 4
@@ -228,9 +224,9 @@ def servo_scara(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
             break
         try:
             step = scara_step(calibration, marker, target, a1, a2, elbow_sign)
-        except ServoError:
+        except ParameterError as exc:                # out of the arm's reach
             robot.stop()
-            raise
+            raise ServoError(f"{exc}: the robot was stopped") from None
         delta = {"shoulder": step.delta_shoulder, "elbow": step.delta_elbow, "z": step.delta_z}
         largest = max(abs(v) for v in delta.values())
         if largest > max_step:

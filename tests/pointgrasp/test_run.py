@@ -86,7 +86,7 @@ def test_tool_angle_geometry(shoulder, elbow, sign, wanted, tilt):
 
 
 def test_tool_angle_refuses_a_marker_out_of_reach():
-    with pytest.raises(ParameterError, match="out of reach"):
+    with pytest.raises(ParameterError, match="out of the arm's reach"):
         scara_tool_angle(np.array([0, 0, 1.0]), np.zeros(3), np.array([0.7, 0, 0]),
                          np.array([1.0, 0, 0]), 0.3, 0.3, 1.0)
 

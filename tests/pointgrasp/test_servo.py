@@ -10,6 +10,7 @@ import pytest
 from calibration.scara import AxisCalibration
 from drivers.sim import SimRig, TargetMarker, load_rig
 from pointgrasp.calibrate import calibrate_least_squares, capture_scara
+from pointgrasp.errors import ParameterError
 from pointgrasp.marker import MarkerDetector
 from pointgrasp.servo import BacklashCompensator, ServoError, scara_step, servo_scara
 
@@ -26,7 +27,7 @@ def test_one_step_is_exact_with_a_perfect_model():
     assert step.delta_shoulder == pytest.approx(-0.7, abs=1e-9)
     assert step.delta_elbow == pytest.approx(-0.5, abs=1e-9)
     assert step.delta_z == pytest.approx(-0.1, abs=1e-12)
-    with pytest.raises(ServoError, match="out of the arm's reach"):
+    with pytest.raises(ParameterError, match="out of the arm's reach"):
         scara_step(axis, marker, np.array([0.9, 0.0, 0.3]), a1, a2, 1.0)
 
 
