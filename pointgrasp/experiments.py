@@ -773,6 +773,7 @@ def _dobot_servo(sim: SimRig, detector: MarkerDetector, T_ls: np.ndarray, correc
                                  sim.camera_tilt - rig.camera.tilt, target_id)
                 restarts += 1
                 T_ls = _dobot_calibrate(sim, detector)[2]
+                correction = None       # it was fitted through the old calibration
             xy, seen, tried = _dobot_target(sim, detector, target_id, rng)
             unseen += tried
             if seen is None:
@@ -780,8 +781,7 @@ def _dobot_servo(sim: SimRig, detector: MarkerDetector, T_ls: np.ndarray, correc
                                  "reason": f"target marker not seen at {TARGET_DRAWS} spots"})
                 continue
             # The wanted marker centre: above the target along the calibrated z.
-            target_robot = np.linalg.solve(T_ls, np.append(seen, 1.0))[:3]
-            wanted = (T_ls @ np.append(target_robot + offset, 1.0))[:3]
+            wanted = seen + T_ls[:3, :3] @ offset
             result = servo_dobot(sim.robot, sim.camera, detector, rig, T_ls, wanted,
                                  correction=correction, tolerance=tolerance)
             if not result.converged:

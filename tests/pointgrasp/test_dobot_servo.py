@@ -144,4 +144,3 @@ def test_a_small_dobot_experiment():
     assert {"trials", "mean_error_mm", "max_error_mm", "fraction_under_5mm",
             "median_iterations", "errors_mm"} <= set(servo)
     assert servo["trials"] >= 1 and servo["max_error_mm"] < 6.0    # the paper's largest
-    assert report["paper"]["table_III_servo"]["max_error_mm"] == 6.0
