@@ -187,7 +187,6 @@ class _Planned:
 class _Seen:
     """One look at the parked scene: perception and the target markers on the table."""
 
-    frame: RGBDFrame
     scene: Scene
     objects: list[DetectedObject]
     targets: dict[int, np.ndarray] = field(default_factory=dict)
@@ -380,7 +379,7 @@ class GraspRun:
             self._overlay(frame, scene, markers)
         finally:
             self._unpark()
-        return _Seen(frame, scene, objects, targets)
+        return _Seen(scene, objects, targets)
 
     def _graspable(self, obj: DetectedObject, scene: Scene) -> bool:
         """Whether a detected object stands on the table and is not too tall to be one."""
@@ -393,27 +392,31 @@ class GraspRun:
         marked = draw_markers(replace(frame, color=image), markers)
         write_image(self.folder / "overlays" / f"{frame.id}.png", marked)
 
-    def _points_in(self, frame, planned: _Planned, scene: Scene) -> int:
-        """Cloud points of ``frame`` inside the object's former volume (its box, trimmed
-        at the table)."""
+    def _points_in(self, points: np.ndarray, planned: _Planned, scene: Scene) -> int:
+        """How many of ``points`` (N, 3, camera frame) lie in the object's former volume
+        (its box, trimmed at the table)."""
         box = planned.obj.box
-        cloud = organized_cloud(frame, self.perception.stride,
-                                self.perception.z_range).valid_points()
-        local = (cloud - box.center) @ box.rotation
-        half = box.size / 2
-        inside = np.all(np.abs(local[:, :2]) <= half[:2] * 0.9, axis=1)
-        height = self._height(cloud, scene)
+        local = (points - box.center) @ box.rotation
+        inside = np.all(np.abs(local[:, :2]) <= box.size[:2] / 2 * 0.9, axis=1)
+        height = self._height(points, scene)
         inside &= (height > 0.015) & (height < planned.top - 0.005)
         return int(np.count_nonzero(inside))
+
+    def _across(self, a: np.ndarray, b: np.ndarray, scene: Scene) -> float:
+        """Distance (m) between two camera-frame points along the table."""
+        offset = a - b
+        return float(np.linalg.norm(offset - (offset @ scene.plane.normal) * scene.plane.normal))
 
     def _still_on_table(self, planned: _Planned, seen: _Seen) -> bool:
         """Vision: are the object's points still where it stood (after lifting)? The arm
         is parked for the look, else the gripper above the spot hides it."""
         scene = seen.scene
-        before = self._points_in(seen.frame, planned, scene)
+        before = self._points_in(scene.cloud.valid_points(), planned, scene)
         self._park()
         try:
-            after = self._points_in(self._capture("check"), planned, scene)
+            cloud = organized_cloud(self._capture("check"), self.perception.stride,
+                                    self.perception.z_range)
+            after = self._points_in(cloud.valid_points(), planned, scene)
         finally:
             self._unpark()
         if before < MIN_CHECK_POINTS:
@@ -438,7 +441,7 @@ class GraspRun:
         self._check_reach(table_point, "the object")
         top = float(self._height(obj.box.corners(), scene).max())
         grasp_tip = max(params.min_tip_height, top - params.grip_depth * self.spec.finger_length)
-        opening = min(self.spec.gripper_max_width, grasp.width + params.opening_margin)
+        opening = grasp.width + params.opening_margin      # feasible: within the gripper
         return _Planned(obj, table_point, top, grasp_tip, opening)
 
     def reach(self) -> tuple[float, float]:
@@ -533,12 +536,10 @@ class GraspRun:
 
     def _on_target(self, seen: _Seen, target: np.ndarray, height: float) -> bool:
         """Vision: an object of about ``height`` stands on the target marker."""
-        n = seen.scene.plane.normal
         for obj in seen.objects:
-            offset = obj.box.center - target
-            offset -= (offset @ n) * n
             top = self._height(obj.box.corners(), seen.scene).max()
-            if np.linalg.norm(offset) < 0.03 and abs(top - height) < 0.02:
+            if self._across(obj.box.center, target, seen.scene) < 0.03 and \
+                    abs(top - height) < 0.02:
                 return True
         return False
 
@@ -662,12 +663,7 @@ class GraspRun:
         for obj in seen.objects:
             if any(np.linalg.norm(obj.box.center - c) < 0.04 for c in attempted):
                 continue
-            n = seen.scene.plane.normal
-            on_target = False
-            for target in self._used_targets.values():
-                offset = obj.box.center - target
-                if np.linalg.norm(offset - (offset @ n) * n) < 0.05:
-                    on_target = True
-            if not on_target:
+            if not any(self._across(obj.box.center, target, seen.scene) < 0.05
+                       for target in self._used_targets.values()):
                 return obj
         return None

@@ -386,22 +386,14 @@ def servo_dobot(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
 
     def move(delta: dict[str, float]) -> None:
         before = dict(robot.logical)
-        directions = None if compensator is None else dict(compensator.direction)
-        if compensator is not None:
-            delta = compensator.compensate(delta)
-        after = {name: before[name] + delta.get(name, 0.0) for name in before}
-        try:
-            for name in delta:
-                lo, hi = rig.joint(name).limits
-                if not lo <= after[name] <= hi:
-                    raise JointLimitError(
-                        f"the move would take {name} to {math.degrees(after[name]):.1f} deg, "
-                        f"outside its limits {math.degrees(lo):g}..{math.degrees(hi):g} deg")
-            robot.move_joints(delta, speed)
-        except JointLimitError as exc:          # not sent, or refused: nothing moved
+        try:                                    # a refused move moves nothing (Robot protocol)
             if compensator is not None:
-                compensator.direction = directions
+                compensator.move(robot, delta, speed)
+            else:
+                robot.move_joints(delta, speed)
+        except JointLimitError as exc:
             raise ServoError(f"the target is out of reach: {exc}") from None
+        after = dict(robot.logical)
         shift = R_cam_robot @ (rig.marker_position(after) - rig.marker_position(before))
         tracker.commanded_move(shift, sigma=max(0.005, 0.5 * float(np.linalg.norm(shift))))
         result.iterations += 1
