@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import cv2
 import numpy as np
 
 from drivers.errors import DatasetError, FrameError
+from drivers.files import OwnedFolder
 from drivers.frames import Intrinsics, RGBDFrame
 
 COLOR_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -252,31 +252,6 @@ def _tum_camera_info(root: Path) -> CameraInfo:
     return CameraInfo(Intrinsics(fx, fy, cx, cy, 640, 480), TUM_DEPTH_SCALE)
 
 
-TEMPORARY_PREFIX = "."           # temporary files of write_atomically start with it
-
-
-def write_atomically(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder, flushed to
-    disk, and a rename, so that readers (and a run killed midway, or a power cut) see
-    the whole file or none of it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f"{TEMPORARY_PREFIX}{path.name}.",
-                               suffix=path.suffix)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)       # mkstemp's 0600 would hide results from others
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 class DatasetWriter:
     """Writes frames in the project's dataset layout, each file atomically.
 
@@ -288,14 +263,18 @@ class DatasetWriter:
         Colour intrinsics of every frame.
     depth_scale : float
         Depth units per metre in the written PNGs (1000 = millimetres).
+    owner : OwnedFolder, optional
+        The manifest the files are listed in (a run's folder holding the dataset);
+        by default ``root``'s own. A file of the layout that lies there already and
+        is not in the manifest is never replaced (:class:`ForeignFileError`).
     """
 
     def __init__(self, root: str | os.PathLike, intrinsics: Intrinsics,
-                 depth_scale: float = 1000.0) -> None:
+                 depth_scale: float = 1000.0, owner: OwnedFolder | None = None) -> None:
         self.root = Path(root)
+        self.owner = owner or OwnedFolder(self.root)
         self.info = CameraInfo(intrinsics, float(depth_scale))
-        write_atomically(self.root / "camera.json",
-                          (json.dumps(self.info.to_json(), indent=2) + "\n").encode())
+        self.owner.write_json(self.root / "camera.json", self.info.to_json(), indent=2)
 
     def write(self, frame: RGBDFrame) -> None:
         """Write ``frame`` as ``color/ID.png`` and ``depth/ID.png``."""
@@ -307,5 +286,5 @@ class DatasetWriter:
         ok_c, color_png = cv2.imencode(".png", cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR))
         if not (ok_c and ok_d):
             raise FrameError(f"frame {frame.id}: PNG encoding failed")
-        write_atomically(self.root / "depth" / f"{frame.id}.png", depth_png.tobytes())
-        write_atomically(self.root / "color" / f"{frame.id}.png", color_png.tobytes())
+        self.owner.write(self.root / "depth" / f"{frame.id}.png", depth_png.tobytes())
+        self.owner.write(self.root / "color" / f"{frame.id}.png", color_png.tobytes())

@@ -170,8 +170,14 @@ class SerialArm:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, traceback) -> None:
+        # Leaving on an exception (a fault of the caller's, a signal mid-move): the arm
+        # must not go on with what it has queued.
+        try:
+            if exc_type is not None:
+                self.stop()
+        finally:
+            self.close()
 
     def _open(self, read_timeout_s: float) -> None:
         """Open the port and run the driver's ``_connect``; the port is closed again if

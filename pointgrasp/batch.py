@@ -13,6 +13,7 @@ results of different settings never mix.
 from __future__ import annotations
 
 import csv
+import fcntl
 import io
 import json
 import os
@@ -28,8 +29,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from drivers.dataset import TEMPORARY_PREFIX, DatasetCamera, write_atomically
+from drivers.dataset import DatasetCamera
 from drivers.errors import DriverError
+from drivers.files import TEMPORARY_PREFIX, write_atomically
 from pointgrasp.errors import PointgraspError
 from pointgrasp.scene import PerceptionParams
 
@@ -357,6 +359,42 @@ def run_batch(datasets: list[Path], out: Path, workers: int | None = None,
     if out.exists() and not out.is_dir():
         raise BatchError(f"{out} exists and is not a folder")
     (out / "frames").mkdir(parents=True, exist_ok=True)
+    with _exclusive(out):
+        return _run_batch_locked(out, tasks, workers, executor, address, params, seed, overlay,
+                                 progress)
+
+
+LOCK_NAME = ".batch.lock"
+
+
+@contextmanager
+def _exclusive(out: Path):
+    """Hold ``out/.batch.lock`` (``flock``) while a batch writes into ``out``.
+
+    The kernel drops the lock when its holder exits, however it exits, so a lock
+    left by a killed batch never blocks the next one; the file itself stays, naming
+    its last holder.
+    """
+    path = out / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip()
+            raise BatchError(f"{out} is in use by another batch ({holder or 'starting'}): "
+                             f"wait for it to end, or use another --out") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()}, started {time.strftime('%Y-%m-%d %H:%M:%S')}\n"
+                  .encode(), 0)
+        yield
+    finally:
+        os.close(fd)                 # releases the lock
+
+
+def _run_batch_locked(out: Path, tasks: list[FrameTask], workers: int, executor: str,
+                      address: str | None, params: PerceptionParams, seed: int, overlay: bool,
+                      progress: bool | None) -> BatchReport:
     _write_manifest(out, tasks, params, seed, overlay)
     for folder in (out / "frames", out / "overlays"):    # temporary files of a killed run
         for stale in folder.rglob(f"{TEMPORARY_PREFIX}*"):

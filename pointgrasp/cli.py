@@ -8,10 +8,12 @@ when some frames failed (or the run stopped early) and the others are done.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
-import shutil
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -21,7 +23,8 @@ from tqdm import tqdm
 from calibration.scara import CalibrationError
 from calibration.store import CalibrationFileError
 from drivers.errors import DriverError
-from pointgrasp.errors import PerceptionError, PointgraspError, UsageError
+from drivers.files import OwnedFolder
+from pointgrasp.errors import Interrupted, PerceptionError, PointgraspError, UsageError
 
 EXIT_OK, EXIT_INCOMPLETE, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -160,7 +163,7 @@ def cmd_synth(args) -> int:
         frame_id = f"{index:06d}"
         writer.write(render(scene, rng=rng, frame_id=frame_id))
         truth[frame_id] = scene.truth()
-    (out / "truth.json").write_text(json.dumps({"frames": truth}, indent=1) + "\n")
+    writer.owner.write_json(out / "truth.json", {"frames": truth})
     if args.json:
         print(json.dumps({"dataset": str(out), "frames": args.frames}))
     else:
@@ -262,11 +265,11 @@ def cmd_run(args) -> int:
     from pointgrasp.run import GraspRun
 
     out = Path(args.out or time.strftime("runs/%Y%m%d-%H%M%S"))
+    files = OwnedFolder(out)
     if out.exists() and any(out.iterdir()):
         if not args.overwrite:
             raise UsageError(f"{out} is not empty: choose another --out, or --overwrite")
-        if not (out / "run.json").exists() and not (out / "log.txt").exists():
-            raise UsageError(f"{out} is not a run folder: --overwrite replaces only those")
+        files.check_replaceable()       # before the rig opens: nothing foreign is touched
     simulated = args.rig == "sim" or args.rig.startswith("sim:")
     if not simulated and (args.objects is not None or args.targets is not None):
         raise UsageError("--objects and --targets lay out the simulated table (--rig sim)")
@@ -279,8 +282,8 @@ def cmd_run(args) -> int:
 
     with open_rig(args.rig, args.seed, args.profile, port=args.port, camera=args.camera,
                   baudrate=args.baudrate, objects=objects, targets=targets) as rig:
-        if out.exists() and args.overwrite:
-            shutil.rmtree(out)
+        if args.overwrite:
+            files.clear()
         run = GraspRun(rig, out, seed=args.seed, progress=progress)
         try:
             try:
@@ -290,12 +293,13 @@ def cmd_run(args) -> int:
                 rig.robot.stop()
             else:
                 run.run()
-        except BaseException as exc:   # Ctrl-C, a bad file: stop the arm, keep the record
+        except BaseException as exc:   # a signal, a bad file: stop the arm, keep the record
             run.stopped = run.stopped or str(exc) or type(exc).__name__
             try:
                 rig.robot.stop()
             except DriverError:
                 pass
+            run.log(f"stopped: {run.stopped}; the arm was told to stop")
             raise
         finally:
             run.close()
@@ -625,7 +629,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--seed", type=_seed, default=0, help="simulated rig seed")
     calibrate.add_argument("--profile", choices=("realistic", "ideal"), default="realistic")
     calibrate.add_argument("--json", action="store_true")
-    calibrate.set_defaults(handler=cmd_calibrate)
+    calibrate.set_defaults(handler=cmd_calibrate, drives_robot=True)
 
     run = commands.add_parser(
         "run", help="grasp every object on the table and place each on a target marker",
@@ -656,7 +660,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     run.add_argument("--json", action="store_true",
                      help='print {"calibration", "picks", "stopped", "folder"}')
-    run.set_defaults(handler=cmd_run)
+    run.set_defaults(handler=cmd_run, drives_robot=True)
 
     experiment = commands.add_parser(
         "experiment", help="experiments on the simulated rig",
@@ -679,7 +683,7 @@ def build_parser() -> argparse.ArgumentParser:
                                  "folder)")
     experiment.add_argument("--seed", type=_seed, default=0)
     experiment.add_argument("--json", action="store_true")
-    experiment.set_defaults(handler=cmd_experiment)
+    experiment.set_defaults(handler=cmd_experiment, drives_robot=True)
 
     bench = commands.add_parser(
         "bench", help="time the pipeline against a plain Open3D pipeline",
@@ -703,10 +707,48 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def stop_on_signals():
+    """SIGTERM and SIGINT raise :class:`Interrupted` in the main thread, once.
+
+    The command's clean-up (stop the robot, write its record) then runs with both
+    signals only noted, so a second signal cannot cut the stop short. Commands that
+    drive a robot run inside it; the previous handlers come back afterwards.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    watched = (signal.SIGTERM, signal.SIGINT)
+    previous = {number: signal.getsignal(number) for number in watched}
+
+    def while_stopping(number, _frame) -> None:
+        print(f"pointgrasp: {signal.Signals(number).name}: still stopping the robot",
+              file=sys.stderr)
+
+    def first(number, _frame) -> None:
+        for watched_number in watched:
+            signal.signal(watched_number, while_stopping)
+        raise Interrupted(signal.Signals(number).name)
+
+    for number in watched:
+        signal.signal(number, first)
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        return args.handler(args)
+        if not getattr(args, "drives_robot", False):
+            return args.handler(args)
+        with stop_on_signals():
+            return args.handler(args)
+    except Interrupted as exc:
+        print(f"pointgrasp: stopped by {exc.signal_name}", file=sys.stderr)
+        return exc.exit_code
     except UsageError as exc:
         print(f"pointgrasp: error: {exc}", file=sys.stderr)
     except (DriverError, PointgraspError, CalibrationError, CalibrationFileError) as exc:

@@ -90,7 +90,7 @@ def add_jog_parser(subparsers) -> argparse.ArgumentParser:
     jog.add_argument("--timeout", type=_positive, default=None, metavar="S",
                      help="seconds a reply may take (default: the driver's)")
     jog.add_argument("--json", action="store_true", help="print one JSON document")
-    jog.set_defaults(handler=cmd_jog)
+    jog.set_defaults(handler=cmd_jog, drives_robot=True)
     return jog
 
 

@@ -29,8 +29,14 @@ class OpenRig:
     def __enter__(self) -> OpenRig:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, traceback) -> None:
+        # Leaving on an exception (a fault, bad input found late, a signal): stop the arm
+        # before anything else, so it does not go on with what it has queued.
+        try:
+            if exc_type is not None:
+                self.robot.stop()
+        finally:
+            self.close()
 
 
 def open_rig(name: str, seed: int = 0, profile: str = "realistic", port: str | None = None,

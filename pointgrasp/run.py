@@ -16,7 +16,6 @@ overlays of what was detected, the calibration and a log.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -28,6 +27,7 @@ from calibration.scara import AxisCalibration, CalibrationError
 from calibration.store import CalibrationRecord, write_calibration
 from drivers.dataset import DatasetWriter
 from drivers.errors import DriverError
+from drivers.files import OwnedFolder
 from drivers.frames import RGBDFrame
 from drivers.rig import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
 from drivers.robot import JointLimitError
@@ -226,8 +226,8 @@ class GraspRun:
         self.seed = seed
         self.progress = progress
         self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
-        self._log = (self.folder / "log.txt").open("a", buffering=1)
+        self.files = OwnedFolder(self.folder)   # what --overwrite may remove later
+        self._log = self.files.claim(self.folder / "log.txt").open("a", buffering=1)
         self._frames: DatasetWriter | None = None
         self._frame_count = 0
         target_sizes = {self.spec.marker.id + 1 + k: TARGET_MARKER_SIZE
@@ -258,7 +258,7 @@ class GraspRun:
             from drivers.record import camera_depth_scale
 
             self._frames = DatasetWriter(self.folder / "frames", frame.intrinsics,
-                                         camera_depth_scale(self.rig.camera))
+                                         camera_depth_scale(self.rig.camera), owner=self.files)
         frame = replace(frame, id=frame_id)
         self._frames.write(frame)
         return frame
@@ -267,10 +267,11 @@ class GraspRun:
         """``run --json``: the calibration, the picks and why the run stopped (if it did)."""
         return json_ready({"calibration": self.calibration_summary,
                            "picks": [p.to_dict() for p in self.picks],
-                           "stopped": self.stopped or None, "folder": str(self.folder)})
+                           "stopped": {"reason": self.stopped} if self.stopped else None,
+                           "folder": str(self.folder)})
 
     def close(self) -> None:
-        (self.folder / "run.json").write_text(json.dumps(self.report(), indent=1) + "\n")
+        self.files.write_json(self.folder / "run.json", self.report())
         self._log.close()
 
     # --- calibration -------------------------------------------------------------------------
@@ -294,7 +295,7 @@ class GraspRun:
             self.calibration_summary = summary
         self.calibration = axis_from_record(record)
         self.camera = corrected_camera(self.rig.camera, record)
-        write_calibration(self.folder / "calibration.json", record)
+        write_calibration(self.files.claim(self.folder / "calibration.json"), record)
         self.calibration_summary = {"status": status, "method": record.method,
                                     **self.calibration_summary,
                                     "z_axis": self.calibration.z_axis.tolist(),
@@ -390,7 +391,7 @@ class GraspRun:
     def _overlay(self, frame: RGBDFrame, scene: Scene, markers: MarkerFrame) -> None:
         image = draw_overlay(frame, scene)
         marked = draw_markers(replace(frame, color=image), markers)
-        write_image(self.folder / "overlays" / f"{frame.id}.png", marked)
+        write_image(self.files.claim(self.folder / "overlays" / f"{frame.id}.png"), marked)
 
     def _points_in(self, points: np.ndarray, planned: _Planned, scene: Scene) -> int:
         """How many of ``points`` (N, 3, camera frame) lie in the object's former volume

@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from drivers.files import write_atomically
 from drivers.frames import Intrinsics, RGBDFrame
 from pointgrasp.marker import MarkerFrame
 from pointgrasp.scene import Scene
@@ -105,10 +106,11 @@ def draw_markers(frame: RGBDFrame, markers: MarkerFrame, axis_length: float = 0.
 
 
 def write_image(path: str | Path, image_rgb: np.ndarray) -> Path:
-    """Write an RGB image (H, W, 3) uint8 as a PNG, creating the folder."""
+    """Write an RGB image (H, W, 3) uint8 as a PNG atomically, creating the folder."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
+    ok, png = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise OSError(f"could not encode {path}")
+    write_atomically(path, png.tobytes())
     return path
 

@@ -8,7 +8,6 @@ captures with known truth.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from dataclasses import replace
@@ -16,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.dataset import DatasetWriter, write_atomically
+from drivers.dataset import DatasetWriter
 from drivers.errors import DriverError
 from drivers.frames import Intrinsics
 from drivers.rig import RigSpec
@@ -109,8 +108,7 @@ def record_sim(out: Path, rig: RigSpec, seed: int, frames: int,
             writer.write(replace(frame, id=frame_id))
             truth[frame_id] = sim.truth()
             document = {"rig": rig.name, "seed": seed, "frames": truth}
-            write_atomically(out / "truth.json",
-                             (json.dumps(document, indent=1) + "\n").encode())
+            writer.owner.write_json(out / "truth.json", document)
         finally:
             sim.close()
         if progress is not None:

@@ -195,3 +195,32 @@ def test_several_datasets_are_kept_apart(tmp_path):
     assert (tmp_path / "out" / "frames" / "left" / "000000.json").is_file()
     assert json.loads((tmp_path / "out" / "frames" / "right" / "000000.json").read_text())[
         "id"] == "right/000000"
+
+
+_HOLDER = """
+import sys, time
+from pathlib import Path
+from pointgrasp.batch import _exclusive
+with _exclusive(Path(sys.argv[1])):
+    print("holding", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_second_batch_on_one_out_is_refused_until_the_first_dies(damaged, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", _HOLDER, str(out)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "holding\n"
+        second = batch(damaged, "--out", out)
+        assert second.returncode == 2
+        assert f"pid {holder.pid}" in second.stderr and "in use" in second.stderr
+        assert len(second.stderr.strip().splitlines()) == 1
+        assert not frame_files(out)                    # it wrote nothing
+    finally:
+        holder.kill()                                  # kill -9: the kernel drops the lock
+        holder.wait()
+    after = batch(damaged, "--out", out)
+    assert after.returncode == 1 and len(frame_files(out)) == 3

@@ -200,7 +200,8 @@ def test_a_marker_lost_while_servoing_stops_the_robot(tmp_path):
     run.run()
     run.close()
     assert "not seen" in run.stopped and sim.arm.halted
-    assert json.loads((tmp_path / "run" / "run.json").read_text())["stopped"] == run.stopped
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["stopped"] == {
+        "reason": run.stopped}
     assert run.picks[0].reason == run.stopped and not run.picks[0].grasped
 
 
@@ -257,3 +258,49 @@ def test_grasp_experiment_reports_the_contract(tmp_path):
     assert (tmp_path / "sets" / "set00" / "run.json").exists()
     plot_outcomes(report, tmp_path / "outcomes.png")
     assert (tmp_path / "outcomes.png").stat().st_size > 1000
+
+
+def test_overwrite_removes_only_a_runs_own_files(tmp_path, capsys):
+    """``--overwrite`` on a folder with a file no run wrote: exit 2 naming it, nothing lost."""
+    from drivers.files import OwnedFolder
+
+    out = tmp_path / "r"
+    OwnedFolder(out).write(out / "log.txt", b"an earlier run\n")
+    OwnedFolder(out).write_json(out / "run.json", {"picks": []})
+    (out / "notes.txt").write_text("mine")
+    assert main(["run", "--out", str(out), "--overwrite", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "notes.txt" in err and len(err.strip().splitlines()) == 1
+    assert (out / "notes.txt").read_text() == "mine"
+    assert (out / "log.txt").read_text() == "an earlier run\n"
+    # A folder of a run's files only is replaced: old files go, new ones are listed.
+    (out / "notes.txt").unlink()
+    assert main(["run", "--objects", "1", "--out", str(out), "--overwrite", "--quiet"]) == 0
+    assert "an earlier run" not in (out / "log.txt").read_text()
+    assert OwnedFolder(out).foreign() == []
+    assert json.loads((out / "run.json").read_text())["stopped"] is None
+
+
+def test_sigterm_stops_the_arm_and_keeps_the_record(tmp_path):
+    """SIGTERM mid-run: the arm is stopped, run.json says why, exit 1."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    process = subprocess.Popen([sys.executable, "-m", "pointgrasp.cli", "run", "--objects", "1",
+                                "--seed", "0", "--out", str(out)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    log = out / "log.txt"
+    while time.monotonic() < deadline and "calibrating" not in \
+            (log.read_text() if log.exists() else ""):
+        time.sleep(0.02)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 1, err
+    assert "Traceback" not in err and "stopped by SIGTERM" in err
+    report = json.loads((out / "run.json").read_text())
+    assert report["stopped"] == {"reason": "SIGTERM"}
+    assert "stopped: SIGTERM" in log.read_text()
