@@ -8,14 +8,24 @@ implements it (written from the firmware):
   (poly 0x1021, init 0xFFFF, no reflection) of both, high byte first. A reply
   is its payload and a CRC that goes on from the request's CRC over the
   reply's bytes; a reply without payload is the request's CRC echoed.
-- The board drops a frame with a bad CRC silently. So *no reply at all* means
-  the request was not taken: the driver sends 20 bytes of ``0xFF`` (they
-  finish any partial frame the board holds, which then fails its CRC, and
-  are dropped after it), clears its input and sends the request again, up to
-  ``retries`` times. A reply that comes but is short or fails its CRC is
-  different: for a command that queues something (``CMD_STEPS``) nobody knows
-  whether the board took it, so that is a fault; queries and switches, which
-  can be repeated safely, are simply sent again.
+- The board drops a frame with a bad CRC silently. So *no reply at all* most
+  likely means the request was not taken: the driver sends 20 bytes of
+  ``0xFF`` (they finish any partial frame the board holds, which then fails
+  its CRC, and are dropped after it), clears its input and sends the request
+  again, up to ``retries`` times. A reply that comes but is short or fails its
+  CRC is different: for a command that queues something (``CMD_STEPS``) nobody
+  knows whether the board took it, so that is a fault; queries and switches,
+  which can be repeated safely, are simply sent again. A reply is only taken
+  when its CRC chains from its own request's, so a late reply to a different
+  request is never taken for this one's.
+- Deadlines: every read and every drain has a total deadline. Before a request
+  the driver drops what came unasked; a board that is still sending after
+  :data:`DRAIN_LIMIT_S` babbles, which is a fault. With the default
+  ``timeout_s`` (:data:`DEFAULT_TIMEOUT_S`) and ``retries``, a board that
+  babbles or stays silent once connected is a fault within 1 s. Connecting is
+  separate: the board resets as its port opens, and the driver asks
+  ``CMD_READY`` for up to ``boot_timeout_s`` (5 s by default) before it gives
+  up.
 - ``move_joints`` turns a relative joint move into motor steps (rounded
   targets, so rounding never accumulates), and the steps into 20 ms slices
   (``CMD_STEPS``), each joint at most ``speed x max_speed`` per slice, spread
@@ -24,21 +34,30 @@ implements it (written from the firmware):
   round trip exactly, so slices never ask for more (faster moves get more
   slices). The board queues 199 slices; when it answers 0 (queue full) the
   slice is sent again one slice time later. The move is done when the board's
-  step counters (``CMD_GET_COUNTERS``) reach the target.
+  step counters (``CMD_GET_COUNTERS``) reach the target, and never believed
+  otherwise: counters that fall short by the deadline (a slice acknowledged and
+  not run), that leave the way from start to target (a slice run twice, a
+  reset) or that go on moving once there after a slice had to be resent (its
+  reply was lost, so it may have been queued twice) are a fault, and the
+  logical position stays where the last confirmed move left it.
 - The counters are set (``CMD_SET_COUNTERS``) to the logical position in steps
   at connection and by :meth:`DobotRobot.set_position`, so after
   :meth:`DobotRobot.stop` (``CMD_EMERGENCY_STOP``: the queue is cleared, the
   running slice finishes) the driver reads where the firmware got to and can
-  go on: the board has no latched stop.
+  go on: the board has no latched stop. :meth:`DobotRobot.stop` writes the
+  stop before it reads or drains anything and returns within
+  :data:`STOP_BUDGET_S` plus a write, whatever the port does; counters after a
+  stop must lie on the way of the move it cut short.
 - Gripper and tool servo set-points ride in every slice (gripper 208 closed ..
   480 open, tool 0..1024 for 0..180 deg, both 16-bit little-endian on the
   wire); :meth:`DobotRobot.set_gripper` and :meth:`DobotRobot.rotate_tool` send
   a slice without steps. The driver starts with the tool at 0 deg and the
   gripper open, which the first slice sends.
-- On a fault (a timeout, a lost link, a garbled reply to a queued command,
-  counters that do not reach the target, counters that are not where the
-  driver left them, which means the board reset) the driver sends
-  ``0xFF x 20`` and ``CMD_EMERGENCY_STOP`` and raises a typed
+- On a fault (a timeout, a lost link, a babbling line, a garbled reply to a
+  queued command, counters that do not reach the target or leave its way,
+  counters that are not where the driver left them, which means the board
+  reset) the driver sends ``0xFF x 20`` and ``CMD_EMERGENCY_STOP`` and raises a
+  typed
   :class:`~drivers.serial_robot.RobotError` naming the port and the last
   command; it then refuses every call until a new one connects.
 
@@ -59,6 +78,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from drivers.errors import DriverError
 from drivers.serial_robot import (
     FirmwareError,
     RobotError,
@@ -82,6 +102,7 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 DEFAULT_BAUDRATE = 115200
+DEFAULT_TIMEOUT_S = 0.2           # one reply: 4 tries x 0.2 s, a silent board faults in < 1 s
 SLICE_S = 0.020                   # one CMD_STEPS slice: the FPGA's 50 Hz window (s)
 FPGA_STEP_COEFF = 500000          # FPGA period = coeff // steps per slice
 MAX_EXACT_SLICE_STEPS = 730       # every count up to this survives coeff // (coeff // n)
@@ -96,6 +117,12 @@ STOP_SETTLE_SLICES = 5           # after a stop, counters unchanged this many sl
 BOARD_QUEUE_SLOTS = 199           # CMD_QUEUE_SIZE 200, a ring buffer with one slot free
 COUNTER_SIGNS = (1, 1, -1)        # a set direction bit means +steps for base, rear; - forearm
 _READ_POLL_S = 0.01               # pyserial read timeout: how often deadlines are checked
+_WRITE_TIMEOUT_S = 0.2            # a write the port does not take by then: the link failed
+RESYNC_QUIET_S = 2 * _READ_POLL_S  # after a resync, this much silence: the board is done
+BOOT_QUIET_S = 0.05               # after the boot, this much silence: old READYs all answered
+DRAIN_LIMIT_S = 0.2               # a board still sending unasked after this babbles: a fault
+STOP_BUDGET_S = 0.8               # stop(): confirming the stop and reading the counters
+AMBIGUOUS_CHECK_SLICES = 3        # after a resent slice: counters must hold this many slices
 
 
 class DobotCommand(enum.IntEnum):
@@ -153,8 +180,8 @@ def encode_frame(command: int, payload: bytes = b"") -> tuple[bytes, int]:
     return body + crc.to_bytes(2, "big"), crc
 
 
-class DobotReplyError(ValueError):
-    """A reply is short, long or fails its CRC."""
+class DobotReplyError(DriverError, ValueError):
+    """A reply (or a payload) is short, long or fails its CRC."""
 
 
 def check_reply(request_crc: int, raw: bytes, payload_size: int) -> bytes:
@@ -172,6 +199,7 @@ def check_reply(request_crc: int, raw: bytes, payload_size: int) -> bytes:
     Raises
     ------
     DobotReplyError
+        The only error any ``raw`` can raise.
     """
     if len(raw) != payload_size + 2:
         raise DobotReplyError(f"{len(raw)} bytes instead of {payload_size + 2}")
@@ -184,7 +212,8 @@ def check_reply(request_crc: int, raw: bytes, payload_size: int) -> bytes:
 
 
 def read_exactly(read: Callable[[int], bytes], size: int, deadline: float,
-                 clock: Callable[[], float] = time.monotonic) -> bytes:
+                 clock: Callable[[], float] = time.monotonic,
+                 abort: Callable[[], bool] | None = None) -> bytes:
     """Gather ``size`` bytes from ``read`` (pyserial's, with its short timeout) by ``deadline``.
 
     Parameters
@@ -195,14 +224,18 @@ def read_exactly(read: Callable[[int], bytes], size: int, deadline: float,
         Bytes wanted; never more are asked for, so a later reply stays unread.
     deadline : float
         ``clock()`` time after which whatever came is returned (s).
+    clock : callable
+        The time (s).
+    abort : callable, optional
+        Checked before each read: True returns whatever came at once.
 
     Returns
     -------
     bytes
-        ``size`` bytes, or fewer when the deadline passed first.
+        ``size`` bytes, or fewer when the deadline passed (or ``abort``) first.
     """
     data = bytearray()
-    while len(data) < size and clock() < deadline:
+    while len(data) < size and clock() < deadline and not (abort is not None and abort()):
         data += read(size - len(data))
     return bytes(data)
 
@@ -263,7 +296,15 @@ def encode_steps_payload(steps: Sequence[int], gripper: int, tool: int) -> bytes
 
 
 def decode_steps_payload(payload: bytes) -> tuple[tuple[int, int, int], int, int]:
-    """Signed steps, gripper and tool of a ``CMD_STEPS`` payload, as the board reads them."""
+    """Signed steps, gripper and tool of a ``CMD_STEPS`` payload, as the board reads them.
+
+    Raises
+    ------
+    DobotReplyError
+        When ``payload`` is not 17 bytes.
+    """
+    if len(payload) != 17:
+        raise DobotReplyError(f"a CMD_STEPS payload is 17 bytes, not {len(payload)}")
     control = payload[12]
     steps = tuple(sign * (1 if (control >> i) & 1 else -1)
                   * slice_steps_of_wire(payload[4 * i:4 * i + 4])
@@ -305,6 +346,7 @@ class DobotStats:
     resends: int = 0              # requests sent again after no or a bad reply
     queue_full: int = 0           # CMD_STEPS (or switches) refused with 0: sent again later
     slices: int = 0               # CMD_STEPS slices queued
+    ambiguous: int = 0            # CMD_STEPS resent after no reply: maybe queued twice
 
 
 _REPLY_SIZE = {
@@ -329,7 +371,8 @@ class DobotRobot(SerialArm):
     baudrate : int
         115200 for open-dobot.
     timeout_s : float
-        How long one reply may take (s); a move may also take twice its duration.
+        How long one reply may take (s); a move may also take twice its duration. A
+        request is a fault after ``retries + 1`` tries without a valid reply.
     boot_timeout_s : float
         How long the board may take to answer ``CMD_READY`` after the port opens (s).
     retries : int
@@ -348,7 +391,8 @@ class DobotRobot(SerialArm):
     """
 
     def __init__(self, rig: RigSpec, port: str, baudrate: int = DEFAULT_BAUDRATE,
-                 timeout_s: float = 0.5, *, boot_timeout_s: float = 5.0, retries: int = 3,
+                 timeout_s: float = DEFAULT_TIMEOUT_S, *, boot_timeout_s: float = 5.0,
+                 retries: int = 3,
                  servo_wait_s: float = 0.5, position: Mapping[str, float] | None = None):
         if len(rig.joints) != 3:
             raise ValueError(f"open-dobot drives 3 joints, rig {rig.name} has {len(rig.joints)}")
@@ -368,8 +412,10 @@ class DobotRobot(SerialArm):
         self._gripper = GRIPPER_RANGE[1]                 # open
         self._tool = 0
         self._counters = self._steps_of(self.logical)
-        self._io = threading.RLock()
+        self._io = threading.RLock()            # one exchange (request and reply) at a time
+        self._tx = threading.RLock()            # one write at a time: frames never interleave
         self._stops = 0
+        self._in_flight: tuple[tuple[int, ...], tuple[int, ...]] | None = None
         self._open(_READ_POLL_S)
 
     # --- the Robot protocol ---------------------------------------------------------------
@@ -406,15 +452,21 @@ class DobotRobot(SerialArm):
             return
         # Each request takes the lock on its own, so stop() can come in between.
         self._check_counters(generation)
+        start = self._counters
+        expected = tuple(c + s for c, s in zip(start, steps, strict=True))
+        self._in_flight = (start, expected)        # where a stop may find the counters
+        ambiguous = self.stats.ambiguous
         for piece in slices:
             self._queue_slice(piece, generation)
-        expected = tuple(c + s for c, s in zip(self._counters, steps, strict=True))
         self.last_command = summary + f" in {len(slices)} slices"
         queued = min(len(slices), BOARD_QUEUE_SLOTS)
-        self._wait_counters(expected, time.monotonic() + self.timeout_s + 2 * queued * SLICE_S,
-                            generation)
+        self._wait_counters(start, expected,
+                            time.monotonic() + self.timeout_s + 2 * queued * SLICE_S, generation)
+        if self.stats.ambiguous != ambiguous:
+            self._check_held(expected, generation)
         self._counters = expected
         self.logical = target
+        self._in_flight = None
 
     def rotate_tool(self, angle: float) -> None:
         """Turn the tool servo to ``angle`` (rad, absolute): a slice without steps."""
@@ -434,23 +486,41 @@ class DobotRobot(SerialArm):
     def stop(self) -> None:
         """Emergency stop (``CMD_EMERGENCY_STOP``), safe from another thread during a move.
 
-        The queue is cleared and the running slice finishes; the driver then reads
-        the counters, so the logical position is where the firmware got to, and it
-        stays usable. When the stop cannot be confirmed the driver is faulted.
+        ``0xFF x 20`` and the stop are written first, before anything is read or
+        drained. The queue is cleared and the running slice finishes; the driver then
+        confirms the stop and reads the counters, so the logical position is where
+        the firmware got to, and it stays usable. When the stop cannot be confirmed
+        within :data:`STOP_BUDGET_S` (a silent, babbling or vanished port), or the
+        counters are not on the way of the move it cut short, the driver is faulted.
         Best effort: problems are logged, not raised, so the error that made the
-        caller stop is the one it sees.
+        caller stop is the one it sees; it returns within :data:`STOP_BUDGET_S` and
+        a write, whatever the port does.
         """
         if self._closed:
             return
-        self._stops += 1
-        with self._io:
-            try:
-                self._resync()
-                self._request(DobotCommand.EMERGENCY_STOP, b"", "CMD_EMERGENCY_STOP",
-                              repeatable=True)
-                self._adopt_counters()
-            except RobotError as error:
-                _log.warning("%s: emergency stop not confirmed: %s", self.port, error)
+        self._stops += 1                           # a move in another thread stops asking
+        try:
+            self._write(RESYNC + encode_frame(DobotCommand.EMERGENCY_STOP)[0],
+                        "CMD_EMERGENCY_STOP")
+        except RobotError as error:
+            _log.warning("%s: emergency stop not sent: %s", self.port, error)
+            return
+        if self._fault is not None:
+            return                                 # sent; a faulted driver reads nothing more
+        deadline = time.monotonic() + STOP_BUDGET_S
+        if not self._io.acquire(timeout=STOP_BUDGET_S):
+            error = self._fail(self._error(RobotTimeoutError, "emergency stop sent, not "
+                                           "confirmed: the link stayed busy"))
+            _log.warning("%s: %s", self.port, error.reason)
+            return
+        try:
+            self._exchange(DobotCommand.EMERGENCY_STOP, b"", "CMD_EMERGENCY_STOP",
+                           repeatable=True, deadline=deadline)
+            self._adopt_counters(deadline)
+        except RobotError as error:
+            _log.warning("%s: emergency stop not confirmed: %s", self.port, error)
+        finally:
+            self._io.release()
 
     def close(self) -> None:
         """Close the port (idempotent). Moves already finished; nothing is sent."""
@@ -504,12 +574,17 @@ class DobotRobot(SerialArm):
 
     # --- connection -----------------------------------------------------------------------
     def _connect(self) -> None:
+        # pyserial's write waits at most this; flush (tcdrain) has no timeout, so it is
+        # never called: write() has handed every byte to the kernel when it returns.
+        self._serial.write_timeout = _WRITE_TIMEOUT_S
+        # The board resets as the port opens: ask until it answers, within boot_timeout_s.
         deadline = time.monotonic() + self.boot_timeout_s
         frame, crc = encode_frame(DobotCommand.READY)
         while True:
             self._resync()
             self._write(frame, "CMD_READY")
-            raw = self._read_exact(3, time.monotonic() + min(self.timeout_s, 0.25))
+            raw = self._read_exact(3, min(time.monotonic() + min(self.timeout_s, 0.25),
+                                          deadline))
             try:
                 if check_reply(crc, raw, 1) == bytes([READY_MAGIC]):
                     break
@@ -519,7 +594,7 @@ class DobotRobot(SerialArm):
                 raise self._error(RobotTimeoutError, f"no answer to CMD_READY within "
                                   f"{self.boot_timeout_s:g} s: is it a Dobot with the "
                                   f"open-dobot firmware at {self.baudrate} baud?")
-        self._drain(quiet_s=0.05)                  # answers to READYs sent during the boot
+        self._drain(BOOT_QUIET_S)                  # answers to READYs sent during the boot
         ready = self._request(DobotCommand.READY, b"", "CMD_READY", repeatable=True)
         if ready != bytes([READY_MAGIC]):
             raise self._error(RobotProtocolError, f"CMD_READY answered {ready.hex()}")
@@ -536,29 +611,46 @@ class DobotRobot(SerialArm):
 
     # --- requests -------------------------------------------------------------------------
     def _request(self, command: DobotCommand, payload: bytes, text: str, *,
-                 repeatable: bool, generation: int | None = None) -> bytes:
+                 repeatable: bool, generation: int | None = None,
+                 deadline: float | None = None) -> bytes:
         """Send one frame, return the reply's payload; resend on silence.
 
         ``repeatable`` commands (queries, switches, stops) are also sent again after
         a garbled reply; for the others a garbled reply is a fault. With
-        ``generation``, a :meth:`stop` since then raises before anything is sent.
+        ``generation``, a :meth:`stop` since then raises before anything is sent, and
+        cuts the wait for a reply short. With ``deadline`` (monotonic s), no try
+        goes on past it.
         """
         with self._io:
             if generation is not None:
                 self._check_stop(generation)
-            return self._exchange(command, payload, text, repeatable)
+            return self._exchange(command, payload, text, repeatable, generation, deadline)
 
-    def _exchange(self, command: DobotCommand, payload: bytes, text: str,
-                  repeatable: bool) -> bytes:
+    def _exchange(self, command: DobotCommand, payload: bytes, text: str, repeatable: bool,
+                  generation: int | None = None, deadline: float | None = None) -> bytes:
         frame, crc = encode_frame(command, payload)
         size = _REPLY_SIZE[command]
+        stopped = None if generation is None else (lambda: self._stops != generation)
+        tries = 0
         for attempt in range(self.retries + 1):
             if attempt:
+                if generation is not None:
+                    self._check_stop(generation)
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
                 self.stats.resends += 1
-                self._resync()
-            self._drain(quiet_s=0.0)
+                if command == DobotCommand.STEPS:
+                    self.stats.ambiguous += 1      # no reply: taken, or not, or twice?
+                self._resync(deadline)
+            self._drain(0.0)
             self._write(frame, text)
-            raw = self._read_exact(size + 2, time.monotonic() + self.timeout_s)
+            tries += 1
+            read_deadline = time.monotonic() + self.timeout_s
+            if deadline is not None:
+                read_deadline = min(read_deadline, deadline)
+            raw = self._read_exact(size + 2, read_deadline, stopped)
+            if generation is not None and len(raw) < size + 2:
+                self._check_stop(generation)       # the wait was cut short by stop()
             try:
                 return check_reply(crc, raw, size)
             except DobotReplyError as error:
@@ -567,14 +659,15 @@ class DobotRobot(SerialArm):
                         RobotProtocolError, f"garbled reply {raw.hex()} ({error}): whether "
                         "the board took the command is unknown")) from None
                 _log.debug("%s: %s: %s (try %d)", self.port, text, error, attempt + 1)
-        raise self._fail(self._error(RobotTimeoutError, f"no valid reply in "
-                                     f"{self.retries + 1} tries of {self.timeout_s:g} s"))
+        raise self._fail(self._error(RobotTimeoutError, f"no valid reply in {tries} tries "
+                                     f"of {self.timeout_s:g} s"))
 
     def _queue_slice(self, piece: Sequence[int], generation: int) -> None:
         """Queue one slice; while the queue is full, send it again a slice time later.
 
         A full queue frees a slot every 20 ms; one that stays full for ``timeout_s``
-        and a few slices more means the board stopped running slices: a fault.
+        and a few slices more means the board stopped running slices: a fault. The
+        lock is taken per request, never across the waits, so :meth:`stop` gets in.
         """
         payload = encode_steps_payload(piece, self._gripper, self._tool)
         text = ("CMD_STEPS " + " ".join(f"{n}={s:+d}" for n, s in
@@ -593,26 +686,28 @@ class DobotRobot(SerialArm):
             time.sleep(SLICE_S)
 
     def _servo_slice(self, gripper: int, tool: int) -> None:
-        with self._io:
-            self._gripper, self._tool = gripper, tool
-            self._queue_slice((0, 0, 0), self._stops)
+        generation = self._stops
+        self._gripper, self._tool = gripper, tool
+        self._queue_slice((0, 0, 0), generation)
         time.sleep(2 * SLICE_S + self.servo_wait_s)
 
     def _switch(self, command: DobotCommand, on: bool) -> None:
         self._check_usable()
         text = f"CMD_{command.name} {int(bool(on))}"
+        generation = self._stops
         deadline = time.monotonic() + self.timeout_s + 4 * SLICE_S
-        with self._io:
-            while not self._request(command, bytes([int(bool(on))]), text, repeatable=True)[0]:
-                self.stats.queue_full += 1
-                if time.monotonic() >= deadline:
-                    raise self._fail(self._error(RobotTimeoutError, "the board's queue "
-                                                 "stayed full"))
-                time.sleep(SLICE_S)
+        while not self._request(command, bytes([int(bool(on))]), text, repeatable=True,
+                                generation=generation)[0]:
+            self.stats.queue_full += 1
+            if time.monotonic() >= deadline:
+                raise self._fail(self._error(RobotTimeoutError, "the board's queue "
+                                             "stayed full"))
+            time.sleep(SLICE_S)
 
-    def _get_counters(self, generation: int | None = None) -> tuple[int, int, int]:
+    def _get_counters(self, generation: int | None = None,
+                      deadline: float | None = None) -> tuple[int, int, int]:
         payload = self._request(DobotCommand.GET_COUNTERS, b"", "CMD_GET_COUNTERS",
-                                repeatable=True, generation=generation)
+                                repeatable=True, generation=generation, deadline=deadline)
         return tuple(int.from_bytes(payload[i:i + 4], "big", signed=True) for i in (0, 4, 8))
 
     def _check_counters(self, generation: int) -> None:
@@ -623,34 +718,70 @@ class DobotRobot(SerialArm):
                 RobotProtocolError, f"the board's step counters are {counters}, not "
                 f"{self._counters}: it reset or steps were queued twice; position lost"))
 
-    def _wait_counters(self, expected: tuple[int, ...], deadline: float,
-                       generation: int) -> None:
+    def _wait_counters(self, start: tuple[int, ...], expected: tuple[int, ...],
+                       deadline: float, generation: int) -> None:
+        """Until the counters reach ``expected``; they may only move from ``start`` towards it.
+
+        Every slice of a move turns each joint the same way, so counters off the way
+        from ``start`` to ``expected`` mean a slice ran twice or the board reset.
+        """
         while True:
             counters = self._get_counters(generation)
             if counters == expected:
                 return
+            if not _on_the_way(counters, start, expected):
+                raise self._fail(self._error(
+                    RobotProtocolError, f"the board's step counters {counters} left the way "
+                    f"from {start} to {expected}: a slice ran twice or the board reset; "
+                    "position lost"))
             if time.monotonic() >= deadline:
                 raise self._fail(self._error(
                     RobotTimeoutError, f"the move did not finish in time: counters at "
-                    f"{counters}, expected {expected} (is the arm halted?)"))
+                    f"{counters}, expected {expected} (a slice the board acknowledged and "
+                    "did not run, or is the arm halted?)"))
             time.sleep(SLICE_S)
 
-    def _adopt_counters(self) -> None:
+    def _check_held(self, expected: tuple[int, ...], generation: int) -> None:
+        """After a resent slice: the counters must stay at ``expected`` a few slices.
+
+        A slice whose reply was lost ran and was sent again, so it may be queued
+        twice; the counters then pass ``expected`` one slice early and go on.
+        """
+        time.sleep(AMBIGUOUS_CHECK_SLICES * SLICE_S)
+        counters = self._get_counters(generation)
+        if counters != expected:
+            raise self._fail(self._error(
+                RobotProtocolError, f"the board's step counters went on from {expected} to "
+                f"{counters}: a resent slice ran twice; position lost"))
+
+    def _adopt_counters(self, deadline: float) -> None:
         """After a stop: wait for the counters to settle and take them as the position.
 
         The slice that was running finishes (within 20 ms on the board); the counters
         count as settled once they stay put for :data:`STOP_SETTLE_SLICES` slices.
+        They must be where the driver left them or on the way of the move the stop
+        cut short: anything else is a reset, and a fault.
         """
-        deadline = time.monotonic() + self.timeout_s + 1.0
-        now, still = self._get_counters(), 0
-        while still < STOP_SETTLE_SLICES and time.monotonic() < deadline:
+        now, still = self._get_counters(deadline=deadline), 0
+        while still < STOP_SETTLE_SLICES:
+            if time.monotonic() + SLICE_S >= deadline:
+                raise self._fail(self._error(
+                    RobotTimeoutError, f"the counters did not settle within "
+                    f"{STOP_BUDGET_S:g} s of the stop (last {now}); position unknown"))
             time.sleep(SLICE_S)
-            last, now = now, self._get_counters()
+            last, now = now, self._get_counters(deadline=deadline)
             still = still + 1 if now == last else 0
-        if now != self._counters:                  # something ran: adopt where it got to
-            self._counters = now
-            self.logical = {name: count / spu for name, count, spu
-                            in zip(self.joint_names, now, self._spu, strict=True)}
+        flight, self._in_flight = self._in_flight, None
+        if now == self._counters:
+            return
+        if flight is None or not _on_the_way(now, *flight):
+            way = "" if flight is None else f" nor on the way from {flight[0]} to {flight[1]}"
+            raise self._fail(self._error(
+                RobotProtocolError, f"after the stop the board's step counters are {now}, "
+                f"not {self._counters}{way}: it reset; position lost"))
+        self._counters = now                       # something ran: adopt where it got to
+        self.logical = {name: count / spu for name, count, spu
+                        in zip(self.joint_names, now, self._spu, strict=True)}
 
     def _check_stop(self, generation: int) -> None:
         if self._stops != generation:
@@ -663,51 +794,81 @@ class DobotRobot(SerialArm):
 
     # --- bytes ----------------------------------------------------------------------------
     def _write(self, data: bytes, text: str | None = None) -> None:
-        import serial
-
+        """Write ``data`` whole (never interleaved with another thread's frame)."""
         if text is not None:
             self.last_command = text
         self.stats.requests += 1
-        try:
-            self._serial.write(data)
-            self._serial.flush()
-        except (serial.SerialException, OSError) as error:
-            raise self._fail(self._error(RobotLinkError, f"the serial link failed: {error}")
-                             ) from None
+        with self._tx:
+            try:
+                self._serial.write(data)
+            except _link_errors() as error:
+                raise self._fail(self._error(RobotLinkError, f"the serial link failed: "
+                                             f"{error}")) from None
 
-    def _read_exact(self, size: int, deadline: float) -> bytes:
-        """Up to ``size`` bytes, whatever came by ``deadline``."""
-        import serial
-
+    def _read_exact(self, size: int, deadline: float,
+                    abort: Callable[[], bool] | None = None) -> bytes:
+        """Up to ``size`` bytes, whatever came by ``deadline`` (or until ``abort()``)."""
         try:
-            return read_exactly(self._serial.read, size, deadline)
-        except (serial.SerialException, OSError) as error:
+            return read_exactly(self._serial.read, size, deadline, abort=abort)
+        except _link_errors() as error:
             raise self._fail(self._error(RobotLinkError, f"the serial link failed: "
                                          f"{error}")) from None
 
-    def _drain(self, quiet_s: float) -> None:
-        """Drop what the board sent unasked, reading until ``quiet_s`` of silence."""
-        import serial
+    def _drain(self, quiet_s: float, deadline: float | None = None) -> None:
+        """Drop what the board sent unasked, reading until ``quiet_s`` of silence.
 
+        The drain ends by :data:`DRAIN_LIMIT_S` (or ``deadline``) whatever comes: a
+        board that is still sending then babbles, which is a fault.
+        """
         try:
             self._serial.reset_input_buffer()
-            end = time.monotonic() + quiet_s
-            while time.monotonic() < end:
-                if self._serial.read(256):
-                    end = time.monotonic() + quiet_s
-        except (serial.SerialException, OSError) as error:
+            if quiet_s <= 0:
+                return
+            began = now = time.monotonic()
+            limit = now + DRAIN_LIMIT_S if deadline is None else min(now + DRAIN_LIMIT_S,
+                                                                     deadline)
+            quiet_until, dropped = now + quiet_s, 0
+            while now < quiet_until:
+                if now >= limit:
+                    if not dropped:
+                        return                     # out of time, and nothing came
+                    raise self._fail(self._error(
+                        RobotProtocolError, f"the board keeps sending unasked ({dropped} "
+                        f"bytes in {now - began:.2f} s): the line babbles"))
+                chunk = self._serial.read(256)
+                now = time.monotonic()
+                if chunk:                          # silence starts again after each byte
+                    dropped += len(chunk)
+                    quiet_until = now + quiet_s
+        except _link_errors() as error:
             raise self._fail(self._error(RobotLinkError, f"the serial link failed: {error}")
                              ) from None
 
-    def _resync(self) -> None:
+    def _resync(self, deadline: float | None = None) -> None:
         """20 x 0xFF: finish whatever partial frame the board holds; drop the rest."""
         self._write(RESYNC)
-        self._drain(quiet_s=2 * _READ_POLL_S)
+        self._drain(RESYNC_QUIET_S, deadline)
 
     def _emergency_stop_on_fault(self) -> None:
         if self._closed:
             return
         frame, _ = encode_frame(DobotCommand.EMERGENCY_STOP)
-        self._serial.write(RESYNC + frame)
-        self._serial.flush()
+        with self._tx:
+            self._serial.write(RESYNC + frame)
 
+
+def _on_the_way(counters: Sequence[int], start: Sequence[int], end: Sequence[int]) -> bool:
+    """Whether every counter lies between its ``start`` and ``end`` (both included)."""
+    return all(min(s, e) <= c <= max(s, e) for c, s, e in zip(counters, start, end, strict=True))
+
+
+def _link_errors() -> tuple[type[BaseException], ...]:
+    """What pyserial and the tty layer raise when the port fails or vanishes."""
+    import serial
+
+    errors: tuple[type[BaseException], ...] = (serial.SerialException, OSError)
+    try:
+        import termios
+    except ImportError:                          # not POSIX
+        return errors
+    return (*errors, termios.error)

@@ -108,6 +108,7 @@ from drivers.serial_robot import (
     FirmwareError,
     FirmwareHaltedError,
     FirmwareLimitError,
+    FirmwareRestartError,
     RobotError,
     RobotLimitError,
     RobotLinkError,
@@ -115,6 +116,8 @@ from drivers.serial_robot import (
     RobotStoppedError,
     RobotTimeoutError,
     SerialArm,
+    StepCountError,
+    UnexplainedReplyError,
     outside,
 )
 
@@ -139,6 +142,8 @@ _LINE_ERRORS = ("checksum mismatch", "line number is not last line number+1",
                 "no checksum with line number", "no line number with checksum")
 _RESEND_RE = re.compile(r"(?:resend:|rs)\s*n?\s*(\d+)", re.IGNORECASE)
 _M114_RE = re.compile(r"([XYZE]):\s*([-+]?\d+(?:\.\d*)?)")
+_COMMANDS_WITH_OUTPUT = ("M114", "M115")   # lines before their ok are their output
+STOP_ANSWER_S = 0.5             # how long stop() waits for M410's ok before M112
 
 
 # ----------------------------------------------------------------------------- replies
@@ -146,16 +151,24 @@ _M114_RE = re.compile(r"([XYZE]):\s*([-+]?\d+(?:\.\d*)?)")
 class ReplyKind(enum.Enum):
     """What a line from the board means to the host."""
 
-    OK = "ok"                     # the line was taken
+    OK = "ok"                     # a line was taken (``MarlinReply.line``: its N, ADVANCED_OK)
     RESEND = "resend"             # send line ``MarlinReply.line`` again (after the ok)
-    BUSY = "busy"                 # keepalive while a command waits
+    BUSY = "busy"                 # keepalive while a command runs (busy: processing)
+    PAUSED = "paused"             # busy: paused for user / input: waits for a person
     LINE_ERROR = "line_error"     # checksum or sequence error; a Resend follows
     LIMIT = "limit"               # a move refused at the soft endstops
-    HALTED = "halted"             # killed (M112 or a fault): no ok ever again
+    HALTED = "halted"             # killed (M112 or a fault) or stopped: no ok ever again
     ERROR = "error"               # any other Error:
     UNKNOWN_COMMAND = "unknown"   # the firmware does not know the command
     START = "start"               # the board (re)booted
-    INFO = "info"                 # anything else: command output, echo lines
+    POSITION = "position"         # M114's report: X:.. Y:.. Z:.. E:.. Count X:.. Y:.. Z:..
+    ECHO = "echo"                 # echo: (and //) lines: information, no answer
+    GARBAGE = "garbage"           # bytes no Marlin prints (control or non-ASCII): noise
+    INFO = "info"                 # anything else: command output (M115), or unexplained
+
+
+_ADVANCED_OK_RE = re.compile(r"ok(?:\s+N(-?\d+))?\s+P(\d+)\s+B(\d+)\s*$", re.IGNORECASE)
+_POSITION_RE = re.compile(r"X:\s*-?\d.*\sCount\s+X:\s*(-?\d+)")
 
 
 @dataclass(frozen=True)
@@ -168,27 +181,54 @@ class MarlinReply:
     text : str
         The line without its terminator, decoded as Latin-1 (any byte decodes).
     line : int or None
-        For ``RESEND``: the line number to send again (None when unreadable).
+        For ``RESEND``: the line number to send again (None when unreadable). For an
+        ADVANCED_OK ``OK`` (``ok N<line> P<planner> B<buffer>``): the line it answers,
+        None when that line had no number.
+    planner_free, buffer_free : int or None
+        ADVANCED_OK's ``P`` (planner blocks free) and ``B`` (command slots free); None
+        for a plain ``ok``.
     """
 
     kind: ReplyKind
     text: str
     line: int | None = None
+    planner_free: int | None = None
+    buffer_free: int | None = None
+
+    @property
+    def advanced(self) -> bool:
+        """Whether this is an ``ok`` in ADVANCED_OK's shape (it carries P and B)."""
+        return self.planner_free is not None
 
 
 def classify_reply(text: str) -> MarlinReply:
-    """Classify one line from a Marlin board (without its line terminator)."""
+    """Classify one line from a Marlin board (without its line terminator).
+
+    The words are Marlin 2.1's (``language.h``, ``queue.cpp``, ``gcode.cpp``): ``ok``
+    and ADVANCED_OK's ``ok N<n> P<p> B<b>``, ``Resend: <n>``, ``echo:busy: processing``
+    / ``paused for user`` / ``paused for input``, ``Error:<line error>Last Line: <n>``,
+    ``Error:Printer halted. kill() called!``, ``Printer stopped due to errors...``,
+    ``echo:Unknown command: "<cmd>"``, ``start``, M114's ``... Count X:<steps> ...``.
+    """
     line = text.strip()
     lower = line.lower()
+    if any(not " " <= c <= "~" for c in line.replace("\t", " ")):
+        return MarlinReply(ReplyKind.GARBAGE, line)
     if lower == "ok" or lower.startswith("ok "):
+        advanced = _ADVANCED_OK_RE.match(line)
+        if advanced:
+            number = advanced.group(1)
+            return MarlinReply(ReplyKind.OK, line, int(number) if number else None,
+                               int(advanced.group(2)), int(advanced.group(3)))
         return MarlinReply(ReplyKind.OK, line)
     if lower.startswith(("resend:", "rs ")):
         match = _RESEND_RE.match(lower)
         return MarlinReply(ReplyKind.RESEND, line, int(match.group(1)) if match else None)
     if lower.startswith(("echo:busy:", "busy:")):
-        return MarlinReply(ReplyKind.BUSY, line)
+        waits_for_person = "paused for" in lower
+        return MarlinReply(ReplyKind.PAUSED if waits_for_person else ReplyKind.BUSY, line)
     if lower.startswith("!!") or "kill() called" in lower or lower.startswith(
-            "error:printer halted"):
+            ("error:printer halted", "printer stopped due to errors")):
         return MarlinReply(ReplyKind.HALTED, line)
     if lower.startswith("error:"):
         message = lower[len("error:"):].strip()
@@ -201,6 +241,10 @@ def classify_reply(text: str) -> MarlinReply:
         return MarlinReply(ReplyKind.UNKNOWN_COMMAND, line)
     if lower == "start":
         return MarlinReply(ReplyKind.START, line)
+    if lower.startswith(("echo:", "//")):
+        return MarlinReply(ReplyKind.ECHO, line)
+    if _POSITION_RE.match(line):
+        return MarlinReply(ReplyKind.POSITION, line)
     return MarlinReply(ReplyKind.INFO, line)
 
 
@@ -338,6 +382,15 @@ class MarlinRobot(SerialArm):
         self._next_line = 0
         self._halted = False
         self._stop_requested = False
+        # Machine steps per Marlin unit, computed as the firmware computes them.
+        self._spu = {j.name: j.steps_per_unit * (math.pi / 180.0 if j.unit == "rad" else 1e-3)
+                     for j in rig.joints}
+        self._native: dict[str, float] = {}     # Marlin's native position (G92 leaves it)
+        self._counts: dict[str, int] = {}       # M114's Count at the last check
+        self._outstanding: deque[int | None] = deque()   # lines sent, not yet answered
+        self._advanced_ok: bool | None = None   # learnt from the first ok's shape
+        self._io = threading.Lock()             # held by whoever reads the port
+        self._stop_lock = threading.Lock()
         self._open(_READ_POLL_S)
 
     # --- the Robot protocol ---------------------------------------------------------------
@@ -373,11 +426,14 @@ class MarlinRobot(SerialArm):
         command = f"G1 {' '.join(words)} F{format_number(60.0 * length / duration_s, 3)}"
         for name, target in targets.items():
             self._check_fw_limit(name, target, command)
+        native = {n: self._native[n] + changes.get(n, 0.0) for n in self.joint_names}
         self._command(command)
+        self._command("M400", work_s=duration_s)
+        # Believe the move only once the board's step count says it happened.
+        self._verify_counts(native, command)
         for name, target in targets.items():
             self._fw[name] = target
             self.logical[name] = target / self._scale[name]
-        self._command("M400", work_s=duration_s)
 
     def rotate_tool(self, angle: float) -> None:
         """Turn the tool servo (``M280 P0``) to ``angle`` (rad, absolute), whole degrees."""
@@ -402,23 +458,66 @@ class MarlinRobot(SerialArm):
         time.sleep(self.servo_wait_s)
 
     def stop(self) -> None:
-        """Emergency stop: ``M112`` at once (safe from another thread during a move).
+        """Stop the arm: ``M410`` (quick stop: the planner's moves are dropped) at once,
+        and ``M112`` if the board does not answer it within :data:`STOP_ANSWER_S`.
 
-        The board is then halted until it is reset (reconnect); every later call
-        raises. Best effort: a port that is already gone is logged, not raised, so
-        that the error that made the caller stop is the one it sees.
+        Safe from another thread during a move (that move raises
+        :class:`~drivers.serial_robot.RobotStoppedError`), and from a second caller
+        while a stop is under way (it waits for that one). Returns within about
+        ``STOP_ANSWER_S`` whatever the port does; a port that is already gone is logged,
+        not raised, so that the error that made the caller stop is the one it sees. The
+        driver then refuses every call until a new one connects (after ``M112`` the
+        board is halted until it is reset).
         """
         if self._closed:
             return
-        self._stop_requested = True
-        self._halted = True
+        if not self._stop_lock.acquire(blocking=False):
+            if self._stop_lock.acquire(timeout=2 * STOP_ANSWER_S):   # let that stop finish
+                self._stop_lock.release()
+            return
         try:
-            self._write_raw(b"M112\n")
-        except Exception:
-            _log.warning("%s: M112 could not be sent", self.port, exc_info=True)
-        if self._fault is None:
-            self._fault = self._error(FirmwareHaltedError, "stopped by stop() (M112): the "
-                                      "board is halted until it is reset", command="M112")
+            self._stop_requested = True
+            answered = False
+            if not self._halted:
+                try:
+                    answered = self._quick_stop(time.monotonic() + STOP_ANSWER_S)
+                except Exception:
+                    _log.warning("%s: M410 failed", self.port, exc_info=True)
+            if not answered:
+                self._halted = True
+                try:
+                    self._write_raw(b"M112\n")
+                except Exception:
+                    _log.warning("%s: M112 could not be sent", self.port, exc_info=True)
+            if self._fault is None:
+                self._fault = (
+                    self._error(RobotStoppedError, "stopped by stop() (M410): the planned moves "
+                                "were dropped, the arm stands where it was", command="M410")
+                    if answered else
+                    self._error(FirmwareHaltedError, "stopped by stop() (M112): the board is "
+                                "halted until it is reset", command="M112"))
+        finally:
+            self._stop_lock.release()
+
+    def _quick_stop(self, deadline: float) -> bool:
+        """Send ``M410`` and wait until its ``ok`` (after those of the lines before it)."""
+        self._write_raw(b"M410\n", answer=None)
+        if not self._io.acquire(timeout=max(deadline - time.monotonic(), 0.0)):
+            return False                       # a reader that does not let go: no answer
+        try:
+            while time.monotonic() < deadline:
+                if not self._pending:
+                    self._pending.extend(self._read_some())
+                while self._pending:
+                    reply = self._pending.popleft()
+                    if reply.kind in (ReplyKind.HALTED, ReplyKind.START):
+                        return False
+                    if reply.kind is ReplyKind.OK and self._outstanding:
+                        if self._outstanding.popleft() is None:
+                            return True        # M410's own ok: the board took it
+            return False
+        finally:
+            self._io.release()
 
     def close(self) -> None:
         """Close the port (idempotent). Moves already finished; nothing is sent."""
@@ -459,6 +558,8 @@ class MarlinRobot(SerialArm):
         """The position the firmware reports (``M114``), rad or m per joint."""
         self._check_usable()
         for text in self._command("M114"):
+            if classify_reply(text).kind is not ReplyKind.POSITION:
+                continue
             report = text.split(" Count ")[0]
             values = dict(_M114_RE.findall(report))
             if all(self._axis[name] in values for name in self.joint_names):
@@ -483,6 +584,10 @@ class MarlinRobot(SerialArm):
         self._fw = {n: float(format_number(self._fw[n])) for n in self.joint_names}
         self.logical = {n: self._fw[n] / self._scale[n] for n in self.joint_names}
         self._command("G91")                    # every move is relative
+        # The step counts from here on are checked against what is commanded; Marlin's
+        # native position starts on the step grid (0 at boot), so steps / spu is exact.
+        self._counts = self._read_counts()
+        self._native = {n: self._counts[n] / self._spu[n] for n in self.joint_names}
 
     def _wait_for_boot(self) -> None:
         """Wait for ``start`` and the banner after it; give up on it after boot_timeout_s."""
@@ -504,20 +609,102 @@ class MarlinRobot(SerialArm):
                     last_line = time.monotonic()
                     self.banner.append(reply.text)
 
+    # --- step counts ----------------------------------------------------------------------
+    def _read_counts(self) -> dict[str, int]:
+        """M114's ``Count`` (machine steps) per joint."""
+        for text in self._command("M114"):
+            reply = classify_reply(text)
+            if reply.kind is ReplyKind.POSITION:
+                counts = dict(_M114_RE.findall(text.split(" Count ", 1)[1]))
+                if all(self._axis[n] in counts for n in self.joint_names):
+                    return {n: int(float(counts[self._axis[n]])) for n in self.joint_names}
+        raise self._fail(self._error(
+            UnexplainedReplyError, "M114 was answered without its position report: the "
+            "replies are out of step with the lines (an unexplained 'ok' came earlier)"))
+
+    def _verify_counts(self, native: dict[str, float], command: str) -> None:
+        """After ``M400``: Count must have changed by exactly the steps commanded.
+
+        Marlin plans ``round(native x spu)`` minus the steps already planned; on a
+        board with 32-bit floats a product within 1e-3 of a half step may round the
+        other way, so one step either way is allowed there, and only there.
+        """
+        counts = self._read_counts()
+        wrong = []
+        for name in self.joint_names:
+            exact = native[name] * self._spu[name]
+            expected = round(exact)
+            ambiguous = abs(abs(exact - math.floor(exact)) - 0.5) < 1e-3
+            if counts[name] != expected and not (ambiguous and abs(counts[name] - expected) <= 1):
+                wrong.append(f"{name} {counts[name] - self._counts[name]:+d} steps, "
+                             f"{expected - self._counts[name]:+d} commanded")
+        if wrong:
+            raise self._fail(self._error(
+                StepCountError, f"the board's step count (M114 Count) after {command!r} "
+                f"disagrees: {'; '.join(wrong)}: the move did not happen as sent",
+                command="M114"))
+        self._counts = counts
+        self._native = dict(native)
+
     # --- lines ----------------------------------------------------------------------------
     def _command(self, text: str, work_s: float = 0.0) -> list[str]:
         """Send one numbered line and wait for its ``ok``; returns the lines before it."""
         self._check_usable()
+        if self._stop_requested:
+            raise self._error(RobotStoppedError, "cut short by stop(): not sent", command=text)
         number = self._next_line
         self._next_line += 1
         return self._exchange(number, text, work_s)
 
     def _exchange(self, number: int, text: str, work_s: float = 0.0) -> list[str]:
+        with self._io:
+            return self._exchange_locked(number, text, work_s)
+
+    def _unexplained(self, message: str) -> RobotError:
+        return self._fail(self._error(UnexplainedReplyError, message))
+
+    def _check_ok(self, reply: MarlinReply, number: int) -> None:
+        """An ``ok`` must answer the outstanding line: ADVANCED_OK's N says which."""
+        if self._advanced_ok is None:          # the first ok: M110's, on a fresh board
+            self._advanced_ok = reply.advanced
+        if reply.advanced != self._advanced_ok:
+            raise self._unexplained(f"unexplained reply {reply.text!r}: this board's ok has "
+                                    f"{'the' if self._advanced_ok else 'not the'} "
+                                    "ADVANCED_OK shape 'ok N<line> P<planner> B<buffer>'")
+        if reply.advanced and reply.line != number:
+            raise self._unexplained(f"unexplained reply {reply.text!r}: it answers line "
+                                    f"{reply.line}, while line {number} is outstanding")
+
+    def _drain(self) -> None:
+        """Before a line goes out: whatever came unasked must be harmless (echo, busy)."""
+        try:
+            waiting = self._serial.in_waiting
+        except (OSError, ValueError):
+            waiting = 0
+        if waiting:
+            self._pending.extend(self._read_some())
+        while self._pending:
+            reply = self._pending.popleft()
+            if reply.kind in (ReplyKind.ECHO, ReplyKind.BUSY):
+                continue
+            if reply.kind is ReplyKind.START:
+                raise self._fail(self._error(FirmwareRestartError, "the board restarted (it "
+                                             "printed 'start'): its position is lost"))
+            if reply.kind is ReplyKind.HALTED:
+                self._halted = True
+                raise self._fail(self._error(FirmwareHaltedError,
+                                             f"the board halted: {reply.text}"))
+            raise self._unexplained(f"unexplained reply {reply.text!r} with no line "
+                                    "outstanding (a stray 'ok', or noise)")
+
+    def _exchange_locked(self, number: int, text: str, work_s: float) -> list[str]:
         self.last_command = text
+        self._drain()
         wire = numbered_line(number, text)
         allowance = self.timeout_s + 2.0 * work_s
-        self._write_line(wire)
+        self._write_line(wire, number)
         deadline = time.monotonic() + allowance
+        wants_output = text.split()[0] in _COMMANDS_WITH_OUTPUT
         info: list[str] = []
         problem: MarlinReply | None = None
         resend_from: int | None = None
@@ -527,7 +714,13 @@ class MarlinRobot(SerialArm):
             kind = reply.kind
             if kind is ReplyKind.OK:
                 if resend_from is None:
+                    self._check_ok(reply, number)
+                    if self._outstanding:
+                        self._outstanding.popleft()
                     break
+                if reply.advanced:             # Marlin's ok after Resend is always bare
+                    raise self._unexplained(f"unexplained reply {reply.text!r} where the "
+                                            f"bare ok after 'Resend: {resend_from}' belongs")
                 if resend_from != number:
                     raise self._fail(self._error(
                         RobotProtocolError, f"the board asked for line {resend_from} while "
@@ -538,7 +731,7 @@ class MarlinRobot(SerialArm):
                         RobotProtocolError, f"line {number} was refused {resends} times"))
                 resend_from = None
                 self.stats.resends += 1
-                self._write_line(wire)
+                self._write_line(wire, None)   # the same line again: still one outstanding
                 deadline = time.monotonic() + allowance
             elif kind is ReplyKind.RESEND:
                 if reply.line is None:
@@ -547,7 +740,12 @@ class MarlinRobot(SerialArm):
                 resend_from = reply.line
             elif kind is ReplyKind.BUSY:
                 self.stats.busy += 1
+            elif kind is ReplyKind.PAUSED:
+                raise self._fail(self._error(FirmwareError, f"the board waits for a person "
+                                             f"({reply.text!r}); this driver never asks that"))
             elif kind is ReplyKind.LINE_ERROR:
+                _log.debug("%s: %s", self.port, reply.text)
+            elif kind is ReplyKind.ECHO:
                 _log.debug("%s: %s", self.port, reply.text)
             elif kind is ReplyKind.HALTED:
                 self._halted = True
@@ -557,12 +755,17 @@ class MarlinRobot(SerialArm):
                 raise self._fail(self._error(FirmwareHaltedError,
                                              f"the board halted: {reply.text}"))
             elif kind is ReplyKind.START:
-                raise self._fail(self._error(RobotProtocolError, "the board reset (it printed "
-                                             "'start'): its position is lost"))
+                raise self._fail(self._error(FirmwareRestartError, "the board restarted (it "
+                                             "printed 'start'): its position is lost"))
             elif kind in (ReplyKind.LIMIT, ReplyKind.ERROR, ReplyKind.UNKNOWN_COMMAND):
                 problem = problem or reply
-            else:
+            elif kind is ReplyKind.GARBAGE:
+                raise self._unexplained(f"unexplained reply {reply.text!r}: line noise")
+            elif wants_output:
                 info.append(reply.text)
+            else:
+                raise self._unexplained(f"unexplained reply {reply.text!r}: {text} prints "
+                                        "nothing")
         if problem is None:
             return info
         if problem.kind is ReplyKind.LIMIT:
@@ -572,6 +775,8 @@ class MarlinRobot(SerialArm):
 
     def _next_reply(self, deadline: float, allowance: float) -> MarlinReply:
         while not self._pending:
+            if self._stop_requested:           # stop() takes over the port and the arm
+                raise self._error(RobotStoppedError, "cut short by stop() (M410)")
             if time.monotonic() >= deadline:
                 raise self._fail(self._error(RobotTimeoutError,
                                              f"no answer within {allowance:.1f} s"))
@@ -592,18 +797,22 @@ class MarlinRobot(SerialArm):
         self.stats.replies += len(replies)
         return replies
 
-    def _write_line(self, wire: bytes) -> None:
+    def _write_line(self, wire: bytes, number: int | None) -> None:
         self.stats.lines_sent += 1
         try:
-            self._write_raw(wire)
+            self._write_raw(wire, answer=number)
         except RobotError as error:
             raise self._fail(error) from None
 
-    def _write_raw(self, data: bytes) -> None:
+    def _write_raw(self, data: bytes, answer: int | None | bool = False) -> None:
+        """Write ``data``; ``answer`` (a line number, None for an unnumbered line) is
+        counted as outstanding in the same breath, False for nothing to count."""
         import serial
 
         try:
             with self._write_lock:
+                if answer is not False:
+                    self._outstanding.append(answer)
                 self._serial.write(data)
                 self._serial.flush()
         except (serial.SerialException, OSError) as error:

@@ -32,7 +32,8 @@ if TYPE_CHECKING:
 __all__ = [
     "FirmwareError", "FirmwareHaltedError", "FirmwareLimitError", "RobotError",
     "RobotFaultedError", "RobotLimitError", "RobotLinkError", "RobotProtocolError",
-    "RobotStoppedError", "RobotTimeoutError", "SerialArm",
+    "RobotStoppedError", "RobotTimeoutError", "SerialArm", "StepCountError",
+    "UnexplainedReplyError", "FirmwareRestartError",
 ]
 
 _log = logging.getLogger(__name__)
@@ -74,6 +75,18 @@ class RobotLinkError(RobotError):
 
 class RobotProtocolError(RobotError):
     """A reply made no sense: garbled, out of sequence, or from a board that reset."""
+
+
+class UnexplainedReplyError(RobotProtocolError):
+    """A reply that no line sent explains: a stray ``ok``, one for another line, noise."""
+
+
+class FirmwareRestartError(RobotProtocolError):
+    """The board restarted mid-session (its boot banner came): its position is lost."""
+
+
+class StepCountError(RobotProtocolError):
+    """The board's step counters did not change by the steps commanded: a move was lost."""
 
 
 class FirmwareError(RobotError):

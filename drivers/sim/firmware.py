@@ -150,6 +150,10 @@ id  command                      request   payload                            re
   field of 3 is refused silently, as in the firmware.
 - The RAMPS port of open-dobot (``CMD_BOARD_VERSION`` = 1, period coefficient
   20000) is not emulated.
+- Faults on request (:meth:`FakeOpenDobot.inject`): garbage before a reply, a
+  babbling or silent line, a lost reply, a reply to an earlier request, a slice
+  acknowledged and dropped, a reset; :attr:`FakeOpenDobot.received` records the
+  frames the board took.
 """
 
 from __future__ import annotations
@@ -161,6 +165,7 @@ import logging
 import math
 import os
 import queue
+import random
 import re
 import select
 import struct
@@ -436,8 +441,8 @@ class _PtyFirmware:
             if self._board is not None:
                 self._board.shutdown()
 
-    def _boot(self) -> None:
-        if self._board is not None and not self.reset_on_connect:
+    def _boot(self, force: bool = False) -> None:
+        if self._board is not None and not (self.reset_on_connect or force):
             return
         if self._board is not None:
             self._board.shutdown()
@@ -524,6 +529,10 @@ _LINE_NUMBER_RE = re.compile(r"N\s*([-+]?\d*)", re.IGNORECASE)
 _WORD_RE = re.compile(r"([A-Za-z])[ \t]*([-+]?(?:\d+(?:\.\d*)?|\.\d+))?")
 _CODE_RE = re.compile(r"([GMTgmt])\s*(\d+)(?![\d.])")
 _EMERGENCY_RE = re.compile(r"(?:N\s*\d*\s*)?M112(?![\d.])", re.IGNORECASE)
+_QUICK_STOP_RE = re.compile(r"(?:N\s*\d*\s*)?M410(?![\d.])", re.IGNORECASE)
+_MOVE_RE = re.compile(r"(?:N\s*[-+]?\d*\s*)?G0*[01](?![\d.])", re.IGNORECASE)
+_BUFSIZE = 4                    # Marlin's command queue (ADVANCED_OK's B)
+MARLIN_FAULTS = ("stray_ok", "lost_ok", "dropped_move", "restart", "garbage", "silent")
 _LEADING_INT_RE = re.compile(r"\s*([-+]?\d+)")
 
 _ERR_LINE_NO = "Line Number is not Last Line Number+1, Last Line: "
@@ -575,9 +584,15 @@ class _MarlinBoard(_Board):
         self._absolute = True
         self._feedrate = DEFAULT_FEEDRATE
         self._max_feedrate = [a.max_feedrate for a in self._axes]
-        self._position = [a.start for a in self._axes]
+        self._position = [a.start for a in self._axes]     # logical (what M114 reports)
         self._planned_steps = [round(a.start * a.steps_per_unit) for a in self._axes]
-        self._counts = list(self._planned_steps)
+        # Native position: boots on the step grid, as Marlin's does (0 there); G92 only
+        # shifts the logical position against it (workspace offset), as Marlin's does.
+        self._native = [s / a.steps_per_unit
+                        for s, a in zip(self._planned_steps, self._axes, strict=True)]
+        self._counts = list(self._planned_steps)        # steps done by the arm
+        self._running: _Block | None = None             # the block the planner waits out
+        self._quick_stopped = False                     # M410 cut the running block
         self._servo_deg = [0, SERVO_MAX_DEG]  # tool, gripper: as last commanded
         self._handlers: dict[str, Callable[[str, dict[str, float | None]], None]] = {
             "G0": self._g1_move, "G1": self._g1_move, "G4": self._g4_dwell,
@@ -586,6 +601,7 @@ class _MarlinBoard(_Board):
             "M110": self._m110_line_number, "M112": self._m112_kill, "M113": self._m113_keepalive,
             "M114": self._m114_position, "M115": self._m115_info, "M203": self._m203_feedrate,
             "M280": self._m280_servo, "M400": self._m400_finish_moves,
+            "M410": self._m410_quick_stop,
         }
         self._threads = [
             threading.Thread(target=self._run_commands, name="marlin-commands", daemon=True),
@@ -616,10 +632,16 @@ class _MarlinBoard(_Board):
                 self._in_comment = False
                 if not line:
                     continue
+                self._fw.received.append(line)
                 if _EMERGENCY_RE.match(line):
                     self._kill()
-                else:
-                    self._lines.put(line)
+                    continue
+                if _MOVE_RE.match(line) and self._fw._take_fault("restart"):
+                    self._fw._reboot()           # this board is gone; the rest is lost
+                    return
+                if _QUICK_STOP_RE.match(line):
+                    self._quick_stop()           # at once; the line is still run for its ok
+                self._lines.put(line)
             elif self._in_comment:
                 continue
             elif byte == 0x3B:                    # ';' starts a comment
@@ -649,8 +671,22 @@ class _MarlinBoard(_Board):
     def _say(self, line: str) -> None:
         self._fw._send(line.encode("latin-1", "replace") + b"\n")
 
-    def _ok(self) -> None:
-        self._say("ok")
+    def _ok(self, line: str | None = None) -> None:
+        """``ok`` for ``line``: with ADVANCED_OK, ``ok N<n> P<planner> B<buffer>``.
+
+        ``N`` (the line's own number, as sent) only for a numbered line; P the planner
+        blocks free, B the command queue slots free. The ok after a resend request is
+        always a bare ``ok``, as Marlin's is.
+        """
+        if not (self._fw.advanced_ok and line is not None):
+            self._say("ok")
+            return
+        number = _LINE_NUMBER_RE.match(line) if line[:1] in "Nn" else None
+        with self._cv:
+            planner_free = BLOCK_BUFFER_SIZE - 1 - len(self._blocks)
+        buffer_free = max(_BUFSIZE - 1 - self._lines.qsize(), 0)
+        prefix = f"ok N{number.group(1)}" if number else "ok"
+        self._say(f"{prefix} P{planner_free} B{buffer_free}")
 
     def _line_error(self, message: str) -> None:
         """Marlin's gcode_line_error: the error, a resend request, and ``ok``."""
@@ -672,6 +708,26 @@ class _MarlinBoard(_Board):
             except Exception:
                 _log.exception("arm.halt() failed")
         self._say(KILLED_MESSAGE)
+
+    def _quick_stop(self) -> None:
+        """M410: drop every planned block, the running one too; the position becomes
+        what the steppers did (Marlin's quickstop_stepper)."""
+        with self._cv:
+            self._blocks.clear()
+            if self._running is not None:         # the planner syncs once that block ends
+                self._quick_stopped = True
+                self._abort.set()                 # cut the running block's wait short
+            else:
+                self._sync_to_steppers()
+            self._cv.notify_all()
+
+    def _sync_to_steppers(self) -> None:
+        """Planned steps and native position become the steps done (under ``_cv``)."""
+        self._planned_steps = list(self._counts)
+        for i, axis in enumerate(self._axes):
+            native = self._counts[i] / axis.steps_per_unit
+            self._position[i] += native - self._native[i]
+            self._native[i] = native
 
     # --- waiting --------------------------------------------------------------------------
     def _wait(self, done: Callable[[], bool]) -> bool:
@@ -696,7 +752,7 @@ class _MarlinBoard(_Board):
             next_busy += interval
 
     def _planner_empty(self) -> bool:
-        return not self._blocks
+        return not self._blocks and self._running is None
 
     def _queue_block(self, block: _Block) -> bool:
         """Add a block once the buffer has room (Marlin holds BLOCK_BUFFER_SIZE - 1)."""
@@ -734,16 +790,27 @@ class _MarlinBoard(_Board):
             handler = self._handlers.get(code)
         if handler is None:
             self._say(f'echo:Unknown command: "{_printable(command)}"')
-            self._ok()
+            self._ok(line)
             return
         params: dict[str, float | None] = {}
         for word in _WORD_RE.finditer(command, match.end()):
             letter = word.group(1).upper()
             if letter not in params:
                 params[letter] = float(word.group(2)) if word.group(2) else None
-        handler(command, params)
-        if not (self._killed or self._stop.is_set()):
-            self._ok()
+        fault = (self._fw._take_fault(*(f for f in MARLIN_FAULTS if f != "restart"))
+                 if code in ("G0", "G1") else None)
+        if fault == "silent":
+            self._fw._silent = True               # from here on nothing reaches the host
+        if fault == "stray_ok":                   # a reply to an earlier line, or noise
+            self._say(f"ok N{self._last_line - 1} P{BLOCK_BUFFER_SIZE - 1} B{_BUFSIZE - 1}"
+                      if self._fw.advanced_ok else "ok")
+        if fault == "garbage":
+            noise = self._fw._random.randbytes(24)
+            self._fw._send(bytes(b | 0x80 for b in noise) + b"\n")   # no line ends inside
+        if fault != "dropped_move":               # dropped: acknowledged, never planned
+            handler(command, params)
+        if not (self._killed or self._stop.is_set()) and fault != "lost_ok":
+            self._ok(line)
 
     def _strip_line_number(self, line: str) -> str | None:
         """The command of a line after Marlin's line-number and checksum checks.
@@ -796,10 +863,18 @@ class _MarlinBoard(_Board):
             if not axis.lo - tolerance <= target[i] <= axis.hi + tolerance:
                 self._say(f"Error:Move out of range: {axis.letter} {target[i]:.2f}")
                 return
-        target_steps = [round(t * a.steps_per_unit)
-                        for t, a in zip(target, self._axes, strict=True)]
+        # Steps are planned in native space: the logical target less the G92 shift.
+        # Relative words add to it as they add to the logical position, bit for bit.
+        native = list(self._native)
+        for i, axis in enumerate(self._axes):
+            value = params.get(axis.letter)
+            if value is not None:
+                native[i] += (value - self._position[i]) if self._absolute else value
+        target_steps = [round(n * a.steps_per_unit)
+                        for n, a in zip(native, self._axes, strict=True)]
         steps = tuple(t - p for t, p in zip(target_steps, self._planned_steps, strict=True))
         self._position = target
+        self._native = native
         self._planned_steps = target_steps
         if any(steps):
             self._queue_block(_Block(steps, self._block_duration(steps)))
@@ -830,14 +905,11 @@ class _MarlinBoard(_Board):
     def _g92_set_position(self, command: str, params: dict[str, float | None]) -> None:
         if not self._wait(self._planner_empty):
             return
-        with self._cv:
+        with self._cv:                 # a workspace offset: native position and Count stay
             for i, axis in enumerate(self._axes):
                 value = params.get(axis.letter)
-                if value is None:
-                    continue
-                self._position[i] = value
-                self._planned_steps[i] = round(value * axis.steps_per_unit)
-                self._counts[i] = self._planned_steps[i]
+                if value is not None:
+                    self._position[i] = value
 
     def _m84_disable(self, command: str, params: dict[str, float | None]) -> None:
         """M18/M84: disable motors (a no-op here) once moves are done; S sets the timeout."""
@@ -859,8 +931,10 @@ class _MarlinBoard(_Board):
             self._keepalive_s = float(min(max(int(params["S"]), 0), 60))
 
     def _m114_position(self, command: str, params: dict[str, float | None]) -> None:
+        # Marlin 2.1 reports the planner's step position (what is planned, in machine
+        # steps): after M400 that is what the steppers did.
         with self._cv:
-            counts = list(self._counts)
+            counts = list(self._planned_steps)
         position = " ".join(f"{a.letter}:{p + 0.0:.2f}"
                             for a, p in zip(self._axes, self._position, strict=True))
         count = " ".join(f"{a.letter}:{c}" for a, c in zip(self._axes, counts, strict=True))
@@ -911,6 +985,9 @@ class _MarlinBoard(_Board):
     def _m400_finish_moves(self, command: str, params: dict[str, float | None]) -> None:
         self._wait(self._planner_empty)
 
+    def _m410_quick_stop(self, command: str, params: dict[str, float | None]) -> None:
+        self._quick_stop()           # the emergency parser did it already; again is harmless
+
     # --- planner thread -------------------------------------------------------------------
     def _run_planner(self) -> None:
         joints = [a.joint for a in self._axes]
@@ -922,22 +999,36 @@ class _MarlinBoard(_Board):
                     return
                 block = self._blocks[0]
                 last = len(self._blocks) == 1      # the arm comes to rest after the last block
-            if not self._pacer.wait(block.duration_s):
-                continue                           # killed or stopped: the block is gone
-            try:
-                self._arm.move_steps(dict(zip(joints, block.steps, strict=True)), block.duration_s,
-                                     settle=last)
-            except SimHaltedError:
-                if not self._killed:
-                    self._kill(halt_arm=False)
-                continue
-            except Exception:
-                _log.exception("arm.move_steps failed on %s", block)
+                self._running = block
+            ran = self._pacer.wait(block.duration_s) and not self._quick_stopped
+            if ran:
+                self._run_block(joints, block, last)
             with self._cv:
-                self._counts = [c + s for c, s in zip(self._counts, block.steps, strict=True)]
-                if self._blocks and self._blocks[0] is block:
-                    self._blocks.popleft()
+                self._running = None
+                if self._quick_stopped:            # M410: the block is gone, the board goes on
+                    self._quick_stopped = False
+                    self._sync_to_steppers()
+                    if not (self._killed or self._stop.is_set()):
+                        self._abort.clear()
+                        self._pacer = _Pacer(self._fw.time_scale, self._abort)
                 self._cv.notify_all()
+
+    def _run_block(self, joints: list[str], block: _Block, last: bool) -> None:
+        """One block on the arm, then the step counts."""
+        try:
+            self._arm.move_steps(dict(zip(joints, block.steps, strict=True)), block.duration_s,
+                                 settle=last)
+        except SimHaltedError:
+            if not self._killed:
+                self._kill(halt_arm=False)
+            return
+        except Exception:
+            _log.exception("arm.move_steps failed on %s", block)
+        with self._cv:
+            self._counts = [c + s for c, s in zip(self._counts, block.steps, strict=True)]
+            if self._blocks and self._blocks[0] is block:
+                self._blocks.popleft()
+            self._cv.notify_all()
 
 
 class FakeMarlin(_PtyFirmware):
@@ -968,11 +1059,53 @@ class FakeMarlin(_PtyFirmware):
     version = "Marlin 2.1.2.1 (pointgrasp simulated RAMPS 1.4)"
 
     def __init__(self, arm: SimArm, *, time_scale: float = 1.0, boot_delay_s: float = 0.2,
-                 reset_on_connect: bool = True, keepalive_s: float = 2.0):
+                 reset_on_connect: bool = True, keepalive_s: float = 2.0,
+                 advanced_ok: bool = False, seed: int = 0):
         self.axes = _marlin_axes(arm)
         self.keepalive_s = float(keepalive_s)
+        self.advanced_ok = bool(advanced_ok)
+        self.received: list[str] = []          # every line the board got, M112/M410 too
+        self._faults: list[str] = []
+        self._fault_lock = threading.Lock()
+        self._silent = False
+        self._random = random.Random(seed)
         super().__init__(arm, time_scale=time_scale, boot_delay_s=boot_delay_s,
                          reset_on_connect=reset_on_connect, name="marlin")
+
+    def inject(self, fault: str) -> None:
+        """Arm a one-shot fault; it strikes at the next ``G0``/``G1`` line the board gets.
+
+        Parameters
+        ----------
+        fault : str
+            ``"stray_ok"``: an extra ``ok`` before the move's own (a reply to the line
+            before it, ``ok N<n-1> P.. B..``, with ADVANCED_OK); ``"lost_ok"``: the move
+            runs but its ``ok`` never comes; ``"dropped_move"``: ``ok`` but the move is
+            never planned; ``"restart"``: the board reboots (banner, lost position) instead
+            of taking the line; ``"garbage"``: a line of seeded noise bytes before the
+            ``ok``; ``"silent"``: the board sends nothing from then on.
+        """
+        if fault not in MARLIN_FAULTS:
+            raise ValueError(f"unknown fault {fault!r}: one of {', '.join(MARLIN_FAULTS)}")
+        with self._fault_lock:
+            self._faults.append(fault)
+
+    def _take_fault(self, *kinds: str) -> str | None:
+        """The first armed fault among ``kinds``, disarmed; None when none is armed."""
+        with self._fault_lock:
+            for fault in self._faults:
+                if fault in kinds:
+                    self._faults.remove(fault)
+                    return fault
+        return None
+
+    def _send(self, data: bytes) -> None:
+        if not self._silent:
+            super()._send(data)
+
+    def _reboot(self) -> None:
+        """A restart while a host is connected (a brown-out, a watchdog): boot again."""
+        self._boot(force=True)
 
     def _make_board(self) -> _Board:
         return _MarlinBoard(self, self.keepalive_s)
@@ -1046,11 +1179,19 @@ class _DobotBoard(_Board):
         self._queue: deque[_Slice | _Switch] = deque()
         self._pacer = _Pacer(firmware.time_scale, self._stop)
         self._rx = bytearray()
-        self._counters = [round(firmware.arm.joint(j).start * firmware.arm.joint(j).steps_per_unit)
-                          for j in self._joints]
+        self._start_counters = [
+            round(firmware.arm.joint(j).start * firmware.arm.joint(j).steps_per_unit)
+            for j in self._joints]
+        self._counters = list(self._start_counters)
         self._applied_gripper: int | None = None
         self._applied_tool: int | None = None
         self.switches = {"laser": False, "pump": False, "valve": False}
+        # Fault injection (FakeOpenDobot.inject): what a reset wipes, and the last answer.
+        self._epoch = 0                          # resets so far: a slice of an older one is cut
+        self._rx_epoch = 0
+        self._deaf_until = 0.0                   # monotonic time a reset's boot ends
+        self._command: int | None = None         # the command being answered (serial thread)
+        self._last_answer: bytes | None = None
         self._handlers: dict[int, Callable[[bytes, int], None]] = {
             OpenDobotCommand.READY: self._ready,
             OpenDobotCommand.STEPS: self._steps,
@@ -1078,7 +1219,28 @@ class _DobotBoard(_Board):
         if self._thread.is_alive():
             self._thread.join(_JOIN_S)
 
+    def reset(self, boot_s: float) -> None:
+        """Reset as at power-up, without the host reopening the port (a brown-out).
+
+        The queue, the switches and the servo set-points are forgotten, the counters
+        go back to the start pose, a slice waiting out its window is cut, and bytes
+        that arrive in the next ``boot_s`` are lost.
+        """
+        with self._cv:
+            self._epoch += 1
+            self._queue.clear()
+            self._counters = list(self._start_counters)
+            self._applied_gripper = self._applied_tool = None
+            self.switches = dict.fromkeys(self.switches, False)
+            self._last_answer = None
+            self._deaf_until = time.monotonic() + boot_s
+
     def feed(self, data: bytes) -> None:
+        if self._rx_epoch != self._epoch:            # a reset lost the partial frame
+            self._rx.clear()
+            self._rx_epoch = self._epoch
+        if time.monotonic() < self._deaf_until:
+            return                                   # booting after a reset: bytes are lost
         for byte in data:
             self._rx.append(byte)
             command = self._rx[0]
@@ -1095,13 +1257,29 @@ class _DobotBoard(_Board):
             request_crc = crc16_ccitt(body)
             if request_crc != int.from_bytes(frame[-2:], "big"):
                 continue                             # bad CRC: silently dropped
+            self._fw._record(OpenDobotCommand(command))
+            self._command = command
             self._handlers[command](body, request_crc)
 
     # --- replies --------------------------------------------------------------------------
     def _reply(self, payload: bytes, request_crc: int) -> None:
         """Payload and the CRC continued from the request's over it."""
         crc = crc16_ccitt(payload, request_crc)
-        self._fw._send(payload + crc.to_bytes(2, "big"))
+        self._answer(payload + crc.to_bytes(2, "big"))
+
+    def _answer(self, data: bytes) -> None:
+        """Send the answer to the current request, spoilt as the injected faults say."""
+        fw = self._fw
+        previous, self._last_answer = self._last_answer, data
+        if fw._fault_active("silent") or fw._take_fault("lose_reply", self._command):
+            return
+        if fw._take_fault("stale_reply", self._command):
+            if previous is None:
+                return
+            data = previous                          # the answer to an earlier request
+        if fw._take_fault("garbage", self._command) or fw._fault_active("babble"):
+            data = fw._garbage(5) + data
+        fw._send(data)
 
     def _enqueue(self, entry: _Slice | _Switch) -> bool:
         with self._cv:
@@ -1122,7 +1300,10 @@ class _DobotBoard(_Board):
             for i, sign in enumerate(_COUNTER_SIGNS))
         gripper = int.from_bytes(body[14:16], "little")
         tool = int.from_bytes(body[16:18], "little")
-        accepted = self._enqueue(_Slice(steps, gripper, tool))
+        if self._fw._take_fault("drop_slice", OpenDobotCommand.STEPS):
+            accepted = True                          # acknowledged, never queued
+        else:
+            accepted = self._enqueue(_Slice(steps, gripper, tool))
         self._reply(bytes([1 if accepted else 0]), request_crc)
 
     def _get_accels(self, body: bytes, request_crc: int) -> None:
@@ -1133,18 +1314,18 @@ class _DobotBoard(_Board):
             return                                   # illegal joint: refused silently
         with self._cv:
             self._queue.clear()
-        self._fw._send(request_crc.to_bytes(2, "big"))
+        self._answer(request_crc.to_bytes(2, "big"))
 
     def _emergency_stop(self, body: bytes, request_crc: int) -> None:
         with self._cv:
             self._queue.clear()
-        self._fw._send(request_crc.to_bytes(2, "big"))
+        self._answer(request_crc.to_bytes(2, "big"))
 
     def _set_counters(self, body: bytes, request_crc: int) -> None:
         with self._cv:
             self._counters = [int.from_bytes(body[1 + 4 * i:5 + 4 * i], "big", signed=True)
                               for i in range(3)]
-        self._fw._send(request_crc.to_bytes(2, "big"))
+        self._answer(request_crc.to_bytes(2, "big"))
 
     def _get_counters(self, body: bytes, request_crc: int) -> None:
         with self._cv:
@@ -1170,6 +1351,7 @@ class _DobotBoard(_Board):
                 if self._stop.is_set():
                     return
                 # One 50 Hz window: a slice, or switches, and the switches right after it.
+                epoch = self._epoch
                 entry = self._queue.popleft()
                 switches = [entry] if isinstance(entry, _Switch) else []
                 while self._queue and isinstance(self._queue[0], _Switch):
@@ -1178,7 +1360,7 @@ class _DobotBoard(_Board):
                     self.switches[switch.name] = switch.on
             if not self._pacer.wait(SLICE_S):
                 return
-            if isinstance(entry, _Slice):
+            if isinstance(entry, _Slice) and epoch == self._epoch:   # not cut by a reset
                 self._run_slice(entry)
 
     def _run_slice(self, piece: _Slice) -> None:
@@ -1234,17 +1416,144 @@ class FakeOpenDobot(_PtyFirmware):
         Wall-clock time from a host opening the port to the board answering.
     reset_on_connect : bool
         Reboot on every connection (the Arduino's auto-reset), or only on the first.
+    seed : int
+        Seed of the garbage and babble bytes.
+
+    Notes
+    -----
+    Faults on request, for testing a host against a misbehaving board:
+    :meth:`inject` ``(fault, count=1, command=None)``. One-shot faults spoil the
+    next ``count`` answers (to ``command`` only, when given); the board runs
+    every request as usual unless the fault says otherwise:
+
+    ``"garbage"``      5 bytes of line noise come before the answer.
+    ``"lose_reply"``   the answer is not sent.
+    ``"stale_reply"``  the board's previous answer (to an earlier request) is sent
+                       instead of this one (nothing, before its first answer).
+    ``"drop_slice"``   a ``CMD_STEPS`` is acknowledged as queued (1) and dropped.
+
+    Lasting faults, until :meth:`clear_faults`:
+
+    ``"babble"``       bytes without end, about as fast as 115200 baud carries
+                       them, and noise before every answer.
+    ``"silent"``       nothing is sent (a dead transmit line); requests still run.
+
+    And at once: ``"reset"`` resets the board as at power-up without the host
+    reopening the port (:meth:`_DobotBoard.reset`: queue, switches and servos
+    forgotten, counters back at the start pose, ``boot_delay_s`` deaf).
+
+    :attr:`received` lists the commands of every frame the board took (CRC
+    valid), over all boots; :attr:`emergency_stops` counts the
+    ``CMD_EMERGENCY_STOP`` among them.
     """
 
+    FAULTS = ("garbage", "lose_reply", "stale_reply", "drop_slice", "babble", "silent", "reset")
+    _BABBLE_CHUNK = 64                  # bytes per burst: ...
+    _BABBLE_PERIOD_S = 0.005            # ... every 5 ms, 12.8 kB/s, about 115200 baud
+
     def __init__(self, arm: SimArm, *, time_scale: float = 1.0, boot_delay_s: float = 0.2,
-                 reset_on_connect: bool = True):
+                 reset_on_connect: bool = True, seed: int = 0):
         if len(arm.joints) != 3:
             raise ValueError(f"FakeOpenDobot drives 3 joints, the arm has {len(arm.joints)}")
+        self._fault_lock = threading.Lock()
+        self._pending: list[list] = []                 # [fault, command or None, count left]
+        self._lasting: set[str] = set()
+        self._rng = random.Random(seed)
+        self._received: list[OpenDobotCommand] = []
+        self._babble_stop = threading.Event()
+        self._babble_thread: threading.Thread | None = None
         super().__init__(arm, time_scale=time_scale, boot_delay_s=boot_delay_s,
                          reset_on_connect=reset_on_connect, name="open-dobot")
 
     def _make_board(self) -> _Board:
         return _DobotBoard(self)
+
+    # --- fault injection ------------------------------------------------------------------
+    def inject(self, fault: str, count: int = 1, command: int | None = None) -> None:
+        """Make the board misbehave (see the class notes for the faults).
+
+        Parameters
+        ----------
+        fault : str
+            One of :attr:`FAULTS`.
+        count : int
+            How many answers a one-shot fault spoils (>= 1); ignored otherwise.
+        command : int, optional
+            Spoil only answers to this command (an :class:`OpenDobotCommand`).
+        """
+        if fault not in self.FAULTS:
+            raise ValueError(f"unknown fault {fault!r}; one of {', '.join(self.FAULTS)}")
+        if count < 1:
+            raise ValueError(f"count must be >= 1, got {count}")
+        if fault == "reset":
+            board = self._board
+            if isinstance(board, _DobotBoard):
+                board.reset(self.boot_delay_s)
+            return
+        with self._fault_lock:
+            if fault in ("babble", "silent"):
+                self._lasting.add(fault)
+            else:
+                self._pending.append([fault, None if command is None else int(command), count])
+        if fault == "babble" and self._babble_thread is None:
+            self._babble_stop.clear()
+            self._babble_thread = threading.Thread(target=self._babble, daemon=True,
+                                                   name="open-dobot-babble")
+            self._babble_thread.start()
+
+    def clear_faults(self) -> None:
+        """Forget every injected fault that has not happened yet; stop babbling."""
+        with self._fault_lock:
+            self._pending.clear()
+            self._lasting.clear()
+        self._babble_stop.set()
+        thread, self._babble_thread = self._babble_thread, None
+        if thread is not None:
+            thread.join(_JOIN_S)
+
+    @property
+    def received(self) -> list[OpenDobotCommand]:
+        """Commands of the frames the board took (CRC valid), in order, over all boots."""
+        return list(self._received)
+
+    @property
+    def emergency_stops(self) -> int:
+        """How many ``CMD_EMERGENCY_STOP`` frames the board took."""
+        return self._received.count(OpenDobotCommand.EMERGENCY_STOP)
+
+    def close(self) -> None:
+        """Stop babbling, then the threads, and close the pseudo-terminal; idempotent."""
+        self.clear_faults()
+        super().close()
+
+    # --- for the board --------------------------------------------------------------------
+    def _record(self, command: OpenDobotCommand) -> None:
+        self._received.append(command)
+
+    def _fault_active(self, fault: str) -> bool:
+        return fault in self._lasting
+
+    def _take_fault(self, fault: str, command: int | None) -> bool:
+        """Whether a pending one-shot ``fault`` applies to an answer to ``command``; uses it."""
+        with self._fault_lock:
+            for entry in self._pending:
+                if entry[0] == fault and entry[1] in (None, command):
+                    entry[2] -= 1
+                    if not entry[2]:
+                        self._pending.remove(entry)
+                    return True
+        return False
+
+    def _garbage(self, size: int) -> bytes:
+        with self._fault_lock:
+            return self._rng.randbytes(size)
+
+    def _babble(self) -> None:
+        while not self._closed.is_set():
+            if self._output.qsize() < 4:           # at the line's pace, not faster than read
+                self._send(self._garbage(self._BABBLE_CHUNK))
+            if self._babble_stop.wait(self._BABBLE_PERIOD_S):
+                return
 
     def _switch_state(self, name: str) -> bool:
         board = self._board

@@ -20,6 +20,7 @@ from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from drivers.dobot import (
+    DEFAULT_TIMEOUT_S,
     GRIPPER_RANGE,
     MAX_EXACT_SLICE_STEPS,
     RESYNC,
@@ -38,6 +39,7 @@ from drivers.dobot import (
     slice_steps_of_wire,
     tool_value,
 )
+from drivers.errors import DriverError
 from drivers.robot import JointLimitError, Robot
 from drivers.serial_robot import (
     RobotFaultedError,
@@ -48,7 +50,7 @@ from drivers.serial_robot import (
     RobotTimeoutError,
 )
 from drivers.sim import SimRig, load_rig
-from drivers.sim.firmware import DOBOT_QUEUE_SIZE, FakeOpenDobot
+from drivers.sim.firmware import DOBOT_QUEUE_SIZE, FakeOpenDobot, _DobotBoard
 from drivers.sim.firmware import crc16_ccitt as firmware_crc
 from tests.drivers.arm_probe import ArmProbe
 
@@ -535,3 +537,280 @@ def test_spoiled_frames_are_resent_until_the_move_is_exact(shared_robot, plan, s
     assert robot.counters()[0] == base + change
     event(f"{port.spoiled} spoiled frames, {port.noisy} with noise")
     assert robot.stats.resends - resends == port.spoiled
+
+
+# ----------------------------------------------------------------------------- injected faults
+#
+# The fake board misbehaves on request (FakeOpenDobot.inject). Each test drives the real
+# driver through one fault, with the driver's default timeouts: the right typed error
+# within a bound well above what the driver needs (about 0.9 s at most) and far below a
+# hang, the emergency stop written, and no belief in a move that did not happen.
+
+FAULT_BOUND_S = 1.5                    # the driver promises 1 s; margin for a loaded machine
+
+
+def bounded(call, bound_s: float = FAULT_BOUND_S):
+    """Run ``call()`` in a thread; its error (or None) and the seconds it took.
+
+    A call still running ``bound_s`` + 2 s later is a hang: the test fails instead of
+    hanging with it.
+    """
+    outcome: dict = {}
+
+    def run():
+        t0 = time.monotonic()
+        try:
+            call()
+        except Exception as error:                                    # handed to the test
+            outcome["error"] = error
+        outcome["elapsed"] = time.monotonic() - t0
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(bound_s + 2.0)
+    assert not thread.is_alive(), f"still running {bound_s + 2.0:g} s later: it hangs"
+    assert outcome["elapsed"] < bound_s, f"took {outcome['elapsed']:.2f} s"
+    return outcome.get("error"), outcome["elapsed"]
+
+
+@contextmanager
+def faulty(sim, arm=None, time_scale=0.0):
+    """connected() with the driver's default timeouts, after a first move of 2 deg."""
+    with connected(sim, arm=arm, firmware={"time_scale": time_scale},
+                   timeout_s=DEFAULT_TIMEOUT_S) as (fw, robot):
+        robot.move_joints({"base": 2 * DEG}, speed=1.0)
+        yield fw, robot
+
+
+def steps_taken_since(fw, mark: int) -> int:
+    return fw.received[mark:].count(DobotCommand.STEPS)
+
+
+def assert_stopped_and_believed_nothing(fw, robot, stops_before, belief_before):
+    assert wait_until(lambda: fw.emergency_stops > stops_before), "no emergency stop written"
+    assert robot.logical_position() == belief_before
+    with pytest.raises(RobotFaultedError):
+        robot.move_joints({"base": 0.01})
+
+
+@pytest.mark.parametrize("fault", ["babble", "silent"])
+def test_stop_returns_within_the_bound_on_a_babbling_or_silent_port(dobot, fault):
+    with faulty(dobot) as (fw, robot):
+        before, stops = robot.logical_position(), fw.emergency_stops
+        fw.inject(fault)
+        error, _ = bounded(robot.stop)
+        assert error is None                                           # stop() never raises
+        # The stop was written first, and not confirmed: the driver is faulted.
+        assert wait_until(lambda: fw.emergency_stops > stops)
+        expected = RobotTimeoutError if fault == "silent" else (RobotProtocolError,
+                                                                RobotTimeoutError)
+        assert isinstance(robot.faulted, expected)
+        assert robot.logical_position() == before
+
+
+def test_stop_returns_at_once_on_a_vanished_or_closed_port(dobot):
+    with faulty(dobot) as (fw, robot):
+        fw.close()                                                     # the board vanished
+        error, _ = bounded(robot.stop, 0.5)
+        assert error is None and isinstance(robot.faulted, RobotLinkError)
+        robot.close()
+        error, _ = bounded(robot.stop, 0.5)
+        assert error is None
+
+
+def test_stop_on_a_healthy_board_is_confirmed_and_the_driver_goes_on(dobot):
+    with faulty(dobot) as (fw, robot):
+        stops = fw.emergency_stops
+        error, _ = bounded(robot.stop)
+        assert error is None and robot.faulted is None
+        assert fw.emergency_stops > stops
+        robot.move_joints({"base": -2 * DEG}, speed=1.0)
+        assert robot.counters() == start_steps(dobot.rig)
+
+
+def test_a_babbling_port_is_a_fault_within_the_bound_and_nothing_is_queued(dobot):
+    with faulty(dobot) as (fw, robot):
+        before, stops, mark = robot.logical_position(), fw.emergency_stops, len(fw.received)
+        fw.inject("babble")
+        error, _ = bounded(lambda: robot.move_joints({"base": 3 * DEG}, speed=1.0))
+        # Babble is caught by the drain's deadline; should the babble thread be starved
+        # for a whole quiet window, the garbled replies run out the tries instead.
+        assert isinstance(error, (RobotProtocolError, RobotTimeoutError))
+        assert error.port == fw.port
+        if isinstance(error, RobotProtocolError):
+            assert "the line babbles" in str(error)
+        assert steps_taken_since(fw, mark) == 0
+        assert_stopped_and_believed_nothing(fw, robot, stops, before)
+
+
+def test_a_port_that_goes_silent_is_a_timeout_within_the_bound(dobot):
+    with faulty(dobot) as (fw, robot):
+        before, stops, mark = robot.logical_position(), fw.emergency_stops, len(fw.received)
+        fw.inject("silent")
+        error, _ = bounded(lambda: robot.move_joints({"base": 3 * DEG}, speed=1.0))
+        assert isinstance(error, RobotTimeoutError)
+        assert "no valid reply in 4 tries of 0.2 s" in str(error)
+        assert error.command == "CMD_GET_COUNTERS"
+        assert steps_taken_since(fw, mark) == 0
+        assert_stopped_and_believed_nothing(fw, robot, stops, before)
+
+
+@pytest.mark.parametrize("fault", ["garbage", "lose_reply", "stale_reply"])
+def test_a_spoilt_reply_to_a_query_is_asked_again(dobot, fault):
+    with faulty(dobot) as (fw, robot):
+        truth = robot.counters()
+        assert robot.accelerometers() == (0,) * 6     # stale: the 12 zero bytes of its answer
+        resends = robot.stats.resends
+        fw.inject(fault, command=DobotCommand.GET_COUNTERS)
+        assert robot.counters() == truth
+        assert robot.stats.resends - resends == 1 and robot.faulted is None
+
+
+@pytest.mark.parametrize("fault", ["garbage", "stale_reply"])
+def test_a_spoilt_reply_to_a_slice_is_a_fault_and_no_move_is_believed(dobot, fault):
+    with faulty(dobot) as (fw, robot):
+        before, stops = robot.logical_position(), fw.emergency_stops
+        fw.inject(fault, command=DobotCommand.STEPS)
+        error, _ = bounded(lambda: robot.move_joints({"base": 3 * DEG}, speed=1.0))
+        assert isinstance(error, RobotProtocolError)
+        assert "whether the board took the command is unknown" in str(error)
+        assert error.command.startswith("CMD_STEPS base=+")
+        assert_stopped_and_believed_nothing(fw, robot, stops, before)
+
+
+@pytest.mark.parametrize("time_scale", [0.0, 1.0])
+def test_a_slice_whose_reply_was_lost_runs_twice_and_that_is_a_fault(dobot, time_scale):
+    """The slice ran, its reply was lost, the driver sent it again: queued twice.
+
+    At full speed the counters can pass the target one slice early (two slices of
+    equal size): they are then watched a few slices longer.
+    """
+    probe = ArmProbe(dobot.arm)
+    with faulty(dobot, arm=probe, time_scale=time_scale) as (fw, robot):
+        before, stops = robot.logical_position(), fw.emergency_stops
+        fw.inject("lose_reply", command=DobotCommand.STEPS)
+        error, _ = bounded(lambda: robot.move_joints({"base": 212 / SPU}, speed=1.0))
+        assert isinstance(error, RobotProtocolError) and "ran twice" in str(error)
+        assert robot.stats.ambiguous == 1
+        assert_stopped_and_believed_nothing(fw, robot, stops, before)
+    # Two slices of 106, the first run twice: the board did move 318 steps, not 212.
+    assert sum(steps["base"] for steps, _ in probe.moves()[-3:]) == 318
+
+
+@pytest.mark.parametrize("time_scale", [0.0, 1.0])
+def test_an_acknowledged_slice_the_board_dropped_is_a_fault_not_a_move(dobot, time_scale):
+    probe = ArmProbe(dobot.arm)
+    with faulty(dobot, arm=probe, time_scale=time_scale) as (fw, robot):
+        before, stops = robot.logical_position(), fw.emergency_stops
+        moves = len(probe.moves())
+        fw.inject("drop_slice")
+        error, _ = bounded(lambda: robot.move_joints({"base": 3 * DEG}, speed=1.0))
+        assert isinstance(error, RobotTimeoutError) and "did not finish in time" in str(error)
+        assert_stopped_and_believed_nothing(fw, robot, stops, before)
+    # 3 deg is 267 steps in 3 slices of 89; one was acknowledged and never run.
+    assert sum(steps["base"] for steps, _ in probe.moves()[moves:]) == 267 - 89
+
+
+def test_a_board_that_reset_is_a_fault_before_any_slice_is_sent(dobot):
+    with faulty(dobot) as (fw, robot):
+        before, stops, mark = robot.logical_position(), fw.emergency_stops, len(fw.received)
+        fw.inject("reset")
+        error, _ = bounded(lambda: robot.move_joints({"base": 3 * DEG}, speed=1.0))
+        assert isinstance(error, RobotProtocolError) and "reset" in str(error)
+        assert steps_taken_since(fw, mark) == 0
+        assert_stopped_and_believed_nothing(fw, robot, stops, before)
+
+
+def test_counters_a_stop_finds_off_the_way_of_any_move_are_a_fault_not_adopted(dobot):
+    with faulty(dobot) as (fw, robot):
+        before = robot.logical_position()
+        fw.inject("reset")
+        time.sleep(2 * 0.05)                                           # the reset's boot
+        error, _ = bounded(robot.stop)
+        assert error is None
+        assert isinstance(robot.faulted, RobotProtocolError) and "reset" in str(robot.faulted)
+        assert robot.logical_position() == before
+
+
+def test_a_reset_in_the_middle_of_a_move_is_a_fault(dobot):
+    with faulty(dobot, time_scale=1.0) as (fw, robot):
+        before = robot.logical_position()
+        timer = threading.Timer(0.3, fw.inject, ("reset",))
+        timer.start()
+        error, _ = bounded(lambda: robot.move_joints({"base": 60 * DEG}, speed=1.0), 3.0)
+        timer.join()
+        assert isinstance(error, (RobotProtocolError, RobotTimeoutError))
+        assert robot.logical_position() == before
+
+
+def test_fault_injection_rejects_unknown_faults(dobot):
+    with FakeOpenDobot(dobot.arm, time_scale=0.0) as fw:
+        with pytest.raises(ValueError, match="unknown fault"):
+            fw.inject("gremlins")
+        with pytest.raises(ValueError, match="count"):
+            fw.inject("garbage", count=0)
+
+
+# ----------------------------------------------------------------------------- parser properties
+
+@settings(max_examples=500, deadline=None)
+@given(raw=st.binary(max_size=40), request_crc=st.integers(0, 0xFFFF),
+       size=st.integers(0, 16))
+def test_check_reply_takes_any_bytes_and_raises_only_its_typed_error(raw, request_crc, size):
+    try:
+        payload = check_reply(request_crc, raw, size)
+    except DobotReplyError as error:
+        assert isinstance(error, DriverError) and str(error)
+        event("refused")
+    else:
+        # Taken only when it is exactly the reply chained from this request's CRC.
+        assert len(payload) == size and raw == payload + crc16_ccitt(
+            payload, request_crc).to_bytes(2, "big")
+        event("taken")
+
+
+@settings(max_examples=300, deadline=None)
+@given(command=st.sampled_from(list(DobotCommand)), request=st.binary(max_size=17),
+       other=st.binary(max_size=17), payload=st.binary(max_size=12))
+def test_a_reply_to_another_request_is_refused(command, request, other, payload):
+    _, crc = encode_frame(command, request)
+    _, other_crc = encode_frame(command, other)
+    assume(other_crc != crc)
+    reply = payload + crc16_ccitt(payload, other_crc).to_bytes(2, "big")
+    with pytest.raises(DobotReplyError, match="CRC"):
+        check_reply(crc, reply, len(payload))
+
+
+@settings(max_examples=300, deadline=None)
+@given(payload=st.binary(max_size=40))
+def test_decode_steps_payload_takes_any_bytes_and_raises_only_its_typed_error(payload):
+    try:
+        steps, gripper, tool = decode_steps_payload(payload)
+    except DobotReplyError:
+        assert len(payload) != 17
+    else:
+        assert len(payload) == 17 and len(steps) == 3
+        assert 0 <= gripper <= 0xFFFF and 0 <= tool <= 0xFFFF
+
+
+@pytest.fixture(scope="module")
+def bare_board():
+    """The fake's real frame parser, fed directly; its answers are collected."""
+    sim = SimRig(load_rig("dobot"), seed=0, profile="ideal")
+    with FakeOpenDobot(sim.arm, time_scale=0.0) as fw:
+        answers: list[bytes] = []
+        fw._send = answers.append
+        yield _DobotBoard(fw), answers                 # not started: nothing is run
+
+
+@settings(max_examples=300, deadline=None)
+@given(noise=st.binary(max_size=64))
+def test_the_fake_boards_parser_survives_any_bytes_and_a_resync_recovers_it(bare_board, noise):
+    board, answers = bare_board
+    board.feed(noise)
+    del answers[:]
+    frame, crc = encode_frame(DobotCommand.READY)
+    board.feed(RESYNC + frame)
+    assert answers[-1] == check_reply(crc, answers[-1], 1) + crc16_ccitt(
+        b"\x40", crc).to_bytes(2, "big")
+    assert check_reply(crc, answers[-1], 1) == b"\x40"

@@ -218,11 +218,12 @@ def test_relative_mode_and_g92_rezero(vicra):
         assert host.command("G92 X0 Z100") == []
         position, counts = host.m114()
         assert vicra.joint_positions() == before                 # no motion
-        assert position["X"] == 0.0 and counts["X"] == 0
-        assert position["Z"] == 100.0 and counts["Z"] == round(100 * 400)
+        # G92 is a workspace offset, as in Marlin: Count (machine steps) stays.
+        assert position["X"] == 0.0 and counts["X"] == round(10 * spl)
+        assert position["Z"] == 100.0 and counts["Z"] == round(250 * 400)
         host.command("G1 X1")
         host.command("M400")
-        assert host.m114()[1]["X"] == round(1 * spl)
+        assert host.m114()[1]["X"] == round(11 * spl)
 
 
 def test_move_beyond_a_soft_limit_is_refused_and_nothing_moves(vicra):
@@ -305,11 +306,13 @@ def test_m400_is_a_barrier_for_the_step_counts(vicra):
         host.command("G1 X3 F600")                              # 0.3 s
         position, counts = host.m114()
         assert position["X"] == 3.0                              # planned at once
-        assert counts["X"] == 0                                  # not done yet
+        assert counts["X"] == round(3 * spl)                     # Marlin 2.1: planner steps
+        assert vicra.joint_positions()["shoulder"] == 0.0        # not done yet
         t0 = time.monotonic()
         assert host.command("M400") == []
         assert time.monotonic() - t0 > 0.2
         assert host.m114()[1]["X"] == round(3 * spl)
+        assert math.degrees(vicra.joint_positions()["shoulder"]) == pytest.approx(3, abs=0.05)
 
 
 def test_keepalive_while_waiting(vicra):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import threading
 import time
 import tty
@@ -36,12 +37,15 @@ from drivers.serial_robot import (
     FirmwareError,
     FirmwareHaltedError,
     FirmwareLimitError,
+    FirmwareRestartError,
     RobotFaultedError,
     RobotLimitError,
     RobotLinkError,
     RobotProtocolError,
     RobotStoppedError,
     RobotTimeoutError,
+    StepCountError,
+    UnexplainedReplyError,
 )
 from drivers.sim import SimRig, load_rig
 from drivers.sim.firmware import FakeMarlin
@@ -55,12 +59,14 @@ class FlakyPort:
 
     ``plan`` holds one entry per numbered line written: None sends it as is, an
     int flips that bit of the line (its newline excepted). A flip that would make
-    a line terminator, which splits the line in two, is left out; ``flipped``
-    counts the lines that went out corrupted.
+    a line terminator, which splits the line in two, or an emergency command
+    (``M112``, ``M410``: Marlin's emergency parser acts on those before any
+    checksum), is left out; ``flipped`` counts the lines that went out corrupted.
     """
 
-    def __init__(self, port, plan):
+    def __init__(self, port, plan, emergency: bool = False):
         self._port = port
+        self.emergency = emergency          # let flips make M112 / M410 after all
         self.plan = list(plan)
         self.written: list[bytes] = []
         self.flipped = 0
@@ -75,7 +81,8 @@ class FlakyPort:
                 body = bytearray(data[:-1])
                 index = (bit // 8) % len(body)
                 body[index] ^= 1 << (bit % 8)
-                if body[index] not in (0x0A, 0x0D):
+                if body[index] not in (0x0A, 0x0D) and (self.emergency or not re.search(
+                        rb"M(112|410)(?![\d.])", bytes(body))):
                     data = bytes(body) + data[-1:]
                     self.flipped += 1
         self.written.append(data)
@@ -117,8 +124,8 @@ def test_connects_through_the_boot_banner_and_handshake(vicra):
         assert robot.banner[0] == "start" and robot.banner[-1].startswith("echo:Soft endstops")
         assert robot.firmware_name.startswith("Marlin 2.1")
         assert robot.emergency_parser
-        assert robot.stats.lines_sent == 5          # M110, M115, M84 S0, G92, G91
-        assert robot.last_command == "G91"
+        assert robot.stats.lines_sent == 6          # M110, M115, M84 S0, G92, G91, M114
+        assert robot.last_command == "M114"         # the step counts' starting point
         assert robot.firmware_position() == pytest.approx(vicra.rig.start, abs=1e-9)
         assert fw.boots == 1
 
@@ -250,7 +257,7 @@ def test_a_firmware_refusal_is_a_limit_error_and_nothing_moves(vicra):
 def test_a_corrupted_line_is_resent_and_runs_once(vicra):
     probe = ArmProbe(vicra.arm)
     with connected(vicra, arm=probe) as (_, robot):
-        robot._serial = FlakyPort(robot._serial, [8 * 3 + 1, None, 8 * 5])   # G1, M400 twice
+        robot._serial = FlakyPort(robot._serial, [8 * 3 + 1, None, 8 * 5 + 2])   # G1, M400
         robot.move_joints({"shoulder": 4 * DEG}, speed=1.0)
         assert robot.stats.resends == 2
         assert len(probe.moves()) == 1
@@ -298,11 +305,41 @@ def test_a_killed_board_refuses_the_connection(vicra):
 
 # ----------------------------------------------------------------------------- faults
 
-def test_stop_sends_m112_and_the_board_stays_halted(vicra):
-    with connected(vicra) as (_, robot):
+def test_a_line_corrupted_into_m410_is_a_lost_move(vicra):
+    # '0' -> '1' makes M400 an M410: the emergency parser quick-stops before any checksum.
+    with connected(vicra, firmware={"time_scale": 1.0}) as (fw, robot):
+        robot._serial = FlakyPort(robot._serial, [None, 8 * 5], emergency=True)
+        with pytest.raises(StepCountError, match=r"shoulder \+0 steps, \+2667 commanded"):
+            robot.move_joints({"shoulder": 60 * DEG}, speed=1.0)
+        assert robot.logical_position()["shoulder"] == 0.0
+        assert wait_until(lambda: "M112" in fw.received)
+
+
+def test_stop_sends_m410_and_the_driver_refuses_further_moves(vicra):
+    with connected(vicra) as (fw, robot):
+        t0 = time.monotonic()
         robot.stop()
-        assert wait_until(lambda: vicra.arm.halted)
+        assert time.monotonic() - t0 < 1.0
+        assert "M410" in fw.received and "M112" not in fw.received
+        assert not vicra.arm.halted                      # the board answered M410
         with pytest.raises(RobotFaultedError, match="stopped by stop"):
+            robot.move_joints({"shoulder": 0.1})
+
+
+def test_stop_on_a_silent_board_sends_m112_within_a_second(vicra):
+    with connected(vicra) as (fw, robot):
+        fw.inject("silent")
+        fw._silent = True
+        t0 = time.monotonic()
+        both = [threading.Thread(target=robot.stop) for _ in range(2)]   # a second caller
+        for thread in both:
+            thread.start()
+        for thread in both:
+            thread.join(3.0)
+        assert time.monotonic() - t0 < 1.2
+        assert wait_until(lambda: vicra.arm.halted)      # M112 reached the board
+        assert fw.received.count("M410") == 1 and "M112" in fw.received
+        with pytest.raises(RobotFaultedError, match="M112"):
             robot.move_joints({"shoulder": 0.1})
 
 
@@ -317,7 +354,8 @@ def test_stop_from_another_thread_cuts_a_move_short(vicra):
             robot.move_joints({"shoulder": 60 * DEG}, speed=0.5)    # 2 s
         assert time.monotonic() - t0 < 1.0
         timer.join()
-    assert vicra.arm.halted
+        assert robot.logical_position()["shoulder"] == 0.0           # not believed
+    assert not vicra.arm.halted                                      # M410 sufficed
     assert probe.moves() == [] and vicra.joint_positions() == truth  # the block never ran
 
 
@@ -373,7 +411,7 @@ def test_a_missing_port_is_a_link_error():
 REPLIES = [
     ("ok", ReplyKind.OK), ("ok T:20.0 /0.0", ReplyKind.OK), ("Resend: 7", ReplyKind.RESEND),
     ("rs N12", ReplyKind.RESEND), ("echo:busy: processing", ReplyKind.BUSY),
-    ("busy: paused for user", ReplyKind.BUSY),
+    ("busy: paused for user", ReplyKind.PAUSED),
     ("Error:checksum mismatch, Last Line: 3", ReplyKind.LINE_ERROR),
     ("Error:Line Number is not Last Line Number+1, Last Line: 3", ReplyKind.LINE_ERROR),
     ("Error:No Checksum with line number, Last Line: 3", ReplyKind.LINE_ERROR),
@@ -382,8 +420,12 @@ REPLIES = [
     ("Error:Printer halted. kill() called!", ReplyKind.HALTED), ("!! Killed", ReplyKind.HALTED),
     ("Error:Thermal runaway", ReplyKind.ERROR),
     ('echo:Unknown command: "G29"', ReplyKind.UNKNOWN_COMMAND), ("start", ReplyKind.START),
-    ("X:1.00 Y:2.00 Z:3.00 E:0.00 Count X:44 Y:89 Z:1200", ReplyKind.INFO),
-    ("okay then", ReplyKind.INFO), ("echo:Marlin 2.1.2.1", ReplyKind.INFO),
+    ("X:1.00 Y:2.00 Z:3.00 E:0.00 Count X:44 Y:89 Z:1200", ReplyKind.POSITION),
+    ("okay then", ReplyKind.INFO), ("echo:Marlin 2.1.2.1", ReplyKind.ECHO),
+    ("ok N12 P15 B3", ReplyKind.OK), ("ok P14 B2", ReplyKind.OK),
+    ("//action:pause", ReplyKind.ECHO), ("Printer stopped due to errors. Fix the error and "
+                                         "use M999 to restart.", ReplyKind.HALTED),
+    ("\x9b\xffok", ReplyKind.GARBAGE), ("ok\x00", ReplyKind.GARBAGE),
 ]
 
 
@@ -489,3 +531,94 @@ def test_corrupted_lines_are_resent_until_the_move_is_exact(shared_robot, plan, 
     assert robot.firmware_position()["shoulder"] == pytest.approx(before + change, abs=1e-9)
     assert robot.stats.resends - resends == port.flipped
     event(f"{port.flipped} corrupted lines")
+
+
+# ----------------------------------------------------------------------------- injected faults
+
+MOVE = {"shoulder": 10 * DEG}
+
+# fault -> (the error, what its message names); every one is a RobotProtocolError or
+# a timeout, and each is followed by M112.
+FAULTS = {
+    "stray_ok": (UnexplainedReplyError, "unexplained"),
+    "lost_ok": (RobotTimeoutError, "no answer within"),
+    "dropped_move": (StepCountError, r"shoulder \+0 steps, \+445 commanded"),
+    "restart": (FirmwareRestartError, "restarted"),
+    "garbage": (UnexplainedReplyError, "line noise"),
+    "silent": (RobotTimeoutError, "no answer within"),
+}
+
+
+@pytest.mark.parametrize("advanced_ok", [False, True], ids=["ok", "advanced_ok"])
+@pytest.mark.parametrize("fault", sorted(FAULTS))
+def test_an_injected_fault_is_typed_stops_the_arm_and_is_not_believed(vicra, fault,
+                                                                       advanced_ok):
+    error, words = FAULTS[fault]
+    with connected(vicra, firmware={"advanced_ok": advanced_ok}, timeout_s=0.3) as (fw,
+                                                                                   robot):
+        robot.move_joints(MOVE, speed=2.0)               # a good move first
+        believed = robot.logical_position()
+        assert robot._advanced_ok is advanced_ok
+        fw.inject(fault)
+        with pytest.raises(error, match=words) as caught:
+            robot.move_joints(MOVE, speed=2.0)
+        assert fw.port in str(caught.value)
+        assert robot.logical_position() == believed      # the faulted move is not believed
+        if fault != "silent":
+            assert wait_until(lambda: "M112" in fw.received)
+        else:
+            assert robot._serial.out_waiting == 0 and wait_until(lambda: vicra.arm.halted)
+        with pytest.raises(RobotFaultedError):
+            robot.move_joints(MOVE)
+
+
+def test_inject_refuses_an_unknown_fault(vicra):
+    with FakeMarlin(vicra.arm, time_scale=0, boot_delay_s=0.05) as fw:
+        with pytest.raises(ValueError, match="unknown fault"):
+            fw.inject("gremlins")
+
+
+@pytest.mark.parametrize("advanced_ok", [False, True], ids=["ok", "advanced_ok"])
+def test_the_strict_fake_marlin_moves_the_arm_exactly(vicra, advanced_ok):
+    probe = ArmProbe(vicra.arm)
+    spu = {j.name: j.steps_per_unit * (math.pi / 180 if j.unit == "rad" else 1e-3)
+           for j in vicra.rig.joints}
+    moves = [{"shoulder": 0.05 * DEG}, {"elbow": -7.3 * DEG, "z": -0.0123},
+             {"shoulder": 12.34 * DEG, "elbow": 1.01 * DEG}, {"z": 0.0004}]
+    with connected(vicra, arm=probe, firmware={"advanced_ok": advanced_ok}) as (_, robot):
+        start = dict(robot._counts)
+        robot.set_position({"shoulder": 5 * DEG})        # G92: Count does not change
+        commanded = {name: 0 for name in robot.joint_names}
+        for move in moves * 3:
+            before = dict(robot._counts)
+            robot.move_joints(move, speed=2.0)
+            for name in robot.joint_names:
+                commanded[name] += robot._counts[name] - before[name]
+        counts = robot._read_counts()
+        native = {n: start[n] / spu[n] + sum(m.get(n, 0.0) for m in moves * 3) * (
+            math.degrees(1.0) if n != "z" else 1000.0) for n in robot.joint_names}
+        for name in robot.joint_names:
+            assert counts[name] - start[name] == commanded[name]
+            assert commanded[name] == round(native[name] * spu[name]) - start[name]
+            assert sum(steps[name] for steps, _ in probe.moves()) == commanded[name]
+        assert robot.faulted is None
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=200))
+def test_any_bytes_classify_without_crashing(data):
+    for reply in MarlinReplyParser().feed(data + b"\n"):
+        assert isinstance(reply.kind, ReplyKind)
+        if reply.kind is ReplyKind.OK and reply.advanced:
+            assert reply.planner_free >= 0 and reply.buffer_free >= 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(number=st.one_of(st.none(), st.integers(-5, 10**7)), planner=st.integers(0, 255),
+       buffer=st.integers(0, 255))
+def test_advanced_ok_shapes_parse_n_p_b(number, planner, buffer):
+    text = "ok" + (f" N{number}" if number is not None else "") + f" P{planner} B{buffer}"
+    reply = classify_reply(text)
+    assert reply.kind is ReplyKind.OK and reply.advanced
+    assert (reply.line, reply.planner_free, reply.buffer_free) == (number, planner, buffer)
+    assert not classify_reply("ok").advanced and classify_reply("ok").line is None
