@@ -10,12 +10,23 @@ Depth is registered to colour by the device (``IMAGE_REGISTRATION_DEPTH_TO_COLOR
 where it can; where it cannot (a driver without registration, or
 ``registration="software"``) :func:`~drivers.registration.register_depth_to_color`
 re-projects it, with the two streams' intrinsics and the depth-to-colour extrinsics.
+
+Stopping a stream is not safe in every OpenNI2 driver: OpenNI2's own Dummy driver
+(``libDummyDevice``) only flags its frame thread to stop, never joins it, lets a thread
+that has not yet run overwrite the flag when it starts, and frees the stream the thread
+still uses on destroy. So a camera starts its streams only once nothing can refuse it,
+and :meth:`OpenNICamera.close` lets each started thread run, stops every stream, waits
+for the threads to leave, and only then destroys the streams; cameras still open at exit
+are closed so before the ``openni`` package's own exit hook shuts OpenNI2 down.
 """
 
 from __future__ import annotations
 
+import atexit
 import math
 import os
+import time
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +51,30 @@ from drivers.registration import register_depth_to_color
 OPENNI_LIBRARY = "libOpenNI2.so"
 MAX_SAMPLE_SPACING_PX = 0.7     # of depth samples in the colour image, software registration
 REGISTRATION_MODES = ("auto", "device", "software")
+# A driver that does not join its frame threads on stop (OpenNI2's Dummy driver sleeps
+# one 33 ms frame period between checks) needs them gone before its streams are freed.
+STOP_GRACE_S = 0.25
+# How long close() waits for a started stream's first frame: proof that its driver
+# thread runs, so that the stop reaches it (see the module docstring).
+FIRST_FRAME_WAIT_S = 1.0
+
+_open_cameras: weakref.WeakSet = weakref.WeakSet()
+_exit_hook_registered = False
+
+
+def _close_open_cameras() -> None:
+    """Close the cameras a program left open, before OpenNI2 shuts down at exit."""
+    for camera in list(_open_cameras):
+        camera.close()
+
+
+def _register_exit_hook() -> None:
+    """Close open cameras at exit, ahead of ``openni``'s own ``unload`` (atexit runs the
+    hooks last registered first, and ``openni`` registers its hook on import)."""
+    global _exit_hook_registered
+    if not _exit_hook_registered:
+        atexit.register(_close_open_cameras)
+        _exit_hook_registered = True
 
 
 def import_openni():
@@ -247,7 +282,11 @@ class OpenNICamera(CameraBase):
         self._error = openni2.OpenNIError
         self.timeout_s = float(timeout_s)
         self._streams: list = []
+        self._started: set[int] = set()         # ids of the streams started ...
+        self._delivered: set[int] = set()       # ... and of those that delivered a frame
+        self._is_recording = False
         self._device = None
+        _register_exit_hook()
         lib_dir = resolve_openni_lib(openni_lib)
         _load_openni(openni2, lib_dir)
         self.device = f"OpenNI2 device {uri}" if uri else "OpenNI2 camera"
@@ -269,6 +308,7 @@ class OpenNICamera(CameraBase):
         except BaseException:
             self.close()
             raise
+        _open_cameras.add(self)
 
     def _open_streams(self, width, height, fps, registration, color_intrinsics,
                       depth_intrinsics, T_color_depth) -> None:
@@ -314,12 +354,6 @@ class OpenNICamera(CameraBase):
         self._mirrored = {id(s): self._unmirror_stream(s) for s in self._streams}
 
         by_device = self._set_registration(registration)
-        try:
-            device.set_depth_color_sync_enabled(True)
-        except self._error:
-            pass                                    # not every driver pairs frames
-        depth_stream.start()
-        color_stream.start()
         self.registration_mode = "device" if by_device else "software"
 
         color_size = (color_mode.resolutionX, color_mode.resolutionY)
@@ -336,6 +370,16 @@ class OpenNICamera(CameraBase):
             raise CameraError(f"{self.device}: registered depth is {depth_mode.resolutionX}x"
                               f"{depth_mode.resolutionY} but colour is {color_size[0]}x"
                               f"{color_size[1]}; use registration='software'")
+
+        # Start only now that nothing can refuse the camera: a stream stopped right after
+        # it started is the case a driver that does not join its threads handles worst.
+        try:
+            device.set_depth_color_sync_enabled(True)
+        except self._error:
+            pass                                    # not every driver pairs frames
+        for stream in self._streams:
+            stream.start()
+            self._started.add(id(stream))
 
     def _choose_mode(self, stream, sensor, width, height, fps, formats) -> None:
         info = self._device.get_sensor_info(sensor)
@@ -404,13 +448,13 @@ class OpenNICamera(CameraBase):
 
     def _read_image(self, stream, kind: str):
         """Wait for the stream's next frame and convert it (a copy), with its time (s)."""
-        ready = self._openni2.wait_for_any_stream([stream], self.timeout_s)
-        if ready is None:
+        if self._openni2.wait_for_any_stream([stream], self.timeout_s) is None:
             if self._is_recording:
                 raise EndOfRecording(f"{self.device}: the recording ended after "
                                      f"{getattr(self, '_frames_read', 0)} frames")
             raise CameraTimeout(f"{self.device}: no {kind} frame within {self.timeout_s:g} s "
                                 "(unplugged or stalled?)")
+        self._delivered.add(id(stream))
         frame = stream.read_frame()
         try:
             if frame.sensorType.value != stream.sensor_type.value:
@@ -451,23 +495,53 @@ class OpenNICamera(CameraBase):
         return rgbd_from_openni(depth, color, self.intrinsics, self._registration, timestamp,
                                 self._next_frame_id())
 
+    def __del__(self) -> None:
+        # A camera dropped unclosed closes in order, before its streams' own finalisers
+        # would destroy them with their driver threads still running.
+        if getattr(self, "_device", None) is not None:
+            self.close()
+
     def close(self) -> None:
-        """Stop the streams and close the device (OpenNI2 itself stays loaded for the
-        process); safe to call twice."""
-        if self._device is not None and self._streams:
+        """Stop the streams, destroy them and close the device (OpenNI2 itself stays
+        loaded for the process); safe to call twice.
+
+        Each started stream is first seen to deliver a frame (its driver thread runs),
+        then all are stopped, and their threads get ``STOP_GRACE_S`` to leave before the
+        streams are destroyed (see the module docstring).
+        """
+        _open_cameras.discard(self)
+        streams, self._streams = self._streams, []
+        device, self._device = self._device, None
+        if not self._openni2.is_initialized():
+            return                  # OpenNI2 was shut down: its handles are gone with it
+        started = [s for s in streams if id(s) in self._started]
+        self._started = set()
+        if not self._is_recording:
+            for stream in started:
+                if id(stream) not in self._delivered:
+                    try:
+                        self._openni2.wait_for_any_stream([stream], FIRST_FRAME_WAIT_S)
+                    except self._error:
+                        pass
+        if device is not None and streams:
             try:        # OpenNI2 keeps a synced pair's state past close, spoiling a reopen
-                self._device.set_depth_color_sync_enabled(False)
+                device.set_depth_color_sync_enabled(False)
             except self._error:
                 pass
-        for stream in self._streams:
+        for stream in started:
+            try:
+                stream.stop()
+            except self._error:
+                pass
+        if started:
+            time.sleep(STOP_GRACE_S)
+        for stream in streams:
             try:
                 stream.close()
             except self._error:
                 pass
-        self._streams = []
-        if self._device is not None:
+        if device is not None:
             try:
-                self._device.close()
+                device.close()
             except self._error:
                 pass
-            self._device = None

@@ -14,7 +14,9 @@ What runs where an SDK is installed (each skips without it):
   AlignFilter and our conversion; a pipeline with no camera fails with our error.
 - openni + Debian's libOpenNI2 (package libopenni2-0): OpenNI2's Dummy device driver
   streams real frames through :class:`OpenNICamera` (software registration, mode
-  choice, timeouts), in a subprocess since OpenNI2 loads once per process.
+  choice, timeouts), in a subprocess since OpenNI2 loads once per process; each
+  subprocess also exits through OpenNI2's shutdown, so a camera that is closed at once or
+  left open must leave the Dummy driver's frame threads stopped before their streams go.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import importlib.util
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -53,6 +56,7 @@ from drivers.cameras.base import import_sdk
 from drivers.cameras.openni2 import resolve_openni_lib
 from drivers.dataset import DatasetCamera, read_camera_json
 from drivers.errors import DriverError, FrameError
+from drivers.files import MANIFEST_NAME
 from drivers.frames import Intrinsics, RGBDFrame
 from drivers.record import record
 from tests.conftest import write_synthetic_dataset
@@ -397,8 +401,9 @@ def test_a_camera_failing_midway_keeps_what_was_recorded(tmp_path):
     originals = read_all(DatasetCamera(tmp_path / "source"))[:2]
     for original, copy in zip(originals, read_all(kept), strict=True):
         assert np.array_equal(original.depth, copy.depth)
-    leftovers = [p for p in (tmp_path / "copy").rglob(".*")]
-    assert leftovers == []                                   # no half-written files
+    # No half-written files (their temporary names start with a dot, as the manifest's).
+    leftovers = [p for p in (tmp_path / "copy").rglob(".*") if p.name != MANIFEST_NAME]
+    assert leftovers == []
 
 
 class FineDepthCamera:
@@ -742,6 +747,25 @@ if scenario == "stream":
     # ... and leaves the colour image's leftmost columns empty (fx * 0.05 m / z >= 3.75 px
     # for z <= 4 m).
     results["left_columns"] = int(sum(f.valid_depth[:, :3].sum() for f in frames))
+elif scenario == "open and close":
+    # Closed at once, before the driver's frame threads may have run.
+    results["outcome"] = attempt(device="Dummy", width=320, height=240, color_intrinsics=K,
+                                 depth_intrinsics=K)
+elif scenario == "left open":
+    # Never closed: the exit hooks close the camera, then shut OpenNI2 down.
+    camera = open_camera("astra", openni_lib=redist, device="Dummy", width=320, height=240,
+                         color_intrinsics=K, depth_intrinsics=K)
+    results["outcome"] = camera.read().id
+elif scenario == "dropped":
+    # Dropped unclosed: the camera's finaliser closes it before its streams' run.
+    import gc
+    from drivers.cameras import openni2 as driver
+    camera = open_camera("astra", openni_lib=redist, device="Dummy", width=320, height=240,
+                         color_intrinsics=K, depth_intrinsics=K)
+    camera.read()
+    del camera
+    gc.collect()
+    results["outcome"] = f"{len(driver._open_cameras)} open"
 elif scenario == "no device":
     results["error"] = attempt()
 elif scenario == "device registration":
@@ -755,15 +779,13 @@ elif scenario == "second library":
     results["error"] = attempt(openni_lib=other_redist, device="Dummy")
 with open(out, "w") as handle:
     json.dump(results, handle)
-# Debian's OpenNI2 2.2.0.33 sometimes crashes in oniShutdown after a timed-out wait on
-# the Dummy device; the results are written, so leave without the atexit shutdown.
-os._exit(0)
 """
 
 
 def run_openni_scenario(scenario: str, redist: Path, tmp_path: Path) -> dict:
     """Run one scenario in a process of its own (OpenNI2 loads once per process, and the
-    Dummy driver serves a reopened device badly)."""
+    Dummy driver serves a reopened device badly); a crash there, at exit included, fails
+    the test naming the signal, with the child's Python stack (faulthandler)."""
     other = tmp_path / "other-redist"
     if not other.exists():
         other.mkdir()
@@ -772,9 +794,13 @@ def run_openni_scenario(scenario: str, redist: Path, tmp_path: Path) -> dict:
     script.write_text(textwrap.dedent(OPENNI_SCRIPT))
     out = tmp_path / f"{scenario.replace(' ', '-')}.json"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    result = subprocess.run([sys.executable, str(script), scenario, str(redist), str(other),
-                             str(out)], cwd=tmp_path, env=env, capture_output=True, text=True,
-                            timeout=120)
+    result = subprocess.run([sys.executable, "-X", "faulthandler", str(script), scenario,
+                             str(redist), str(other), str(out)], cwd=tmp_path, env=env,
+                            capture_output=True, text=True, timeout=120)
+    if result.returncode < 0:
+        pytest.fail(f"the {scenario!r} process died of {signal.Signals(-result.returncode).name}"
+                    f" ({'results written' if out.exists() else 'no results'}):\n"
+                    f"{result.stderr}")
     assert result.returncode == 0, result.stderr
     return json.loads(out.read_text())
 
@@ -800,3 +826,13 @@ def test_openni_dummy_device_streams_through_software_registration(dummy_openni_
 ])
 def test_openni_dummy_device_errors(dummy_openni_redist, tmp_path, scenario, message):
     assert message in run_openni_scenario(scenario, dummy_openni_redist, tmp_path)["error"]
+
+
+@pytest.mark.parametrize("scenario, outcome", [("open and close", "opened"),
+                                               ("left open", "000000"),
+                                               ("dropped", "0 open")])
+def test_openni_dummy_device_stops_before_openni2_shuts_down(dummy_openni_redist, tmp_path,
+                                                             scenario, outcome):
+    # The Dummy driver frees a stream its frame thread still runs in; before close()
+    # waited for the threads, these crashed the process about one run in three.
+    assert run_openni_scenario(scenario, dummy_openni_redist, tmp_path)["outcome"] == outcome
