@@ -5,32 +5,60 @@ port (pyserial). It opens the port and waits out the board's reset (an Arduino
 reboots when the port opens), drops the banner, resets the line numbers with
 ``M110``, checks ``M115`` for Marlin, sends ``M84 S0`` so the motors keep
 holding, declares the connection pose with ``G92`` and switches to relative
-moves with ``G91``. From then on every line is numbered and checksummed
-(``N<n> <command>*<xor>``) and sent once the previous one was acknowledged.
+moves with ``G91``. It then reads ``M114``'s ``Count`` as the starting point of
+the step check.
 
 The host protocol it speaks
 ---------------------------
-- ``ok`` (or ``ok ...``) acknowledges a line. Lines that come before it are the
-  command's output (``M114``, ``M115``).
-- ``Resend: <n>`` (or ``rs <n>``) after a line error (``Error:checksum
-  mismatch``, ``Error:Line Number is not Last Line Number+1``, ...): the ``ok``
-  that follows is not an acknowledgement, and line ``n`` is sent again, at most
-  ``max_resends`` times. Only one line is ever outstanding, so a request for
-  any other line means the board reset: a fault.
-- ``echo:busy: processing`` (Marlin's host keepalive) while a command waits:
-  counted and ignored. The wait is bounded all the same: every command must be
-  answered within ``timeout_s`` plus twice the time its work should take (the
-  move's duration for the ``M400`` after a move), busy or not.
+- Lines: every command goes out as ``N<n> <command>*<xor>``, once the line before
+  it was answered, so one line is outstanding at a time (``stop()``'s ``M410`` and
+  ``M112`` excepted: unnumbered, for the emergency parser).
+- Replies are tied to lines: each ``ok`` answers the oldest outstanding line. The
+  first ``ok`` (``M110``'s) tells whether the board has ADVANCED_OK: if it reads
+  ``ok N<n> P<planner> B<buffer>``, every ``ok`` must have that shape and its ``N``
+  must be the outstanding line's; a board that changes shape, an ``N`` of another
+  line, or an ``ok`` with no line outstanding is an
+  :class:`~drivers.serial_robot.UnexplainedReplyError` (without ADVANCED_OK a stray
+  ``ok`` shows as replies out of step: an ``M114`` answered without its report).
+- Before a line goes out, whatever came unasked must be ``echo:`` or busy. Lines
+  before an ``ok`` are output only for ``M114`` and ``M115``; for any other command
+  they, and bytes no Marlin prints (control or non-ASCII: line noise), are
+  unexplained.
+- ``Resend: <n>`` (or ``rs <n>``) after a line error (``Error:checksum mismatch``,
+  ...): the bare ``ok`` that follows is not an acknowledgement, and the line is sent
+  again, at most ``max_resends`` times
+  (:class:`~drivers.serial_robot.RobotProtocolError` beyond). A request for a line
+  other than the outstanding one means the board reset: a RobotProtocolError.
+- ``echo:busy: processing``: counted and ignored; it does not extend the wait. Every
+  line must be answered within ``timeout_s`` plus twice the time its work should take
+  (the move's duration for the ``M400`` after a move), else
+  :class:`~drivers.serial_robot.RobotTimeoutError`. ``busy: paused for user`` /
+  ``input`` (the board waits for a person): a
+  :class:`~drivers.serial_robot.FirmwareError`.
+- The step check: after each move's ``M400`` the driver sends ``M114`` and requires
+  ``Count`` (machine steps) to equal ``round(native x steps per unit)``, Marlin's
+  own rounding of the native position (``G92`` shifts only the logical one), one
+  step either way allowed only within 1e-3 of a half step. A mismatch (a move lost or
+  cut short) is a :class:`~drivers.serial_robot.StepCountError`; a move is believed
+  only once its count checks out.
 - ``Error:Move out of range: ...`` (the fake firmware's soft-endstop refusal):
   :class:`~drivers.serial_robot.FirmwareLimitError`, a
   :class:`~drivers.robot.JointLimitError`; nothing moved and the driver goes on.
-- ``Error:Printer halted. kill() called!`` (or ``!!``): the board is dead until
-  reset: :class:`~drivers.serial_robot.FirmwareHaltedError`.
-- Any other ``Error:``, ``echo:Unknown command``, a ``start`` banner mid-session,
-  a timeout, a failed read or write: a fault. The driver sends ``M112`` (acted
-  on at once by Marlin's emergency parser) and raises a typed
-  :class:`~drivers.serial_robot.RobotError` naming the port and the last
-  command; the driver then refuses every call until a new one connects.
+- ``Error:Printer halted. kill() called!`` (``!!``, ``Printer stopped due to
+  errors``): :class:`~drivers.serial_robot.FirmwareHaltedError`. ``start``
+  mid-session (the board rebooted, its position is lost):
+  :class:`~drivers.serial_robot.FirmwareRestartError`. Any other ``Error:`` or
+  ``echo:Unknown command``: a FirmwareError. A failed read or write:
+  :class:`~drivers.serial_robot.RobotLinkError`.
+- Every error above but FirmwareLimitError is a fault: the driver sends ``M112``
+  (acted on at once by Marlin's emergency parser), raises the typed
+  :class:`~drivers.serial_robot.RobotError` naming the port and the last command,
+  and then refuses every call (``RobotFaultedError``) until a new one connects.
+- ``stop()`` (any thread) sends ``M410`` (quick stop: planned moves dropped) and waits
+  :data:`STOP_ANSWER_S` for its ``ok``; without one (a silent, halted or rebooted
+  board) it sends ``M112``. A move under way raises
+  :class:`~drivers.serial_robot.RobotStoppedError`; the driver is then stopped like
+  after a fault. ``stop()`` itself never raises.
 
 Moves: ``move_joints`` checks every target against the rig's soft limits
 before sending anything, then sends one ``G1`` (relative, ``G91``) with ``F``
@@ -136,7 +164,7 @@ AXIS_LETTERS = "XYZ"
 SERVO_TOOL, SERVO_GRIPPER = 0, 1
 SERVO_MAX_DEG = 180             # a hobby servo's travel, M280's S range (deg)
 MAX_REPLY_LINE = 1024           # longer lines (noise without newlines) are cut
-_READ_POLL_S = 0.05             # pyserial read timeout: how often deadlines are checked
+READ_POLL_S = 0.05             # pyserial read timeout: how often deadlines are checked
 
 _LINE_ERRORS = ("checksum mismatch", "line number is not last line number+1",
                 "no checksum with line number", "no line number with checksum")
@@ -391,7 +419,7 @@ class MarlinRobot(SerialArm):
         self._advanced_ok: bool | None = None   # learnt from the first ok's shape
         self._io = threading.Lock()             # held by whoever reads the port
         self._stop_lock = threading.Lock()
-        self._open(_READ_POLL_S)
+        self._open(READ_POLL_S)
 
     # --- the Robot protocol ---------------------------------------------------------------
     def move_joints(self, delta: Mapping[str, float], speed: float = 0.5) -> None:
@@ -590,24 +618,32 @@ class MarlinRobot(SerialArm):
         self._native = {n: self._counts[n] / self._spu[n] for n in self.joint_names}
 
     def _wait_for_boot(self) -> None:
-        """Wait for ``start`` and the banner after it; give up on it after boot_timeout_s."""
+        """Wait for ``start`` and the banner after it; give up on it after boot_timeout_s.
+
+        The banner ends with ``banner_quiet_s`` of silence, judged only after a read
+        that found nothing: a host that was itself held up (a loaded machine) finds the
+        rest of the banner waiting, not a silence.
+        """
         opened = time.monotonic()
         last_line: float | None = None
         while True:
+            replies = self._read_some()
+            for reply in replies:
+                if reply.kind is ReplyKind.START:
+                    self.banner = [reply.text]
+                    last_line = time.monotonic()
+                elif last_line is not None:
+                    self.banner.append(reply.text)
+                    last_line = time.monotonic()
             now = time.monotonic()
+            if replies and now - opened < 2 * self.boot_timeout_s:
+                continue
             if last_line is None and now - opened >= self.boot_timeout_s:
                 _log.info("%s: no 'start' banner: a board without auto-reset?", self.port)
                 return
             if last_line is not None and (now - last_line >= self.banner_quiet_s
                                           or now - opened >= 2 * self.boot_timeout_s):
                 return
-            for reply in self._read_some():
-                if reply.kind is ReplyKind.START:
-                    last_line = time.monotonic()
-                    self.banner = [reply.text]
-                elif last_line is not None:
-                    last_line = time.monotonic()
-                    self.banner.append(reply.text)
 
     # --- step counts ----------------------------------------------------------------------
     def _read_counts(self) -> dict[str, int]:
@@ -784,7 +820,7 @@ class MarlinRobot(SerialArm):
         return self._pending.popleft()
 
     def _read_some(self) -> list[MarlinReply]:
-        """One read of what the port has (waits at most _READ_POLL_S); classified lines."""
+        """One read of what the port has (waits at most READ_POLL_S); classified lines."""
         import serial
 
         try:

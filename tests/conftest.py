@@ -3,14 +3,24 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, settings
 
 from drivers.dataset import DatasetWriter
 from drivers.frames import Intrinsics
 from drivers.synthetic import ASTRA_INTRINSICS, random_tabletop, render
+
+# Property tests draw the same examples on every run (no example database, a derandomised
+# search) and never fail on the machine's speed (no deadline, no too-slow health check): a
+# test that can fail by chance is a defect. HYPOTHESIS_PROFILE=explore searches afresh.
+settings.register_profile("repeatable", derandomize=True, database=None, deadline=None,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("explore", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 

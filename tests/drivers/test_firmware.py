@@ -28,6 +28,9 @@ from drivers.sim.firmware import (
 from tests.drivers.arm_probe import ArmProbe
 
 KILLED = "Error:Printer halted. kill() called!"
+# A reply's wait: only a hang reaches it (the simulated arm's physics run on the wall
+# clock, slowly on a loaded machine); tests of silence pass their own, short timeout.
+REPLY_TIMEOUT_S = 30.0
 
 
 @pytest.fixture
@@ -64,7 +67,7 @@ def with_checksum(number: int, command: str) -> str:
 class MarlinHost:
     """A minimal G-code host over pyserial."""
 
-    def __init__(self, port: str, timeout: float = 5.0):
+    def __init__(self, port: str, timeout: float = REPLY_TIMEOUT_S):
         self.serial = serial.Serial(port, 115200, timeout=timeout)
 
     def close(self) -> None:
@@ -74,7 +77,7 @@ class MarlinHost:
         if timeout is not None:
             self.serial.timeout = timeout
         raw = self.serial.readline()
-        self.serial.timeout = 5.0
+        self.serial.timeout = REPLY_TIMEOUT_S
         if not raw.endswith(b"\n"):
             raise TimeoutError(f"no complete line, got {raw!r}")
         return raw.decode("latin-1").rstrip("\n")
@@ -111,6 +114,9 @@ class MarlinHost:
 def marlin(arm, **options):
     options.setdefault("time_scale", 0.0)
     options.setdefault("boot_delay_s", 0.05)
+    # No keepalive unless a test asks for it: on a loaded machine a command could run
+    # past the interval and a busy line would join its reply.
+    options.setdefault("keepalive_s", 0.0)
     with FakeMarlin(arm, **options) as fw:
         host = MarlinHost(fw.port)
         try:
@@ -286,45 +292,53 @@ def test_unknown_commands_comments_and_broken_input(vicra):
 
 def test_full_planner_withholds_ok_until_a_block_finishes(vicra):
     capacity = BLOCK_BUFFER_SIZE - 1
-    with marlin(vicra.arm, time_scale=1.0) as (_, host, _banner):
+    block_s = 2.0                                                 # G1 X2 F60
+    probe = ArmProbe(vicra.arm)
+    with marlin(probe, time_scale=1.0) as (_, host, _banner):
         host.command("G91")
         t0 = time.monotonic()
         for _ in range(capacity):
-            assert host.command("G1 X1 F60") == []                # each block: 1 s
-        assert time.monotonic() - t0 < 0.5
-        host.send("G1 X1 F60")
-        with pytest.raises(TimeoutError):
-            host.line(timeout=0.3)
+            assert host.command("G1 X2 F60") == []
+        assert time.monotonic() - t0 < block_s                    # not one block waited for
+        host.send("G1 X2 F60")
         assert host.reply() == []
-        assert 0.8 < time.monotonic() - t0 < 2.0
+        # Its ok came once the first block was done (the board paces blocks on the wall
+        # clock, so not before block_s), and before a second one could be.
+        assert block_s <= time.monotonic() - t0 < 2 * block_s
+        assert len(probe.moves()) == 1
 
 
 def test_m400_is_a_barrier_for_the_step_counts(vicra):
     arm = vicra.arm
     spl = steps_per_logical_unit(arm, "shoulder")
     with marlin(arm, time_scale=1.0) as (_, host, _banner):
-        host.command("G1 X3 F600")                              # 0.3 s
-        position, counts = host.m114()
-        assert position["X"] == 3.0                              # planned at once
-        assert counts["X"] == round(3 * spl)                     # Marlin 2.1: planner steps
-        assert vicra.joint_positions()["shoulder"] == 0.0        # not done yet
         t0 = time.monotonic()
+        host.command("G1 X10 F600")                             # 1 s, paced on the wall clock
+        position, counts = host.m114()                           # a reply: far less than 1 s
+        assert position["X"] == 10.0                             # planned at once
+        assert counts["X"] == round(10 * spl)                    # Marlin 2.1: planner steps
+        assert vicra.joint_positions()["shoulder"] == 0.0        # not done yet
         assert host.command("M400") == []
-        assert time.monotonic() - t0 > 0.2
-        assert host.m114()[1]["X"] == round(3 * spl)
-        assert math.degrees(vicra.joint_positions()["shoulder"]) == pytest.approx(3, abs=0.05)
+        assert time.monotonic() - t0 >= 1.0                      # M400 waited for the move
+        assert host.m114()[1]["X"] == round(10 * spl)
+        assert math.degrees(vicra.joint_positions()["shoulder"]) == pytest.approx(10, abs=0.05)
 
 
 def test_keepalive_while_waiting(vicra):
     probe = ArmProbe(vicra.arm)
-    with marlin(probe, time_scale=1.0) as (_, host, _banner):
+    with marlin(probe, time_scale=1.0, keepalive_s=2.0) as (_, host, _banner):
         assert host.command("M113") == ["echo:M113 S2"]
         assert host.command("M113 S1") == []
         t0 = time.monotonic()
-        assert host.command("G4 S1.5") == ["echo:busy: processing"]
-        assert 1.4 < time.monotonic() - t0 < 2.0
-        assert host.command("G4 P200") == []
-    assert probe.moves() == [({"shoulder": 0, "elbow": 0, "z": 0}, 1.5),
+        busy = host.command("G4 S2")
+        elapsed = time.monotonic() - t0
+        # One busy line per second while the dwell lasts: the first at 1 s, well inside
+        # it; the k-th cannot come before k s, however late the board runs.
+        assert busy and set(busy) == {"echo:busy: processing"}
+        assert len(busy) <= elapsed
+        assert 2.0 <= elapsed < 3 * 2.0
+        assert host.command("G4 P200") == []                     # shorter than a second
+    assert probe.moves() == [({"shoulder": 0, "elbow": 0, "z": 0}, 2.0),
                              ({"shoulder": 0, "elbow": 0, "z": 0}, 0.2)]
 
 
@@ -354,17 +368,20 @@ def test_motor_enable_and_disable_are_accepted(vicra):
 
 def test_m112_halts_at_once_even_behind_a_full_planner(vicra):
     probe = ArmProbe(vicra.arm)
+    block_s = 4.0                                                # G1 X4 F60
     with marlin(probe, time_scale=1.0) as (_, host, _banner):
         truth = vicra.joint_positions()
         host.command("G91")
-        for _ in range(BLOCK_BUFFER_SIZE - 1):
-            host.command("G1 X1 F60")
-        host.send("G1 X1 F60")                                   # waits for room: no ok
-        time.sleep(0.2)
         t0 = time.monotonic()
+        for _ in range(BLOCK_BUFFER_SIZE - 1):
+            host.command("G1 X4 F60")
+        host.send("G1 X4 F60")                                   # waits for room: no ok
+        time.sleep(0.2)
         host.send("M112")
         assert host.line() == KILLED
-        assert time.monotonic() - t0 < 0.5
+        # At once: before the first block could end (a queued M112 would wait for it),
+        # which probe.moves() == [] below confirms.
+        assert time.monotonic() - t0 < block_s
         assert probe.halted
         host.send("M114")
         assert host.line() == KILLED
@@ -427,7 +444,10 @@ def marlin_host():
         yield host
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# Derandomized: the examples share one board, whose state each leaves behind, so a
+# failure could not be replayed on its own; every run tries the same 200.
+@settings(max_examples=200, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(noise=st.binary(max_size=400), cuts=st.lists(st.integers(0, 400), max_size=8),
        token=st.integers(0, 10**6))
 def test_marlin_survives_garbage_and_split_writes(marlin_host, noise, cuts, token):

@@ -15,7 +15,7 @@ import re
 import threading
 import time
 import tty
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 
 import pytest
 from hypothesis import HealthCheck, event, given, settings
@@ -24,6 +24,8 @@ from hypothesis import strategies as st
 from drivers.errors import DriverError
 from drivers.marlin import (
     MAX_REPLY_LINE,
+    READ_POLL_S,
+    STOP_ANSWER_S,
     MarlinReplyParser,
     MarlinRobot,
     ReplyKind,
@@ -54,6 +56,14 @@ from tests.drivers.arm_probe import ArmProbe
 DEG = math.pi / 180
 
 
+def marlin_reads(line: bytes) -> tuple[bytes, int]:
+    """What Marlin takes from a numbered line: the text before ``*``, and the checksum
+    as ``strtol`` reads it after ``*`` (leading blanks skipped, no digits read as 0)."""
+    body, _, given = line.strip().partition(b";")[0].rpartition(b"*")
+    digits = re.match(rb"\s*([-+]?\d+)", given)
+    return body, int(digits.group(1)) if digits else 0
+
+
 class FlakyPort:
     """A pyserial port whose numbered lines get corrupted as ``plan`` says.
 
@@ -61,7 +71,9 @@ class FlakyPort:
     int flips that bit of the line (its newline excepted). A flip that would make
     a line terminator, which splits the line in two, or an emergency command
     (``M112``, ``M410``: Marlin's emergency parser acts on those before any
-    checksum), is left out; ``flipped`` counts the lines that went out corrupted.
+    checksum), is left out. ``flipped`` counts the lines that went out corrupted so
+    that Marlin must refuse them; ``harmless`` those that Marlin reads as sent (a
+    checksum ``0`` whose digit became a blank or a letter: ``strtol`` still reads 0).
     """
 
     def __init__(self, port, plan, emergency: bool = False):
@@ -70,6 +82,7 @@ class FlakyPort:
         self.plan = list(plan)
         self.written: list[bytes] = []
         self.flipped = 0
+        self.harmless = 0
 
     def __getattr__(self, name):
         return getattr(self._port, name)
@@ -83,8 +96,12 @@ class FlakyPort:
                 body[index] ^= 1 << (bit % 8)
                 if body[index] not in (0x0A, 0x0D) and (self.emergency or not re.search(
                         rb"M(112|410)(?![\d.])", bytes(body))):
-                    data = bytes(body) + data[-1:]
-                    self.flipped += 1
+                    corrupted = bytes(body) + data[-1:]
+                    if marlin_reads(corrupted) == marlin_reads(data):
+                        self.harmless += 1
+                    else:
+                        self.flipped += 1
+                    data = corrupted
         self.written.append(data)
         return self._port.write(data)
 
@@ -98,7 +115,9 @@ def vicra():
 def connected(sim, arm=None, rig=None, firmware=None, **options):
     """A FakeMarlin on ``arm`` (default the rig's) and a MarlinRobot on its port."""
     firmware = {"time_scale": 0.0, "boot_delay_s": 0.05, **(firmware or {})}
-    options = {"timeout_s": 2.0, "banner_quiet_s": 0.05, "servo_wait_s": 0.0, **options}
+    # timeout_s: a loaded machine must not make a good reply late; tests of timeouts
+    # pass their own.
+    options = {"timeout_s": 5.0, "banner_quiet_s": 0.05, "servo_wait_s": 0.0, **options}
     with FakeMarlin(arm or sim.arm, **firmware) as fw:
         robot = MarlinRobot(rig or sim.rig, fw.port, **options)
         try:
@@ -107,8 +126,9 @@ def connected(sim, arm=None, rig=None, firmware=None, **options):
             robot.close()
 
 
-def wait_until(condition, timeout_s: float = 2.0) -> bool:
-    """Poll ``condition()`` until true or ``timeout_s``; its last value."""
+def wait_until(condition, timeout_s: float = 10.0) -> bool:
+    """Poll ``condition()`` until true or ``timeout_s``; its last value (a generous
+    ``timeout_s`` costs nothing when the condition comes true)."""
     deadline = time.monotonic() + timeout_s
     while not condition() and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -276,11 +296,15 @@ def test_too_many_resends_are_a_fault_and_stop_the_arm(vicra):
 
 
 def test_busy_keepalive_keeps_a_long_move_waiting(vicra):
-    with connected(vicra, firmware={"time_scale": 1.0, "keepalive_s": 0.1},
-                   timeout_s=0.5) as (_, robot):
+    motion_s = 0.4                                                   # 24 deg at 60 deg/s
+    with connected(vicra, firmware={"time_scale": 1.0, "keepalive_s": 0.05},
+                   timeout_s=1.0) as (_, robot):
         t0 = time.monotonic()
-        robot.move_joints({"shoulder": 24 * DEG}, speed=1.0)         # 0.4 s of motion
-        assert 0.35 < time.monotonic() - t0 < 1.5
+        robot.move_joints({"shoulder": 24 * DEG}, speed=1.0)
+        # The board paces the motion on the wall clock, so it cannot be shorter; the
+        # driver returns at the board's ok, well within M400's allowance (timeout_s +
+        # 2 x motion_s), which is what a driver that ignored its bound would pass.
+        assert motion_s <= time.monotonic() - t0 < 1.0 + 2 * motion_s
         assert robot.stats.busy >= 2
         assert math.degrees(vicra.joint_positions()["shoulder"]) == pytest.approx(24, abs=0.03)
 
@@ -316,58 +340,76 @@ def test_a_line_corrupted_into_m410_is_a_lost_move(vicra):
 
 
 def test_stop_sends_m410_and_the_driver_refuses_further_moves(vicra):
-    with connected(vicra) as (fw, robot):
+    with connected(vicra, timeout_s=30.0) as (fw, robot):
         t0 = time.monotonic()
         robot.stop()
-        assert time.monotonic() - t0 < 1.0
+        assert time.monotonic() - t0 < 4 * STOP_ANSWER_S    # designed: STOP_ANSWER_S
         assert "M410" in fw.received and "M112" not in fw.received
         assert not vicra.arm.halted                      # the board answered M410
         with pytest.raises(RobotFaultedError, match="stopped by stop"):
             robot.move_joints({"shoulder": 0.1})
 
 
-def test_stop_on_a_silent_board_sends_m112_within_a_second(vicra):
-    with connected(vicra) as (fw, robot):
-        fw.inject("silent")
-        fw._silent = True
+def test_stop_on_a_silent_board_sends_m112_within_its_bound(vicra):
+    with connected(vicra, timeout_s=30.0) as (fw, robot):
+        fw._silent = True                                # nothing reaches the host from now
         t0 = time.monotonic()
         both = [threading.Thread(target=robot.stop) for _ in range(2)]   # a second caller
         for thread in both:
             thread.start()
         for thread in both:
-            thread.join(3.0)
-        assert time.monotonic() - t0 < 1.2
+            thread.join(30.0)
+        # Designed: the first returns after STOP_ANSWER_S, the second waits for it; a stop
+        # that waited for the reply timeout (30 s) instead would be far past this bound.
+        assert time.monotonic() - t0 < 4 * STOP_ANSWER_S
+        assert not any(thread.is_alive() for thread in both)
         assert wait_until(lambda: vicra.arm.halted)      # M112 reached the board
         assert fw.received.count("M410") == 1 and "M112" in fw.received
         with pytest.raises(RobotFaultedError, match="M112"):
             robot.move_joints({"shoulder": 0.1})
 
 
+def while_waiting_for_m400(fw, action) -> tuple[threading.Thread, list[float]]:
+    """A thread that runs ``action`` once the board has the move's M400 (the driver is
+    waiting for the move then, however slow the machine); ``when`` gets the time."""
+    when: list[float] = []
+
+    def run():
+        if wait_until(lambda: any(line.endswith("M400") or " M400*" in line
+                                  for line in fw.received)):
+            when.append(time.monotonic())
+            action()
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    return thread, when
+
+
 def test_stop_from_another_thread_cuts_a_move_short(vicra):
     probe = ArmProbe(vicra.arm)
-    with connected(vicra, arm=probe, firmware={"time_scale": 1.0}) as (_, robot):
+    with connected(vicra, arm=probe, firmware={"time_scale": 1.0}) as (fw, robot):
         truth = vicra.joint_positions()
-        timer = threading.Timer(0.3, robot.stop)
-        timer.start()
-        t0 = time.monotonic()
+        stopper, stopped_at = while_waiting_for_m400(fw, robot.stop)
         with pytest.raises(RobotStoppedError, match="M400"):
-            robot.move_joints({"shoulder": 60 * DEG}, speed=0.5)    # 2 s
-        assert time.monotonic() - t0 < 1.0
-        timer.join()
+            robot.move_joints({"shoulder": 60 * DEG}, speed=0.1)    # 10 s
+        # Designed: within STOP_ANSWER_S of stop(); the move itself would take 10 s.
+        assert time.monotonic() - stopped_at[0] < 4 * STOP_ANSWER_S
+        stopper.join()
         assert robot.logical_position()["shoulder"] == 0.0           # not believed
     assert not vicra.arm.halted                                      # M410 sufficed
     assert probe.moves() == [] and vicra.joint_positions() == truth  # the block never ran
 
 
 def test_a_port_that_disappears_mid_move_raises_promptly(vicra):
-    with connected(vicra, firmware={"time_scale": 1.0}, timeout_s=1.0) as (fw, robot):
-        timer = threading.Timer(0.3, fw.close)
-        timer.start()
-        t0 = time.monotonic()
+    with connected(vicra, firmware={"time_scale": 1.0}, timeout_s=5.0) as (fw, robot):
+        closer, closing_at = while_waiting_for_m400(fw, fw.close)
         with pytest.raises(RobotLinkError) as caught:
-            robot.move_joints({"shoulder": 60 * DEG}, speed=0.5)    # 2 s
-        assert time.monotonic() - t0 < 1.5
-        timer.join()
+            robot.move_joints({"shoulder": 60 * DEG}, speed=0.1)    # 10 s
+        # Designed: the next read (READ_POLL_S) fails once the port is gone; fw.close()
+        # joins the board's threads first, so this counts from when closing began. A
+        # driver that missed it would wait out M400's allowance (5 s + 2 x 10 s).
+        assert time.monotonic() - closing_at[0] < 1.0 + 10 * READ_POLL_S
+        closer.join()
         assert caught.value.port == fw.port and caught.value.command == "M400"
         assert fw.port in str(caught.value) and "M400" in str(caught.value)
         with pytest.raises(RobotFaultedError):
@@ -376,12 +418,13 @@ def test_a_port_that_disappears_mid_move_raises_promptly(vicra):
 
 
 def test_replies_that_never_come_time_out_and_stop_the_arm(vicra):
-    with connected(vicra, timeout_s=0.3) as (fw, robot):
+    timeout_s = 0.3
+    with connected(vicra, timeout_s=timeout_s) as (fw, robot):
         fw._send = lambda data: None                                 # the board goes mute
         t0 = time.monotonic()
         with pytest.raises(RobotTimeoutError, match="no answer within") as caught:
             robot.move_joints({"elbow": 1 * DEG}, speed=1.0)
-        assert time.monotonic() - t0 < 1.0
+        assert timeout_s <= time.monotonic() - t0 < 5 * timeout_s    # designed: timeout_s
         assert caught.value.command.startswith("G1 Y1 F")
         assert wait_until(lambda: vicra.arm.halted)                  # M112 reached the board
 
@@ -394,7 +437,8 @@ def test_a_silent_port_times_out_at_connection():
         t0 = time.monotonic()
         with pytest.raises(RobotTimeoutError) as caught:
             MarlinRobot(load_rig("vicra"), port, timeout_s=0.3, boot_timeout_s=0.2)
-        assert time.monotonic() - t0 < 1.5
+        # Designed: boot_timeout_s for the banner, then timeout_s for M110's answer.
+        assert 0.5 <= time.monotonic() - t0 < 5 * 0.5
         assert caught.value.command == "M110 N0" and port in str(caught.value)
     finally:
         os.close(slave)
@@ -504,33 +548,82 @@ def test_format_number_round_trips_within_its_precision(value):
     assert float(text) == pytest.approx(value, abs=5.1e-5)
 
 
+class CorruptionBench:
+    """A board and a driver for the examples of the corruption property.
+
+    Every example starts from the same state, shoulder at 0 and line numbers from the
+    example (``M110``), so that hypothesis can replay and shrink a failing one. After
+    an example that did not finish (the driver faulted, or a move is left undone), the
+    next one gets a fresh simulated arm, board and driver.
+    """
+
+    def __init__(self):
+        self._stack = ExitStack()
+        self.robot: MarlinRobot | None = None
+        self.port: FlakyPort | None = None
+        self.clean = False
+
+    def start(self, first_line: int) -> tuple[MarlinRobot, FlakyPort]:
+        if not self.clean:
+            self.close()
+            sim = SimRig(load_rig("vicra"), seed=0, profile="ideal")
+            _, self.robot = self._stack.enter_context(connected(sim, max_resends=8))
+            self.port = self.robot._serial = FlakyPort(self.robot._serial, [])
+        self.clean = False
+        self.robot._command(f"M110 N{first_line - 1}")    # Marlin takes M110's own N
+        self.robot._next_line = first_line
+        self.port.plan, self.port.flipped, self.port.harmless = [], 0, 0
+        return self.robot, self.port
+
+    def close(self) -> None:
+        self._stack.close()
+        self._stack = ExitStack()
+
+
 @pytest.fixture(scope="module")
-def shared_robot():
-    """One simulated board and driver for every example of the corruption property."""
-    sim = SimRig(load_rig("vicra"), seed=0, profile="ideal")
-    with connected(sim, max_resends=8) as (_, robot):
-        yield sim, robot
+def corruption_bench():
+    bench = CorruptionBench()
+    try:
+        yield bench
+    finally:
+        bench.close()
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# Derandomized: every run tries the same 40 examples (the draws are seeded).
+@settings(max_examples=40, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(plan=st.lists(st.one_of(st.none(), st.integers(0, 8 * 40)), max_size=6),
-       size=st.integers(1, 20))
-def test_corrupted_lines_are_resent_until_the_move_is_exact(shared_robot, plan, size):
-    sim, robot = shared_robot
-    if not isinstance(robot._serial, FlakyPort):
-        robot._serial = FlakyPort(robot._serial, [])
-    port = robot._serial
-    before = robot.logical_position()["shoulder"]
-    change = (-size if before > 0 else size) * DEG
-    port.plan, port.flipped = list(plan), 0
+       size=st.integers(-20, 20).filter(bool), first_line=st.integers(1, 10**6))
+def test_corrupted_lines_are_resent_until_the_move_is_exact(corruption_bench, plan, size,
+                                                            first_line):
+    robot, port = corruption_bench.start(first_line)
     resends = robot.stats.resends
-    robot.move_joints({"shoulder": change}, speed=2.0)
+    port.plan = list(plan)
+    robot.move_joints({"shoulder": size * DEG}, speed=2.0)
     port.plan = []
     assert robot.faulted is None
-    assert robot.logical_position()["shoulder"] == pytest.approx(before + change)
-    assert robot.firmware_position()["shoulder"] == pytest.approx(before + change, abs=1e-9)
+    assert robot.logical_position()["shoulder"] == pytest.approx(size * DEG)
+    assert robot.firmware_position()["shoulder"] == pytest.approx(size * DEG, abs=1e-9)
     assert robot.stats.resends - resends == port.flipped
-    event(f"{port.flipped} corrupted lines")
+    event(f"{port.flipped} corrupted lines, {port.harmless} harmless")
+    robot.move_joints({"shoulder": -size * DEG}, speed=2.0)    # back to where examples start
+    corruption_bench.clean = True
+
+
+def test_a_checksum_marlin_still_reads_right_is_not_a_corrupted_line(vicra):
+    # A line whose checksum is 0: its digit turned into a blank still reads as 0 (strtol),
+    # so Marlin takes the line as sent, asks for nothing again and the move runs once.
+    probe = ArmProbe(vicra.arm)
+    with connected(vicra, arm=probe) as (_, robot):
+        number = robot._next_line
+        size = next(s for s in range(1, 40) if gcode_checksum(f"N{number} G1 X{s} F7200") == 0)
+        wire = numbered_line(number, f"G1 X{size} F7200")
+        robot._serial = FlakyPort(robot._serial, [8 * (len(wire) - 2) + 4])   # '0' -> ' '
+        robot.move_joints({"shoulder": size * DEG}, speed=2.0)
+        assert robot._serial.written[0] == wire[:-2] + b" \n"
+        assert (robot._serial.flipped, robot._serial.harmless) == (0, 1)
+        assert robot.stats.resends == 0 and len(probe.moves()) == 1
+        assert robot.firmware_position()["shoulder"] == pytest.approx(size * DEG, abs=1e-9)
 
 
 # ----------------------------------------------------------------------------- injected faults
@@ -554,7 +647,9 @@ FAULTS = {
 def test_an_injected_fault_is_typed_stops_the_arm_and_is_not_believed(vicra, fault,
                                                                        advanced_ok):
     error, words = FAULTS[fault]
-    with connected(vicra, firmware={"advanced_ok": advanced_ok}, timeout_s=0.3) as (fw,
+    # timeout_s: long enough that no good reply is late on a loaded machine, and the
+    # faults that are timeouts (lost_ok, silent) cost 1 s each.
+    with connected(vicra, firmware={"advanced_ok": advanced_ok}, timeout_s=1.0) as (fw,
                                                                                    robot):
         robot.move_joints(MOVE, speed=2.0)               # a good move first
         believed = robot.logical_position()
