@@ -17,20 +17,30 @@ whose z stays parallel to the robot's.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from calibration.scara import CalibrationError
+from calibration.scara import MIN_CHORD_M, CalibrationError, DegenerateDataError
+
+MIN_MOVE_M = MIN_CHORD_M          # each move of the 3-point method, against the marker's noise
+MIN_MOVES_SINE = 0.1              # the two moves at least 6 deg from parallel
+MAX_ORIENTATION_CONDITION = 1e3   # of the points' spread: beyond it they lie on a line
+MAX_FIT_CONDITION = 1e4           # scaled Jacobian; the simulated Dobot calibrations give 40-70
 
 
 def _unit(v: np.ndarray, what: str) -> np.ndarray:
     norm = np.linalg.norm(v)
-    if not np.isfinite(norm) or norm < 1e-6:
-        raise CalibrationError(f"{what}: the marker did not move (or a position is NaN); "
-                               f"repeat the move with the marker in view")
+    if not np.isfinite(norm):
+        raise CalibrationError(f"{what}: a marker position is NaN; repeat the move with the "
+                               f"marker in view")
+    if norm < MIN_MOVE_M:
+        raise DegenerateDataError(f"{what}: the marker moved {norm * 1000:.1f} mm, below the "
+                                  f"minimum {MIN_MOVE_M * 1000:.0f} mm; repeat the move with "
+                                  f"the marker in view")
     return v / norm
 
 
@@ -66,12 +76,17 @@ def three_point(marker_cam: np.ndarray, tool_robot_0: np.ndarray,
     """
     m = np.asarray(marker_cam, float)
     if m.shape != (3, 3):
-        raise CalibrationError(f"three_point needs 3 marker positions, got {m.shape}")
+        raise DegenerateDataError(f"three_point needs 3 marker positions (3, 3), got "
+                                  f"{m.shape}")
     x = _unit(m[1] - m[0], "move along x")                                  # eq 1
     b = m[2] - m[1]                                                         # eq 3
     z_raw = np.cross(x, _unit(b, "move along y"))
-    if np.linalg.norm(z_raw) < 0.1:
-        raise CalibrationError("the two moves are (nearly) parallel: move along x, then y")
+    if np.linalg.norm(z_raw) < MIN_MOVES_SINE:
+        raise DegenerateDataError(f"the marker positions are (nearly) collinear: the two moves "
+                                  f"are {math.degrees(math.asin(np.linalg.norm(z_raw))):.1f} "
+                                  f"deg from parallel, below the minimum "
+                                  f"{math.degrees(math.asin(MIN_MOVES_SINE)):.0f} deg; move "
+                                  f"along x, then y")
     z = z_raw / np.linalg.norm(z_raw)                                       # eq 2
     y = np.cross(z, x)                                                      # eq 5
     R = np.column_stack([x, y, z])                                          # eq 4
@@ -86,16 +101,21 @@ def solve_absolute_orientation(points_from: np.ndarray, points_to: np.ndarray,
     Raises CalibrationError when the points are fewer than 3 or collinear.
     """
     a, b = np.asarray(points_from, float), np.asarray(points_to, float)
-    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3 or len(a) < 3:
-        raise CalibrationError(f"need >= 3 matching points (N, 3), got {a.shape} and {b.shape}")
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
+        raise CalibrationError(f"need matching points (N, 3), got {a.shape} and {b.shape}")
+    if len(a) < 3:
+        raise DegenerateDataError(f"{len(a)} points, fewer than the 3 needed")
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
         raise CalibrationError("a point is NaN: a capture without the marker?")
     mean_a, mean_b = a.mean(axis=0), b.mean(axis=0)
     A, B = a - mean_a, b - mean_b
     singular = np.linalg.svd(A, compute_uv=False)
-    if singular[1] < 1e-3 * max(singular[0], 1e-12):
-        raise CalibrationError("the points are collinear or repeated: visit points that "
-                               "span an area, not a line")
+    condition = singular[0] / singular[1] if singular[1] > 0 else math.inf
+    if not condition <= MAX_ORIENTATION_CONDITION:
+        raise DegenerateDataError(f"the points are collinear or repeated (condition number "
+                                  f"{condition:.3g} of their spread, above the limit "
+                                  f"{MAX_ORIENTATION_CONDITION:g}): visit points that span an "
+                                  f"area, not a line")
     U, S, Vt = np.linalg.svd(B.T @ A)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
     R = U @ D @ Vt
@@ -163,7 +183,8 @@ def fit_least_squares(marker_cam: np.ndarray, tool_robot: np.ndarray, yaw: np.nd
     yaw = np.asarray(yaw, float)
     t_marker_tool = np.asarray(t_marker_tool, float)
     if len(marker_cam) < 4:
-        raise CalibrationError(f"least squares needs >= 4 points, got {len(marker_cam)}")
+        raise DegenerateDataError(f"least squares: {len(marker_cam)} points, fewer than the 4 "
+                                  f"needed")
     T0, _ = solve_absolute_orientation(marker_in_robot(tool_robot, yaw, t_marker_tool),
                                        marker_cam)
     x0 = np.concatenate([Rotation.from_matrix(T0[:3, :3]).as_rotvec(), T0[:3, 3],
@@ -187,6 +208,32 @@ def fit_least_squares(marker_cam: np.ndarray, tool_robot: np.ndarray, yaw: np.nd
 
     solution = least_squares(residual, x0, method="lm" if len(x0) <= 3 * len(marker_cam)
                              else "trf")
+    _check_determined(solution.jac, fit_marker_offset, fit_depth_scale)
     R, t, offset, scale = unpack(solution.x)
     residuals = np.linalg.norm(residual(solution.x).reshape(-1, 3), axis=1)
     return CartesianFit(_transform(R, t), offset, scale, residuals)
+
+
+def _check_determined(jacobian: np.ndarray, fit_marker_offset: bool, fit_depth_scale: bool
+                      ) -> None:
+    """Refuse a fit whose parameters the points do not determine (e.g. the marker's offset
+    with one tool yaw only): the condition number of the Jacobian, its columns scaled to
+    unit length so that units do not count, above :data:`MAX_FIT_CONDITION`."""
+    J = np.asarray(jacobian, float)
+    norms = np.linalg.norm(J, axis=0)
+    names = ["rotation x", "rotation y", "rotation z", "translation x", "translation y",
+             "translation z"] + (["offset x", "offset y"] if fit_marker_offset else []) + (
+        ["depth scale"] if fit_depth_scale else [])
+    if np.any(norms == 0) or not np.all(np.isfinite(J)):
+        weakest = names[int(np.argmin(norms))]
+        raise DegenerateDataError(f"least squares: the points do not determine the "
+                                  f"{weakest} (condition number inf, above the limit "
+                                  f"{MAX_FIT_CONDITION:g})")
+    _, singular, vt = np.linalg.svd(J / norms, full_matrices=False)
+    condition = singular[0] / singular[-1] if singular[-1] > 0 else math.inf
+    if condition > MAX_FIT_CONDITION:
+        weakest = names[int(np.argmax(np.abs(vt[-1])))]
+        raise DegenerateDataError(f"least squares: the points do not determine the {weakest} "
+                                  f"(condition number {condition:.3g}, above the limit "
+                                  f"{MAX_FIT_CONDITION:g}): vary the tool's yaw and position "
+                                  f"more")

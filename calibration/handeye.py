@@ -20,7 +20,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from calibration.scara import CalibrationError
+from calibration.scara import CalibrationError, DegenerateDataError
 
 
 @dataclass(frozen=True)
@@ -53,8 +53,10 @@ def solve_eye_to_hand(T_base_tool, T_cam_target) -> EyeToHand:
     Raises CalibrationError for fewer than 3 poses or motions that turn about one axis only.
     """
     A_all, B_all = _check(T_base_tool, "T_base_tool"), _check(T_cam_target, "T_cam_target")
-    if len(A_all) != len(B_all) or len(A_all) < 3:
-        raise CalibrationError(f"need >= 3 matching poses, got {len(A_all)} and {len(B_all)}")
+    if len(A_all) != len(B_all):
+        raise CalibrationError(f"need matching poses, got {len(A_all)} and {len(B_all)}")
+    if len(A_all) < 3:
+        raise DegenerateDataError(f"{len(A_all)} poses, fewer than the 3 needed")
     # Y from the pairwise motions: (A_i^-1 A_j) Y = Y (B_i^-1 B_j), i.e. AX = XB.
     alphas, betas, pairs = [], [], []
     for i in range(len(A_all)):
@@ -68,8 +70,12 @@ def solve_eye_to_hand(T_base_tool, T_cam_target) -> EyeToHand:
                 betas.append(beta)
                 pairs.append((A, B))
     if len(alphas) < 2 or np.linalg.matrix_rank(np.array(alphas), tol=0.05) < 2:
-        raise CalibrationError("the tool turned about one axis only (or too little): a 6-DOF "
-                               "hand-eye fit needs rotations about two different axes")
+        spread = (np.linalg.svd(np.array(alphas), compute_uv=False)[1] if len(alphas) >= 2
+                  else 0.0)
+        raise DegenerateDataError(f"the tool turned about one axis only (or too little: the "
+                                  f"motions' second rotation axis spans {spread:.3f} rad, "
+                                  f"below the minimum 0.05): a 6-DOF hand-eye fit needs "
+                                  f"rotations about two different axes")
     M = sum(np.outer(b, a) for a, b in zip(alphas, betas, strict=True))
     R_Y = _sqrtm_inv(M.T @ M) @ M.T
     if np.linalg.det(R_Y) < 0:

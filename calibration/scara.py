@@ -21,12 +21,62 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-MIN_ROTATION_RAD = math.radians(2.0)
-MIN_CHORD_M = 0.005
+MIN_ROTATION_RAD = math.radians(2.0)     # eq 9 amplifies marker noise by 1 / (2 sin(dq / 2))
+MIN_CHORD_M = 0.005                      # a few times an RGB-D marker's noise at 1 m
+MIN_ARC_CHORD_M = 0.02
+MIN_TRACK_M = 0.02
+# A shape must stand out of the noise the data show: an arc's RMS spread across its chord
+# (what makes it a circle), a track's along its line, against the RMS noise pooled over
+# the scatter that no true arc or line has (arcs out of their planes, the track across
+# its line). Collinear points give at most 3.8 in 3000 simulated trials of 5-point arcs;
+# the simulated calibrations give 10.7 or more.
+MIN_SIGNAL_TO_NOISE = 5.0
+NUMERIC_CONDITION_LIMIT = 1e9            # beyond it a shape is degenerate to rounding
 
 
 class CalibrationError(ValueError):
     """The measurements cannot give a calibration; the message says what to redo."""
+
+
+class DegenerateDataError(CalibrationError):
+    """The measurements do not determine the result: too few, collinear, too small a
+    motion. The message gives the measure and its limit, and what to redo."""
+
+
+def spread(points: np.ndarray) -> np.ndarray:
+    """Singular values (largest first) of the centred points (N, D): the RMS spread along
+    each principal direction is ``spread / sqrt(N)``."""
+    return np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+
+
+def pooled_noise(planar: list[np.ndarray], linear: list[np.ndarray]) -> float | None:
+    """RMS noise (m) of points that should lie each set in a plane (``planar``) or on a
+    line (``linear``), from their scatter off them; None when no set has more points
+    than its shape needs (an exact fit shows no noise)."""
+    squares, dof = 0.0, 0
+    for points in planar:
+        squares += float(spread(points)[2] ** 2)
+        dof += len(points) - 3
+    for points in linear:
+        squares += float(np.sum(spread(points)[1:] ** 2))
+        dof += 2 * (len(points) - 2)
+    return math.sqrt(squares / dof) if dof > 0 else None
+
+
+def check_stands_out(points: np.ndarray, direction: int, noise: float | None, name: str,
+                     what: str, redo: str) -> None:
+    """Raise DegenerateDataError when the RMS spread of ``points`` along their principal
+    direction ``direction`` (0-based) is within rounding of zero, or below
+    :data:`MIN_SIGNAL_TO_NOISE` times ``noise``."""
+    values = spread(points)
+    rms = values[direction] / math.sqrt(len(points))
+    if values[direction] <= values[0] / NUMERIC_CONDITION_LIMIT or values[0] == 0:
+        raise DegenerateDataError(f"{name}: {what} is {rms * 1000:.3g} mm (0.0 times the "
+                                  f"noise); {redo}")
+    if noise is not None and noise > 0 and rms < MIN_SIGNAL_TO_NOISE * noise:
+        raise DegenerateDataError(f"{name}: {what} is {rms * 1000:.2g} mm, {rms / noise:.1f} "
+                                  f"times the noise the data show ({noise * 1000:.2g} mm), "
+                                  f"below the minimum {MIN_SIGNAL_TO_NOISE:g}; {redo}")
 
 
 @dataclass(frozen=True)
@@ -93,9 +143,12 @@ def _unit_up(direction: np.ndarray, up_hint: np.ndarray | None) -> np.ndarray:
 
 def _check_points(points: np.ndarray, name: str, count: int) -> np.ndarray:
     points = np.asarray(points, float)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) < count:
-        raise CalibrationError(f"{name}: need at least {count} marker positions (N, 3), got "
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise CalibrationError(f"{name}: need marker positions of shape (N, 3), got "
                                f"{points.shape}")
+    if len(points) < count:
+        raise DegenerateDataError(f"{name}: {len(points)} marker positions, fewer than the "
+                                  f"{count} needed")
     if not np.all(np.isfinite(points)):
         raise CalibrationError(f"{name}: a marker position is NaN (was the marker seen in "
                                f"every capture?)")
@@ -119,13 +172,20 @@ def two_step(plane_normal: np.ndarray, marker_before: np.ndarray, marker_after: 
     z = _unit_up(plane_normal, plane_normal)
     m0, m1 = (_check_points(np.atleast_2d(m), "two_step", 1)[0]
               for m in (marker_before, marker_after))
+    if not math.isfinite(delta_q2):
+        raise CalibrationError(f"the shoulder rotation is {delta_q2}")
     if abs(delta_q2) < MIN_ROTATION_RAD:
-        raise CalibrationError(f"shoulder rotation of {math.degrees(delta_q2):.2f} deg is too "
-                               f"small to resolve: rotate by at least "
-                               f"{math.degrees(MIN_ROTATION_RAD):.0f} deg")
-    if np.linalg.norm(m1 - m0) < MIN_CHORD_M:
-        raise CalibrationError("the marker barely moved during the shoulder rotation: check "
-                               "that the shoulder turned and the marker was tracked")
+        raise DegenerateDataError(f"a shoulder rotation of {abs(math.degrees(delta_q2)):.2f} "
+                                  f"deg is below the minimum "
+                                  f"{math.degrees(MIN_ROTATION_RAD):.0f} deg to define the "
+                                  f"axis: rotate further")
+    chord = m1 - m0
+    across = float(np.linalg.norm(chord - (chord @ z) * z))
+    if across < MIN_CHORD_M:
+        raise DegenerateDataError(f"the marker moved {across * 1000:.1f} mm across the axis "
+                                  f"during the shoulder rotation, below the minimum "
+                                  f"{MIN_CHORD_M * 1000:.0f} mm: check that the shoulder "
+                                  f"turned and the marker was tracked")
     R = rotation_about(z, delta_q2)
     # (I - R) t = m1 - R m0 is singular along z: the least-norm solution is one point on
     # the axis (the one closest to the camera centre); the along-axis part is free.
@@ -241,19 +301,33 @@ def fit_axis(arcs: list[np.ndarray], track: np.ndarray | None = None,
         arcs' planes and the track's line); the point from the circle centres.
     """
     if not arcs:
-        raise CalibrationError("no shoulder rotations measured: rotate the shoulder at least "
-                               "3 times by a few degrees")
+        raise DegenerateDataError("no shoulder rotations measured (0 arcs, fewer than the 1 "
+                                  "needed): rotate the shoulder at least 3 times by a few "
+                                  "degrees")
     arcs = [_check_points(arc, f"arc {k}", 3) for k, arc in enumerate(arcs)]
     for k, arc in enumerate(arcs):
         chord = np.linalg.norm(arc.max(axis=0) - arc.min(axis=0))
-        if chord < 0.02:
-            raise CalibrationError(f"arc {k}: the marker moved only {chord * 1000:.1f} mm; "
-                                   f"rotate the shoulder over a wider angle (>= 10 deg)")
+        if chord < MIN_ARC_CHORD_M:
+            raise DegenerateDataError(f"arc {k}: the marker moved {chord * 1000:.1f} mm, below "
+                                      f"the minimum {MIN_ARC_CHORD_M * 1000:.0f} mm; rotate "
+                                      f"the shoulder over a wider angle (>= 10 deg)")
     if track is not None:
         track = _check_points(track, "vertical track", 3)
-        if np.linalg.norm(track.max(axis=0) - track.min(axis=0)) < 0.02:
-            raise CalibrationError("vertical track: the marker moved less than 20 mm; move "
-                                   "the vertical joint further")
+        travel = np.linalg.norm(track.max(axis=0) - track.min(axis=0))
+        if travel < MIN_TRACK_M:
+            raise DegenerateDataError(f"vertical track: the marker moved {travel * 1000:.1f} mm "
+                                      f"(its positions are at one height), below the minimum "
+                                      f"{MIN_TRACK_M * 1000:.0f} mm; move the vertical joint "
+                                      f"further")
+    noise = pooled_noise(arcs, [] if track is None else [track])
+    for k, arc in enumerate(arcs):
+        check_stands_out(arc, 1, noise, f"arc {k}", "the marker positions are (nearly) "
+                         "collinear: their RMS spread across the chord",
+                         "rotate the shoulder over a wider angle")
+    if track is not None:
+        check_stands_out(track, 0, noise, "vertical track", "the marker's RMS travel "
+                         "(are its positions at one height?)", "move the vertical joint "
+                         "further")
     total = sum(len(a) for a in arcs)
     if direction != "auto":
         if direction not in ("arcs", "arcs+track", "track", "plane"):
@@ -266,8 +340,9 @@ def fit_axis(arcs: list[np.ndarray], track: np.ndarray | None = None,
     else:
         direction_from = "track" if track is not None else "plane"
     if direction_from == "plane" and plane_normal is None:
-        raise CalibrationError("cannot tell the axis direction: give more rotations, a "
-                               "vertical track or the plane normal")
+        raise DegenerateDataError(f"cannot tell the axis direction from {total} marker "
+                                  f"positions (4 needed) without a vertical track or the "
+                                  f"plane normal")
     z, point, rms = _fit(arcs, track, plane_normal, direction_from)
     axis_sigma = point_sigma = float("nan")
     if bootstrap:

@@ -20,9 +20,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibration.scara import DegenerateDataError, check_stands_out, pooled_noise
+
 
 class SensorCalibrationError(ValueError):
     """Too few or degenerate measurements to estimate a sensor's uncertainty."""
+
+
+class DegenerateSensorDataError(SensorCalibrationError, DegenerateDataError):
+    """Too few points, or points that do not span the shape measured (a line, a plane);
+    the message gives the measure and its limit."""
 
 
 @dataclass(frozen=True)
@@ -36,14 +43,17 @@ class LineFit:
 def fit_line_odr(points: np.ndarray) -> LineFit:
     """Orthogonal-distance-regression (total least squares) line through points (N, 3), m."""
     points = np.asarray(points, dtype=float)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
-        raise SensorCalibrationError(f"need at least 3 points (N, 3), got {points.shape}")
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise SensorCalibrationError(f"need points of shape (N, 3), got {points.shape}")
+    if len(points) < 3:
+        raise DegenerateSensorDataError(f"{len(points)} points, fewer than the 3 needed")
     if not np.all(np.isfinite(points)):
         raise SensorCalibrationError("points contain NaN or infinite values")
     center = points.mean(axis=0)
     _, singular, vt = np.linalg.svd(points - center, full_matrices=False)
     if singular[0] < 1e-9:
-        raise SensorCalibrationError("the points do not span a line (all equal)")
+        raise DegenerateSensorDataError(f"the points do not span a line (all equal: spread "
+                                        f"{singular[0]:.2g} m)")
     return LineFit(center, vt[0])
 
 
@@ -82,8 +92,15 @@ def sigma_rgb_from_line(points_rgb: np.ndarray) -> float:
     """
     points_rgb = np.asarray(points_rgb, dtype=float)
     if len(points_rgb) < 5:
-        raise SensorCalibrationError(f"need at least 5 marker positions, got {len(points_rgb)}")
+        raise DegenerateSensorDataError(f"{len(points_rgb)} marker positions, fewer than the 5 "
+                                        f"needed")
     line = fit_line_odr(points_rgb)
+    try:
+        check_stands_out(points_rgb, 0, pooled_noise([], [points_rgb]), "marker line",
+                         "the marker's RMS travel along the line (were its positions at one "
+                         "height?)", "move the vertical joint further")
+    except DegenerateDataError as exc:
+        raise DegenerateSensorDataError(str(exc)) from None
     errors = points_rgb[:, 2] - ray_z_at_line(points_rgb, line)
     return float(np.sqrt(np.mean(errors ** 2)))
 
@@ -117,7 +134,8 @@ def sigma_depth_from_plane(points: np.ndarray, normal: np.ndarray, offset: float
     """
     points = np.asarray(points, dtype=float)
     if len(points) < 100:
-        raise SensorCalibrationError(f"need at least 100 plane points, got {len(points)}")
+        raise DegenerateSensorDataError(f"{len(points)} plane points, fewer than the 100 "
+                                        f"needed")
     deviations = depth_deviations(points, normal, offset)
     deviations = deviations[np.isfinite(deviations)]
     robust = 1.4826 * np.median(np.abs(deviations - np.median(deviations)))
@@ -168,8 +186,8 @@ def fit_depth_bend(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float
 
     mask = np.asarray(plane_mask, bool) & (depth > 0)
     if np.count_nonzero(mask) < 1000:
-        raise SensorCalibrationError(f"need at least 1000 plane pixels, got "
-                                     f"{np.count_nonzero(mask)}")
+        raise DegenerateSensorDataError(f"{np.count_nonzero(mask)} plane pixels, fewer than "
+                                        f"the 1000 needed")
     v, u = np.nonzero(mask)
     z = depth[mask].astype(float)
     points = np.column_stack([(u - cx) / fx * z, (v - cy) / fy * z, z])

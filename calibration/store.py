@@ -37,6 +37,51 @@ def _plain(value):
     return value
 
 
+MAX_DEPTH = 32                  # a calibration file nests 5 levels deep
+MAX_INTEGER_DIGITS = 19         # int64; int() of thousands of digits raises ValueError
+
+
+def _bounded_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_INTEGER_DIGITS:
+        raise ValueError(f"an integer of {len(text)} digits")
+    return int(text)
+
+
+def parse_document(data: bytes) -> object:
+    """Parse a calibration file's bytes (UTF-8 JSON) into a plain tree.
+
+    NaN stands for unknown values (``json.dumps`` writes it). Nesting deeper than
+    :data:`MAX_DEPTH` (which would exhaust the parser's recursion, or that of whoever
+    walks the result), over-long integers and strings that are not valid Unicode are
+    refused.
+
+    Raises
+    ------
+    ValueError
+        With a one-line reason.
+    """
+    try:
+        document = json.loads(data.decode("utf-8-sig"), parse_int=_bounded_int)
+    except RecursionError:
+        raise ValueError(f"nested deeper than {MAX_DEPTH} levels") from None
+    except UnicodeDecodeError as error:
+        raise ValueError(f"not UTF-8 text ({error.reason} at byte {error.start})") from None
+    pending = [(document, 0)]            # iterative: the depth is what is being checked
+    while pending:
+        value, depth = pending.pop()
+        if isinstance(value, dict | list):
+            if depth >= MAX_DEPTH:
+                raise ValueError(f"nested deeper than {MAX_DEPTH} levels")
+            children = [*value, *value.values()] if isinstance(value, dict) else value
+            pending.extend((child, depth + 1) for child in children)
+        elif isinstance(value, str):
+            try:
+                value.encode("utf-8")
+            except UnicodeEncodeError:
+                raise ValueError("a string is not valid Unicode (a lone surrogate)") from None
+    return document
+
+
 @dataclass
 class CalibrationRecord:
     """Everything a calibration file holds.
@@ -102,17 +147,18 @@ def read_calibration(path: str | Path, rig: str | None = None,
     """
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
+        data = parse_document(path.read_bytes())
     except FileNotFoundError:
         raise CalibrationFileError(f"{path}: no such calibration file: run `pointgrasp "
                                    f"calibrate` first") from None
     except (OSError, ValueError) as error:
+        reason = getattr(error, "strerror", None) or str(error).splitlines()[0]
         raise CalibrationFileError(f"{path}: not a readable calibration file "
-                                   f"({str(error).splitlines()[0]})") from None
+                                   f"({reason})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CalibrationFileError(f"{path}: not a pointgrasp calibration file")
     version = data.get("version")
-    if not isinstance(version, int) or version > VERSION:
+    if not isinstance(version, int) or isinstance(version, bool) or version > VERSION:
         raise CalibrationFileError(f"{path}: calibration format {version!r} is newer than this "
                                    f"pointgrasp reads ({VERSION}): upgrade, or recalibrate")
     try:

@@ -16,7 +16,6 @@ the Freiburg camera named in the folder name, else from the ROS default.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from drivers.documents import DocumentError, read_document
 from drivers.errors import DatasetError, FrameError
 from drivers.files import OwnedFolder
 from drivers.frames import Intrinsics, RGBDFrame
@@ -39,6 +39,7 @@ TUM_INTRINSICS = {
 }
 TUM_DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)
 TUM_MAX_TIME_DIFFERENCE_S = 0.02
+MAX_IMAGE_SIDE = 65535            # px: PNG and every RGB-D sensor stay far below it
 
 
 @dataclass(frozen=True)
@@ -57,11 +58,11 @@ class CameraInfo:
 def read_camera_json(path: Path) -> CameraInfo:
     """Parse a ``camera.json``; raise :class:`DatasetError` naming what is wrong."""
     try:
-        doc = json.loads(Path(path).read_text())
+        doc = read_document(path)
     except FileNotFoundError:
         raise DatasetError(f"{path}: camera.json is missing") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DatasetError(f"{path}: camera.json is not valid JSON ({exc})") from None
+    except DocumentError as exc:
+        raise DatasetError(f"{path}: camera.json: {exc}") from None
     if not isinstance(doc, dict):
         raise DatasetError(f"{path}: camera.json must hold a JSON object")
     missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
@@ -77,6 +78,9 @@ def read_camera_json(path: Path) -> CameraInfo:
         if not (math.isfinite(width) and math.isfinite(height)) or \
                 int(width) != width or int(height) != height:
             raise ValueError("width and height must be integers")
+        if not (0 < width <= MAX_IMAGE_SIDE and 0 < height <= MAX_IMAGE_SIDE):
+            raise ValueError(f"width and height must be 1..{MAX_IMAGE_SIDE} px, got "
+                             f"{width:g} x {height:g}")
         scale = values.pop("depth_scale")
         if not math.isfinite(scale) or scale <= 0:
             raise ValueError(f"depth_scale must be a positive number, got {scale}")
@@ -86,13 +90,48 @@ def read_camera_json(path: Path) -> CameraInfo:
     return CameraInfo(intrinsics, scale)
 
 
+def display_name(name: str) -> str:
+    """``name`` as it can be printed and written to JSON: a file name that is not valid
+    UTF-8 (Python holds its bytes as lone surrogates) shows them as ``\\xNN``."""
+    return os.fsencode(name).decode("utf-8", "backslashreplace")
+
+
+def is_valid_name(name: str) -> bool:
+    """Whether a file name (as :func:`os.fsdecode` gives it) is valid UTF-8."""
+    return display_name(name) == name
+
+
+def _decode_image(path: Path, frame_id: str, what: str) -> np.ndarray | None:
+    """Decode an image file, or None when it is not a readable image.
+
+    The file is read by Python and decoded from memory: OpenCV's ``imread`` crashes
+    the process on a path that is not valid UTF-8.
+    """
+    try:
+        with open(path, "rb") as handle:
+            data = np.frombuffer(handle.read(), dtype=np.uint8)
+    except FileNotFoundError:
+        raise FrameError(f"frame {frame_id}: {what} {display_name(str(path))} is missing") \
+            from None
+    except (OSError, ValueError) as exc:
+        raise FrameError(f"frame {frame_id}: {what} {display_name(str(path))} is unreadable "
+                         f"({getattr(exc, 'strerror', None) or exc})") from None
+    if data.size == 0:
+        return None
+    try:
+        return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error:                   # e.g. a header claiming more pixels than OpenCV allows
+        return None
+
+
 def read_color(path: Path, frame_id: str) -> np.ndarray:
     """Read a colour image as RGB uint8, shape (H, W, 3)."""
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    image = _decode_image(path, frame_id, "colour image")
+    shown = display_name(str(path))
     if image is None:
-        raise FrameError(f"frame {frame_id}: colour image {path} is unreadable or truncated")
+        raise FrameError(f"frame {frame_id}: colour image {shown} is unreadable or truncated")
     if image.dtype != np.uint8:
-        raise FrameError(f"frame {frame_id}: colour image {path} is {image.dtype}, not 8-bit")
+        raise FrameError(f"frame {frame_id}: colour image {shown} is {image.dtype}, not 8-bit")
     if image.ndim == 2:
         image = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
     elif image.shape[2] == 4:
@@ -104,14 +143,15 @@ def read_color(path: Path, frame_id: str) -> np.ndarray:
 
 def read_depth(path: Path, frame_id: str, depth_scale: float) -> np.ndarray:
     """Read a uint16 depth PNG as float32 metres, shape (H, W); 0 = no reading."""
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    raw = _decode_image(path, frame_id, "depth image")
+    shown = display_name(str(path))
     if raw is None:
-        raise FrameError(f"frame {frame_id}: depth image {path} is unreadable or truncated")
+        raise FrameError(f"frame {frame_id}: depth image {shown} is unreadable or truncated")
     if raw.ndim != 2:
-        raise FrameError(f"frame {frame_id}: depth image {path} has {raw.shape[2]} channels, "
+        raise FrameError(f"frame {frame_id}: depth image {shown} has {raw.shape[2]} channels, "
                          "expected one")
     if raw.dtype != np.uint16:
-        raise FrameError(f"frame {frame_id}: depth image {path} is {raw.dtype}, expected uint16")
+        raise FrameError(f"frame {frame_id}: depth image {shown} is {raw.dtype}, expected uint16")
     return (raw.astype(np.float32) / np.float32(depth_scale)).astype(np.float32)
 
 
@@ -168,6 +208,10 @@ class DatasetCamera:
             When a file is missing, unreadable, of the wrong type or size.
         """
         color_path, depth_path = self._pairs[frame_id]
+        for path in (color_path, depth_path):
+            if path is not None and not is_valid_name(path.name):
+                raise FrameError(f"frame {frame_id}: the file name {path.parent.name}/"
+                                 f"{display_name(path.name)} is not valid UTF-8: rename it")
         if color_path is None:
             raise FrameError(f"frame {frame_id}: no colour image")
         if depth_path is None:
@@ -193,15 +237,19 @@ def _project_pairs(root: Path) -> dict[str, tuple[Path | None, Path | None]]:
     color_dir, depth_dir = root / "color", root / "depth"
     if not color_dir.is_dir() and not depth_dir.is_dir():
         raise DatasetError(f"{root}: neither color/ nor depth/ exists")
-    # Hidden files are temporary files of an interrupted writer.
+    # Hidden files are temporary files of an interrupted writer. Frame ids are the
+    # names' printable forms (display_name), so that a name that is not UTF-8 is one
+    # frame that load() refuses, not a string that breaks printing or JSON.
     colors: dict[str, Path] = {}
     for p in sorted(color_dir.glob("[!.]*")) if color_dir.is_dir() else []:
         if p.suffix.lower() in COLOR_SUFFIXES:
-            if p.stem in colors:
-                raise DatasetError(f"{color_dir}: {colors[p.stem].name} and {p.name} are both "
-                                   f"frame {p.stem}")
-            colors[p.stem] = p
-    depths = {p.stem: p for p in sorted(depth_dir.glob("[!.]*.png"))} \
+            frame_id = display_name(p.stem)
+            if frame_id in colors:
+                raise DatasetError(f"{display_name(str(color_dir))}: "
+                                   f"{display_name(colors[frame_id].name)} and "
+                                   f"{display_name(p.name)} are both frame {frame_id}")
+            colors[frame_id] = p
+    depths = {display_name(p.stem): p for p in sorted(depth_dir.glob("[!.]*.png"))} \
         if depth_dir.is_dir() else {}
     return {i: (colors.get(i), depths.get(i)) for i in sorted(set(colors) | set(depths))}
 
@@ -218,9 +266,13 @@ def _read_tum_list(path: Path) -> list[tuple[float, str]]:
             continue
         parts = line.split()
         try:
-            entries.append((float(parts[0]), parts[1]))
+            stamp = float(parts[0])
+            if not math.isfinite(stamp):
+                raise ValueError(stamp)
+            entries.append((stamp, parts[1]))
         except (ValueError, IndexError):
-            raise DatasetError(f"{path}:{number}: expected 'timestamp filename'") from None
+            raise DatasetError(f"{path}:{number}: expected 'timestamp filename' with a finite "
+                               f"timestamp") from None
     return entries
 
 

@@ -97,7 +97,7 @@ class OwnedFolder:
             for line in lines:
                 try:
                     name = json.loads(line)
-                except ValueError:
+                except (ValueError, RecursionError):   # RecursionError: a hostile line
                     continue                    # a line torn by an interruption
                 if isinstance(name, str):
                     self._owned.add(name)

@@ -9,13 +9,14 @@ impossible.
 from __future__ import annotations
 
 import math
+import reprlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 
+from drivers.documents import DocumentError, read_document
 from drivers.errors import DriverError
 
 RIGS_DIR = Path(__file__).resolve().parents[1] / "data" / "rigs"
@@ -193,13 +194,12 @@ def load_rig(name_or_path: str | Path) -> RigSpec:
     """
     path = rig_path(name_or_path)
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = read_document(path, "yaml")
     except FileNotFoundError:
         known = ", ".join(sorted(p.stem for p in RIGS_DIR.glob("*.yaml")))
         raise RigError(f"{path}: no such rig file (known rigs: {known})") from None
-    except (OSError, yaml.YAMLError) as error:
-        reason = str(error).splitlines()[0]
-        raise RigError(f"{path}: cannot read the rig file: {reason}") from None
+    except DocumentError as error:
+        raise RigError(f"{path}: cannot read the rig file: {error}") from None
     return parse_rig(raw, source=path.name)
 
 
@@ -216,7 +216,8 @@ def parse_rig(raw: object, source: str = "rig") -> RigSpec:
         raise RigError(f"{source}: tool.limits_deg: the tool servo turns within 0..180 deg")
     dictionary = r.text("marker.dictionary")
     if not dictionary.startswith("DICT_") or not hasattr(cv2.aruco, dictionary):
-        raise RigError(f"{source}: marker.dictionary: unknown ArUco dictionary {dictionary!r}")
+        raise RigError(f"{source}: marker.dictionary: unknown ArUco dictionary "
+                       f"{_shown(dictionary)}")
     marker_count = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)) \
         .bytesList.shape[0]
     marker_id = r.integer("marker.id", low=0)
@@ -232,14 +233,18 @@ def parse_rig(raw: object, source: str = "rig") -> RigSpec:
             or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0
                        for v in resolution)):
         raise RigError(f"{source}: camera.resolution: must be [width, height] in pixels, "
-                       f"got {resolution!r}")
+                       f"got {_shown(resolution)}")
     camera_range = tuple(v / 1000.0 for v in r.interval("camera.range_mm", low=0.0))
     position = r.get("camera.position_mm")
     if (not isinstance(position, list) or len(position) != 3
             or not all(_is_number(v) for v in position)):
-        raise RigError(f"{source}: camera.position_mm: must be [x, y, z] in mm, got {position!r}")
+        raise RigError(f"{source}: camera.position_mm: must be [x, y, z] in mm, got "
+                       f"{_shown(position)}")
+    model = r.get("camera.model", "RGB-D camera")
+    if not isinstance(model, str | int | float) or isinstance(model, bool):
+        raise RigError(f"{source}: camera.model: must be a name, got {_shown(model)}")
     camera = CameraSpec(
-        model=str(r.get("camera.model", "RGB-D camera")), width=resolution[0],
+        model=str(model), width=resolution[0],
         height=resolution[1],
         horizontal_fov=math.radians(r.number("camera.horizontal_fov_deg", low=1.0, high=179.0)),
         range=camera_range, position=tuple(v / 1000.0 for v in position),
@@ -311,6 +316,17 @@ def _check_marker_visible(rig: RigSpec, source: str) -> None:
                        f"outside the image (pixel {u:.0f}, {v:.0f})")
 
 
+_SHOWN = reprlib.Repr()
+_SHOWN.maxstring = _SHOWN.maxother = 40
+_SHOWN.maxlevel, _SHOWN.maxlist, _SHOWN.maxdict = 2, 4, 4
+
+
+def _shown(value: object) -> str:
+    """A short ``repr`` for messages: YAML aliases can make a value of a small file huge."""
+    text = _SHOWN.repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
 def _is_number(value: object) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
@@ -338,11 +354,11 @@ class _Reader:
     def number(self, key: str, low: float | None = None, high: float | None = None) -> float:
         value = self.get(key)
         if not _is_number(value):
-            raise RigError(f"{self.source}: {key}: must be a number, got {value!r}")
+            raise RigError(f"{self.source}: {key}: must be a number, got {_shown(value)}")
         if low is not None and value < low:
-            raise RigError(f"{self.source}: {key}: must be at least {low:g}, got {value!r}")
+            raise RigError(f"{self.source}: {key}: must be at least {low:g}, got {_shown(value)}")
         if high is not None and value > high:
-            raise RigError(f"{self.source}: {key}: must be at most {high:g}, got {value!r}")
+            raise RigError(f"{self.source}: {key}: must be at most {high:g}, got {_shown(value)}")
         return float(value)
 
     def positive(self, key: str) -> float:
@@ -354,20 +370,21 @@ class _Reader:
     def integer(self, key: str, low: int) -> int:
         value = self.get(key)
         if not isinstance(value, int) or isinstance(value, bool) or value < low:
-            raise RigError(f"{self.source}: {key}: must be an integer >= {low}, got {value!r}")
+            raise RigError(f"{self.source}: {key}: must be an integer >= {low}, got "
+                           f"{_shown(value)}")
         return value
 
     def text(self, key: str) -> str:
         value = self.get(key)
         if not isinstance(value, str) or not value:
-            raise RigError(f"{self.source}: {key}: must be a non-empty string, got {value!r}")
+            raise RigError(f"{self.source}: {key}: must be a non-empty string, got {_shown(value)}")
         return value
 
     def choice(self, key: str, options: tuple[str, ...]) -> str:
         value = self.get(key)
         if value not in options:
             raise RigError(f"{self.source}: {key}: must be one of {', '.join(options)}, "
-                           f"got {value!r}")
+                           f"got {_shown(value)}")
         return value
 
     def interval(self, key: str, low: float | None = None) -> tuple[float, float]:
@@ -375,7 +392,7 @@ class _Reader:
         if (not isinstance(value, list) or len(value) != 2
                 or not all(_is_number(v) for v in value) or value[0] >= value[1]):
             raise RigError(f"{self.source}: {key}: must be [low, high] with low < high, "
-                           f"got {value!r}")
+                           f"got {_shown(value)}")
         if low is not None and value[0] < low:
-            raise RigError(f"{self.source}: {key}: must not go below {low:g}, got {value!r}")
+            raise RigError(f"{self.source}: {key}: must not go below {low:g}, got {_shown(value)}")
         return float(value[0]), float(value[1])

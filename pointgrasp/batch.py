@@ -29,7 +29,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from drivers.dataset import DatasetCamera
+from drivers.dataset import DatasetCamera, display_name
+from drivers.documents import DocumentError, parse_json, read_document
 from drivers.errors import DriverError
 from drivers.files import TEMPORARY_PREFIX, write_atomically
 from pointgrasp.errors import PointgraspError
@@ -78,7 +79,7 @@ def plan_tasks(datasets: list[Path]) -> list[FrameTask]:
     BatchError
         When two datasets share a folder name.
     """
-    names = [Path(d).resolve().name for d in datasets]
+    names = [display_name(Path(d).resolve().name) for d in datasets]   # keys go to CSV, JSON
     if len(set(names)) != len(names):
         raise BatchError("datasets must have distinct folder names: " + ", ".join(names))
     tasks = []
@@ -284,8 +285,8 @@ def _write_manifest(out: Path, tasks: list[FrameTask], params: PerceptionParams,
     path = out / "batch.json"
     if path.is_file():
         try:
-            earlier = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            earlier = read_document(path, allow_nonfinite=True)
+        except (OSError, DocumentError):
             earlier = None
         if earlier != manifest:
             differing = [k for k in manifest if not earlier or earlier.get(k) != manifest[k]]
@@ -301,8 +302,8 @@ def _read_failures(path: Path) -> list[dict]:
     if path.is_file():
         for line in path.read_text(errors="replace").splitlines():
             try:
-                failure = json.loads(line)
-            except json.JSONDecodeError:
+                failure = parse_json(line, allow_nonfinite=True)
+            except DocumentError:
                 continue
             if isinstance(failure, dict) and "id" in failure:
                 failures.append(failure)
@@ -314,10 +315,10 @@ def _done(path: Path) -> bool:
     if not path.is_file():
         return False
     try:
-        doc = json.loads(path.read_text())
+        doc = read_document(path, allow_nonfinite=True)
         if isinstance(doc, dict) and {"id", "plane", "objects", "timing_ms"} <= set(doc):
             return True
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+    except (OSError, DocumentError):
         pass
     path.unlink(missing_ok=True)
     return False

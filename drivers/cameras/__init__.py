@@ -18,7 +18,6 @@ its own (``openni_lib``, ``registration``, ``calibration`` for ``astra``; ``alig
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -41,6 +40,7 @@ from drivers.cameras.openni2 import OpenNICamera, SoftwareRegistration, rgbd_fro
 from drivers.cameras.orbbec import OrbbecCamera, rgbd_from_orbbec
 from drivers.cameras.realsense import RealSenseCamera, rgbd_from_realsense
 from drivers.dataset import DatasetCamera
+from drivers.documents import DocumentError, read_document
 from drivers.errors import DriverError
 from drivers.frames import Camera, Intrinsics, RGBDFrame
 
@@ -102,10 +102,10 @@ def read_registration_file(path: str | os.PathLike) -> dict:
     """
     path = Path(path)
     try:
-        doc = json.loads(path.read_text())
+        doc = read_document(path)
     except FileNotFoundError:
         raise CameraError(f"{path}: no such calibration file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except DocumentError as exc:
         raise CameraError(f"{path}: not a JSON calibration file ({exc})") from None
     if not isinstance(doc, dict):
         raise CameraError(f"{path}: a calibration file holds a JSON object")

@@ -23,6 +23,7 @@ from calibration.correction import fit_axis_linear, fit_planar_affine
 from calibration.handeye import solve_eye_to_hand
 from calibration.scara import (
     CalibrationError,
+    DegenerateDataError,
     fit_axis,
     fit_circle_2d,
     rotation_about,
@@ -130,9 +131,9 @@ def test_least_squares_axis_with_noise_and_its_uncertainty():
 
 def test_bad_scara_measurements_say_what_to_redo():
     m0 = np.array([0.3, 0.0, 1.0])
-    with pytest.raises(CalibrationError, match="too small to resolve"):
+    with pytest.raises(DegenerateDataError, match="0.50 deg is below the minimum 2 deg"):
         two_step(np.array([0, -0.5, -0.8]), m0, m0 + 0.001, math.radians(0.5))
-    with pytest.raises(CalibrationError, match="barely moved"):
+    with pytest.raises(DegenerateDataError, match="moved 1.0 mm across the axis .* minimum 5 mm"):
         two_step(np.array([0, -0.5, -0.8]), m0, m0 + 0.001, math.radians(10))
     with pytest.raises(CalibrationError, match="NaN"):
         two_step(np.array([0, -0.5, -0.8]), m0, np.full(3, np.nan), math.radians(10))
@@ -150,7 +151,7 @@ def test_three_point_is_exact_without_noise():
     tool = np.array([[0.2, 0.0, 0.05], [0.25, 0.0, 0.05], [0.25, 0.05, 0.05]])
     markers = apply(T, marker_in_robot(tool, np.zeros(3), offset))
     np.testing.assert_allclose(three_point(markers, tool[0], offset), T, atol=1e-12)
-    with pytest.raises(CalibrationError, match="did not move"):
+    with pytest.raises(DegenerateDataError, match="moved 0.0 mm, below the minimum 5 mm"):
         three_point(np.array([markers[0]] * 3), tool[0], offset)
 
 
@@ -231,7 +232,7 @@ def test_axis_linear_and_affine_corrections_are_exact():
     skewed = reference @ A.T + [0.01, 0.0]
     affine = fit_planar_affine(skewed, reference)
     np.testing.assert_allclose(affine.apply(skewed), reference, atol=1e-12)
-    with pytest.raises(CalibrationError, match="all measured values are equal"):
+    with pytest.raises(DegenerateDataError, match="all 5 measured values are equal"):
         fit_axis_linear(np.ones((5, 2)), reference[:5])
     with pytest.raises(CalibrationError, match="collinear"):
         fit_planar_affine(np.column_stack([np.arange(5.0), np.arange(5.0)]), reference[:5])
@@ -346,3 +347,156 @@ def test_depth_bend_is_recovered_from_a_plane(k, tilt, offset, scale):
     assert bend.k == pytest.approx(k, abs=2e-5)
     assert bend.rms_after <= bend.rms_before + 1e-12
     assert bend.rms_after < 1e-5
+
+
+# --- degenerate data: refused with the measure and its limit ------------------------------------
+def test_degenerate_scara_data_is_refused_with_its_measure():
+    """Known truth: the simulated camera and arcs of ``scara_measurements``. Each case is
+    the good data made degenerate one way; the good data are accepted."""
+    rng = np.random.default_rng(11)
+    T = random_camera(rng)
+    arcs, track, normal = scara_measurements(T, rng, noise=0.0005)
+    good = fit_axis(arcs, track, normal, bootstrap=0)
+    assert math.degrees(math.acos(good.z_axis @ T[:3, 2])) < 1.0
+    # Collinear marker positions: the arc's points on its chord, plus the same noise.
+    chord = np.linspace(arcs[0][0], arcs[0][-1], 5) + rng.normal(0, 0.0005, (5, 3))
+    with pytest.raises(DegenerateDataError,
+                       match=r"arc 0: .*collinear.* times the noise .* below the minimum 5"):
+        fit_axis([chord, arcs[1]], track, normal)
+    exact_line = np.linspace(arcs[0][0], arcs[0][-1], 5)
+    with pytest.raises(DegenerateDataError, match=r"collinear: .*\(0.0 times the noise\)"):
+        fit_axis([exact_line], track, normal)
+    # Fewer points than the method needs.
+    with pytest.raises(DegenerateDataError, match="arc 1: 2 marker positions, fewer than the 3"):
+        fit_axis([arcs[0], arcs[1][:2]], track, normal)
+    with pytest.raises(DegenerateDataError, match="vertical track: 2 marker positions"):
+        fit_axis(arcs, track[:2], normal)
+    # All track positions at one height: noise about one point.
+    still = track[0] + rng.normal(0, 0.0005, (5, 3))
+    with pytest.raises(DegenerateDataError, match=r"moved \d\.\d mm \(its positions are at "
+                                                  r"one height\), below the minimum 20 mm"):
+        fit_axis(arcs, still, normal)
+    # A shoulder rotation too small to define the axis (eq 9).
+    m0 = apply(T, [0.45, 0.0, 0.4])
+    m1 = apply(T, [0.45 * math.cos(0.01), 0.45 * math.sin(0.01), 0.4])
+    with pytest.raises(DegenerateDataError, match="0.57 deg is below the minimum 2 deg"):
+        two_step(T[:3, 2], m0, m1, 0.01)
+    with pytest.raises(CalibrationError, match="rotation is nan"):
+        two_step(T[:3, 2], m0, m1, float("nan"))
+    assert issubclass(DegenerateDataError, CalibrationError)
+    assert issubclass(DegenerateDataError, ValueError)
+
+
+def test_degenerate_cartesian_data_is_refused_with_its_measure():
+    rng = np.random.default_rng(12)
+    T = random_camera(rng)
+    offset = np.array([0.05, 0.0, 0.07])
+    # Paper 001's three points with the second move along the first: collinear.
+    tool = np.array([[0.2, 0.0, 0.05], [0.25, 0.0, 0.05], [0.3, 0.001, 0.05]])
+    markers = apply(T, marker_in_robot(tool, np.zeros(3), offset))
+    with pytest.raises(DegenerateDataError, match=r"collinear: the two moves are 1\.1 deg from "
+                                                  r"parallel, below the minimum 6 deg"):
+        three_point(markers, tool[0], offset)
+    # Least squares over a grid: good, then fewer points, a line, one yaw for the offset.
+    tool = rng.uniform([0.15, -0.15, 0.0], [0.3, 0.15, 0.1], (20, 3))
+    yaw = rng.uniform(-0.8, 0.8, 20)
+    measured = apply(T, marker_in_robot(tool, yaw, offset)) + rng.normal(0, 0.001, (20, 3))
+    fit = fit_least_squares(measured, tool, yaw, offset, fit_marker_offset=True,
+                            fit_depth_scale=True)
+    np.testing.assert_allclose(fit.t_marker_tool[:2], offset[:2], atol=0.005)
+    with pytest.raises(DegenerateDataError, match="3 points, fewer than the 4 needed"):
+        fit_least_squares(measured[:3], tool[:3], yaw[:3], offset)
+    line = np.outer(np.linspace(0.15, 0.3, 8), [1.0, 0.5, 0.0])
+    with pytest.raises(DegenerateDataError, match=r"collinear .*condition number .* above the "
+                                                  r"limit 1000"):
+        fit_least_squares(apply(T, marker_in_robot(line, np.zeros(8), offset)), line,
+                          np.zeros(8), offset)
+    same_yaw = np.zeros(20)
+    measured = apply(T, marker_in_robot(tool, same_yaw, offset)) + rng.normal(0, 0.001, (20, 3))
+    with pytest.raises(DegenerateDataError, match=r"do not determine the offset .*condition "
+                                                  r"number .* above the limit 10000"):
+        fit_least_squares(measured, tool, same_yaw, offset, fit_marker_offset=True)
+
+
+def test_degenerate_corrections_are_refused_relative_to_their_noise():
+    rng = np.random.default_rng(13)
+    reference = rng.uniform(-0.2, 0.2, (30, 2))
+    measured = reference * [1.03, 0.98] + rng.normal(0, 0.001, (30, 2))
+    fit_axis_linear(measured, reference)                       # spread 400 mm, noise 1 mm
+    fit_planar_affine(measured, reference)
+    # y spans 2 mm at 1 mm of noise: its gain is noise.
+    narrow = measured.copy()
+    narrow[:, 1] = rng.uniform(-0.001, 0.001, 30)
+    with pytest.raises(DegenerateDataError, match=r"axis 1: .* standard error is \d+\.\d+, above "
+                                                  r"the limit 0.05"):
+        fit_axis_linear(narrow, reference)
+    with pytest.raises(DegenerateDataError, match=r"nearly collinear .* above the limit 0.05"):
+        fit_planar_affine(narrow, reference)
+    with pytest.raises(DegenerateDataError, match="2 .measured, reference. rows, fewer than the 3"):
+        fit_axis_linear(measured[:2], reference[:2])
+
+
+def test_degenerate_sensor_data_is_refused():
+    from calibration.sensor import (
+        DegenerateSensorDataError,
+        SensorCalibrationError,
+        sigma_rgb_from_line,
+    )
+
+    rng = np.random.default_rng(14)
+    line = np.column_stack([np.full(8, 0.1), np.full(8, 0.05), np.linspace(0.8, 0.9, 8)])
+    assert sigma_rgb_from_line(line + rng.normal(0, 0.001, (8, 3))) > 0
+    at_one_height = line[0] + rng.normal(0, 0.001, (8, 3))
+    with pytest.raises(DegenerateSensorDataError,
+                       match=r"one height.* times the noise .* below the minimum 5"):
+        sigma_rgb_from_line(at_one_height)
+    with pytest.raises(DegenerateDataError, match="4 marker positions, fewer than the 5"):
+        sigma_rgb_from_line(line[:4])
+    assert issubclass(DegenerateSensorDataError, SensorCalibrationError)
+
+
+# --- calibration files: hostile documents -------------------------------------------------------
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=6),
+    lambda children: st.lists(children, max_size=4)
+    | st.dictionaries(st.text(max_size=4), children, max_size=4),
+    max_leaves=30)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.one_of(st.binary(max_size=300), json_values.map(json.dumps),
+                 st.dictionaries(st.sampled_from(["rig", "camera", "method", "result", "created",
+                                                  "measurements", "quality", "version"]),
+                                 json_values).map(
+                     lambda d: json.dumps({"format": "pointgrasp-calibration", "version": 1,
+                                           "rig": "vicra", "camera": {}, "method": "m",
+                                           "result": {}, "created": 0, **d}))),
+       st.booleans())
+def test_reading_any_file_gives_a_record_or_a_calibration_file_error(tmp_path_factory, data,
+                                                                     checked):
+    path = tmp_path_factory.mktemp("cal") / "cal.json"
+    path.write_bytes(data if isinstance(data, bytes) else data.encode("utf-8", "surrogatepass"))
+    camera = {"width": 640, "height": 480, "fx": 570.0, "fy": 570.0, "cx": 319.5, "cy": 239.5}
+    try:
+        record = read_calibration(path, rig="vicra" if checked else None,
+                                  camera=camera if checked else None)
+    except CalibrationFileError as exc:
+        assert "\n" not in str(exc)
+        return
+    assert isinstance(record, CalibrationRecord) and isinstance(record.result, dict)
+
+
+@pytest.mark.parametrize("text, reason", [
+    ("[" * 100_000 + "]" * 100_000, "nested deeper than 32 levels"),
+    ('{"a":' * 100_000 + "1" + "}" * 100_000, "nested deeper than 32 levels"),
+    ('{"format": "pointgrasp-calibration", "version": ' + "9" * 5000 + "}",
+     "an integer of 5000 digits"),
+    ('{"format": "pointgrasp-calibration", "rig": "\\udc80"}', "not valid Unicode"),
+    ('{"format": "pointgrasp-calibration", "version": true}', "newer"),
+])
+def test_hostile_calibration_files_are_refused(tmp_path, text, reason):
+    path = tmp_path / "cal.json"
+    path.write_text(text)
+    with pytest.raises(CalibrationFileError, match=reason):
+        read_calibration(path)

@@ -1,4 +1,5 @@
 import json
+import re
 
 import cv2
 import numpy as np
@@ -50,7 +51,10 @@ def write_camera(root, doc):
     ({**CAMERA, "depth_scale": 0}, "depth_scale"),
     ({**CAMERA, "width": 64.5}, "integers"),
     ({**CAMERA, "fy": -1}, "positive"),
-    ({**CAMERA, "width": 1e999}, "integers"),
+    ({**CAMERA, "width": 1e999}, "inf .not finite. at width"),
+    ({**CAMERA, "fx": float("nan")}, "nan .not finite. at fx"),
+    ({**CAMERA, "width": 10 ** 30}, "64 bits"),
+    ({**CAMERA, "width": 10 ** 6}, "1..65535 px"),
     ({**CAMERA, "depth_scale": True}, "numbers"),
 ])
 def test_malformed_camera_json(tmp_path, doc, message):
@@ -164,8 +168,189 @@ def test_two_colour_files_for_one_frame(tmp_path):
         DatasetCamera(tmp_path)
 
 
-def test_tum_bad_line(tmp_path):
-    (tmp_path / "rgb.txt").write_text("abc\n")
+@pytest.mark.parametrize("line", ["abc", "nan rgb/a.png", "inf rgb/a.png", "1e999 rgb/a.png"])
+def test_tum_bad_line(tmp_path, line):
+    (tmp_path / "rgb.txt").write_text(line + "\n")
     (tmp_path / "depth.txt").write_text("")
     with pytest.raises(DatasetError, match="timestamp filename"):
         DatasetCamera(tmp_path)
+
+
+# --- the safe JSON / YAML loaders ---------------------------------------------------------------
+plain_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=6),
+    lambda children: st.lists(children, max_size=4)
+    | st.dictionaries(st.text(max_size=4), children, max_size=4),
+    max_leaves=30)
+
+
+def _depth(value) -> int:
+    if isinstance(value, dict | list):
+        children = value.values() if isinstance(value, dict) else value
+        return 1 + max((_depth(c) for c in children), default=0)
+    return 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(plain_values, st.booleans())
+def test_json_loader_returns_the_document_or_a_document_error(value, allow_nonfinite):
+    import math
+
+    from drivers.documents import MAX_DEPTH, DocumentError, parse_json
+
+    text = json.dumps(value)
+    try:
+        parsed = parse_json(text, allow_nonfinite)
+    except DocumentError as exc:
+        assert "\n" not in str(exc)
+        floats = [v for v in _leaves(value) if isinstance(v, float)]
+        integers = [v for v in _leaves(value) if isinstance(v, int) and not isinstance(v, bool)]
+        strings = [v for v in _leaves(value) if isinstance(v, str)]
+        assert (any(not math.isfinite(v) for v in floats) and not allow_nonfinite
+                or any(abs(v) >= 2 ** 63 for v in integers) or _depth(value) > MAX_DEPTH
+                or any(not _encodable(s) for s in strings)), str(exc)
+        return
+    assert json.dumps(parsed) == text                 # the same document, NaN included
+
+
+def _leaves(value):
+    if isinstance(value, dict):
+        yield from value.keys()
+        for child in value.values():
+            yield from _leaves(child)
+    elif isinstance(value, list):
+        for child in value:
+            yield from _leaves(child)
+    else:
+        yield value
+
+
+def _encodable(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.binary(max_size=200), st.text(max_size=200),
+                 st.text(alphabet="[]{}:,\"0123456789-eE.naNIfity \\u", max_size=200)))
+def test_loaders_never_raise_anything_but_their_error_on_arbitrary_input(data):
+    import yaml
+
+    from drivers.documents import DocumentError, check_tree, parse_json, parse_yaml
+
+    for parse in (parse_json, parse_yaml):
+        try:
+            document = parse(data)
+        except DocumentError as exc:
+            assert "\n" not in str(exc)
+            continue
+        assert check_tree(document, allow_nonfinite=True) is document
+    # What PyYAML itself dumps comes back whole.
+    if isinstance(data, str):
+        try:
+            assert parse_yaml(yaml.safe_dump({"value": data}))["value"] == data
+        except DocumentError as exc:                 # PyYAML refuses some characters
+            assert "special characters" in str(exc) or "unacceptable" in str(exc)
+
+
+@settings(max_examples=200, deadline=None)
+@given(plain_values)
+def test_yaml_loader_round_trips_plain_documents(value):
+    import math
+
+    import yaml
+
+    from drivers.documents import DocumentError, parse_yaml
+
+    try:
+        text = yaml.safe_dump(value)
+    except yaml.YAMLError:
+        return
+    try:
+        parsed = parse_yaml(text)
+    except DocumentError as exc:
+        assert any(isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 2 ** 63
+                   or isinstance(v, str) and not _encodable(v) for v in _leaves(value)) \
+            or "special characters" in str(exc) or "unacceptable" in str(exc), str(exc)
+        return
+    if not any(isinstance(v, float) and math.isnan(v) for v in _leaves(value)):
+        assert parsed == value
+
+
+@pytest.mark.parametrize("text, reason", [
+    ("[" * 100_000 + "]" * 100_000, "nested deeper than 64 levels"),
+    ('{"width": ' + "9" * 5000 + "}", "integer of 5000 digits"),
+    ('{"width": 1e400}', "inf (not finite) at width"),
+    ('{"a": {"b": [0, NaN]}}', "nan (not finite) at a.b[1]"),
+    ('{"a": "\\ud800"}', "not valid Unicode"),
+    (b"\xff\xfe{}", "not UTF-8"),
+])
+def test_camera_json_refuses_hostile_documents(tmp_path, text, reason):
+    path = tmp_path / "camera.json"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(DatasetError, match=re.escape(reason)):
+        read_camera_json(path)
+
+
+@pytest.mark.parametrize("text, reason", [
+    ("[" * 100_000 + "]" * 100_000, "nested deeper than 64 levels"),
+    ("{a: " * 10_000 + "1" + "}" * 10_000, "nested deeper than 64 levels"),
+    ("".join("  " * i + "-\n" for i in range(3000)), "nested deeper than 64 levels"),
+    ("kind: " + "9" * 5000, "integer of 5000 characters"),
+    ("kind: 0x" + "f" * 30, "does not fit in 64 bits"),
+    ("kind: " + "1:" * 3000 + "1", "does not fit in 64 bits"),
+    ("kind: 2001-13-45", "month must be in 1..12"),
+    ("a: &a [*a]", "refers to itself"),
+    ("a: !!python/object/apply:os.system [ls]", "could not determine a constructor"),
+])
+def test_rig_file_refuses_hostile_documents(tmp_path, text, reason):
+    from drivers.rig import RigError, load_rig
+
+    path = tmp_path / "rig.yaml"
+    path.write_text(text)
+    with pytest.raises(RigError, match=re.escape(reason)) as caught:
+        load_rig(path)
+    assert "\n" not in str(caught.value)
+
+
+def test_a_rig_file_of_many_aliases_is_read_in_linear_time(tmp_path):
+    """A 'billion laughs' file: 9^12 leaves by aliases. It is a shallow tree of shared
+    lists, so the loader passes it, and the validator's message shows a bounded repr."""
+    from drivers.rig import RigError, load_rig
+
+    text = "x0: &x0 [a, a, a, a, a, a, a, a, a]\n" + "".join(
+        f"x{i}: &x{i} [" + ", ".join([f"*x{i - 1}"] * 9) + "]\n" for i in range(1, 12))
+    path = tmp_path / "rig.yaml"
+    path.write_text(text + "kind: *x11\n")
+    with pytest.raises(RigError, match=r"kind: must be one of scara, dobot, got \[\[\[") as caught:
+        load_rig(path)
+    assert len(str(caught.value)) < 200
+
+
+@settings(max_examples=200, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(plain_values)
+def test_rig_parser_returns_a_rig_or_a_rig_error(tmp_path, value):
+    """A valid rig file with one field replaced by an arbitrary YAML value."""
+    import yaml
+
+    from drivers.rig import RIGS_DIR, RigError, RigSpec, load_rig
+
+    doc = yaml.safe_load((RIGS_DIR / "vicra.yaml").read_text())
+    sections = sorted(k for k, v in doc.items() if isinstance(v, dict))
+    section = sections[len(json.dumps(value, default=str)) % len(sections)]
+    field = sorted(doc[section])[0]
+    doc[section][field] = value
+    path = tmp_path / "rig.yaml"
+    try:
+        path.write_text(yaml.safe_dump(doc))
+    except yaml.YAMLError:
+        return
+    try:
+        assert isinstance(load_rig(path), RigSpec)
+    except RigError as exc:
+        assert "\n" not in str(exc)

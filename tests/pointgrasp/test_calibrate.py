@@ -160,3 +160,41 @@ def test_vision_rezeroes_the_vertical_joint():
         assert abs(seen - true_tip) < 0.008
     finally:
         sim.close()
+
+
+class SlippingShoulder:
+    """The simulated arm with a shoulder coupling that slips: the joint turns by only
+    ``share`` of every move (a fault of real arms); everything else is the arm's own."""
+
+    def __init__(self, robot, share: float):
+        self.robot, self.share = robot, share
+
+    def move_joints(self, delta, speed: float = 0.5) -> None:
+        delta = dict(delta)
+        if "shoulder" in delta:
+            delta["shoulder"] *= self.share
+        self.robot.move_joints(delta, speed)
+
+    def __getattr__(self, name):
+        return getattr(self.robot, name)
+
+
+@pytest.mark.parametrize("method", ["least_squares", "two_step"])
+def test_a_shoulder_that_barely_turns_gives_no_calibration(method):
+    """Degenerate data from the real capture: the shoulder turns 0.06 deg a step, so the
+    arcs are points and the rotation cannot define the axis. calibrate_rig refuses with
+    the measure, before any record exists to be written (the commands write only what it
+    returns)."""
+    from calibration.scara import DegenerateDataError
+    from pointgrasp.calibrate import calibrate_rig
+    from pointgrasp.rigs import OpenRig
+
+    rig = load_rig("vicra")
+    sim = SimRig(rig, seed=0, profile="ideal", objects=0, targets=0)
+    detector = MarkerDetector(rig.marker.dictionary, rig.marker.size)
+    slipping = OpenRig(rig, SlippingShoulder(sim.robot, 0.01), sim.camera, sim)
+    reason = (r"arc 0: the marker moved \d+\.\d mm, below the minimum 20 mm"
+              if method == "least_squares" else
+              r"moved \d\.\d mm across the axis .* below the minimum 5 mm")
+    with pytest.raises(DegenerateDataError, match=reason):
+        calibrate_rig(slipping, detector, method)
