@@ -120,11 +120,16 @@ def cmd_marker(args) -> int:
     camera = DatasetCamera(args.dataset)
     if args.overlay:
         Path(args.overlay).mkdir(parents=True, exist_ok=True)
-    frames = []
+    frames, failures = [], 0
     for frame_id in tqdm(camera.ids, desc="marker", unit="frame", disable=None,
                          file=sys.stderr):
-        frame = camera.load(frame_id)
-        found = detector.measure(frame)
+        try:
+            frame = camera.load(frame_id)
+            found = detector.measure(frame)
+        except (DriverError, PointgraspError) as exc:   # one bad frame; the others go on
+            failures += 1
+            print(f"pointgrasp: frame {frame_id} skipped: {exc}", file=sys.stderr)
+            continue
         if args.overlay:
             write_image(Path(args.overlay) / f"{frame_id}.png", draw_markers(frame, found))
         markers = [m.to_dict() for m in found.markers.values()
@@ -146,7 +151,7 @@ def cmd_marker(args) -> int:
     if args.json:
         json.dump({"frames": frames}, sys.stdout)
         sys.stdout.write("\n")
-    return EXIT_OK
+    return EXIT_BAD_INPUT if failures else EXIT_OK
 
 
 def cmd_synth(args) -> int:

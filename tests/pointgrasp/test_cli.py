@@ -114,6 +114,16 @@ def test_one_bad_frame_is_reported_and_the_other_kept(small_dataset, damage, rea
     assert [f["id"] for f in frames] == ["000000"]
 
 
+def test_marker_reports_one_bad_frame_and_measures_the_others(small_dataset):
+    color = small_dataset / "color" / "000001.png"
+    color.write_bytes(color.read_bytes()[:1000])
+    result = run("marker", small_dataset, "--dictionary", "DICT_4X4_50", "--size", "0.04",
+                 "--json")
+    line = assert_one_line_error(result)
+    assert "000001" in line and "truncated" in line
+    assert [f["id"] for f in json.loads(result.stdout)["frames"]] == ["000000"]
+
+
 def test_synth_writes_a_readable_dataset(tmp_path):
     result = run("synth", tmp_path / "s", "--frames", "1", "--seed", "4", "--json")
     assert result.returncode == 0, result.stderr
