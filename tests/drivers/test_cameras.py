@@ -444,9 +444,12 @@ def rs_colour(index: int) -> np.ndarray:
 
 
 def write_realsense_recording(path: Path, color_format: str = "rgb8",
-                              planes_mm: tuple[int, ...] = RS_PLANES_MM) -> None:
+                              planes_mm: tuple[int, ...] = RS_PLANES_MM,
+                              missing: frozenset[tuple[str, int]] = frozenset()) -> None:
     """A recording of fronto-parallel planes by librealsense's own recorder, fed from a
-    software device (the SDK's device-free source of frames)."""
+    software device (the SDK's device-free source of frames); frame ``i`` of stream
+    ``"depth"`` or ``"color"`` is left out where ``(stream, i)`` is in ``missing`` (as
+    when a camera drops it)."""
     rs = pytest.importorskip("pyrealsense2")
     width, height = RS_SIZE
 
@@ -484,8 +487,10 @@ def write_realsense_recording(path: Path, color_format: str = "rgb8",
         if color_format == "bgr8":
             color = color[..., ::-1].copy()
         images = (np.full((height, width), plane_mm, np.uint16), color)
-        for sensor, profile, image in zip((depth_sensor, color_sensor), streams, images,
-                                          strict=True):
+        for sensor, profile, image, name in zip((depth_sensor, color_sensor), streams,
+                                                images, ("depth", "color"), strict=True):
+            if (name, index) in missing:
+                continue
             frame = rs.software_video_frame()
             frame.pixels, frame.bpp = image, image.itemsize * (image.size // (width * height))
             frame.stride = width * frame.bpp
@@ -520,7 +525,30 @@ def realsense_recordings(tmp_path_factory):
         write_realsense_recording(paths[fmt], fmt)
     paths["long"] = root / "planes-long.db3"
     write_realsense_recording(paths["long"], "rgb8", planes_mm=(1000,) * 12)
+    paths["gaps"] = root / "planes-gaps.db3"
+    write_realsense_recording(paths["gaps"], "rgb8", planes_mm=RS_GAPS_PLANES_MM,
+                              missing=RS_GAPS_MISSING)
     return paths
+
+
+# Colour starts a frame late, depth frame 2 and colour frame 3 are dropped: only frames
+# 1 and 4 have both.
+RS_GAPS_PLANES_MM = (1000, 1250, 800, 900, 1100)
+RS_GAPS_MISSING = frozenset({("color", 0), ("depth", 2), ("color", 3)})
+
+
+def read_recording(path: Path) -> list[RGBDFrame]:
+    with open_camera("realsense", playback=path, timeout_s=1.0) as camera:
+        frames = []
+        with pytest.raises(EndOfRecording):
+            while True:
+                frames.append(camera.read())
+    return frames
+
+
+def assert_plane(frame: RGBDFrame, plane_mm: int) -> None:
+    """Depth of exactly this plane (the depth frame of the colour frame's instant)."""
+    assert set(np.unique(frame.depth[frame.depth > 0])) == {np.float32(plane_mm / 1000.0)}
 
 
 @pytest.mark.parametrize("color_format", ["rgb8", "bgr8"])
@@ -539,9 +567,9 @@ def test_realsense_playback_aligns_depth_to_colour(realsense_recordings, color_f
     for index, (frame, plane_mm) in enumerate(zip(frames, RS_PLANES_MM, strict=True)):
         assert frame.id == f"{index:06d}" and math.isclose(frame.timestamp, index * 0.033)
         assert np.array_equal(frame.color, rs_colour(index))
+        assert_plane(frame, plane_mm)
         # rs.align at z = 1 m leaves exactly the uncovered columns empty; nearer planes
         # shift further (the strip widens with baseline / z), farther ones less.
-        assert set(np.unique(frame.depth)) <= {0.0, np.float32(plane_mm / 1000.0)}
         if plane_mm == 1000:
             assert np.array_equal(frame.depth == 0, np.broadcast_to(holes, frame.depth.shape))
             # Our software registration agrees with the SDK's on the same geometry.
@@ -563,20 +591,39 @@ def test_realsense_recording_to_a_dataset(realsense_recordings, tmp_path):
     assert set(np.unique(first.depth)) == {0.0, 1.0}
 
 
+def test_realsense_playback_is_the_same_every_time(realsense_recordings):
+    """Every play gives every frame once, in order, with its own depth (the pipeline of
+    both streams used to pair all colour frames with the last depth frame now and then,
+    when the recording had played before its colour sensor started)."""
+    for _ in range(5):
+        frames = read_recording(realsense_recordings["long"])
+        assert [f.id for f in frames] == [f"{i:06d}" for i in range(12)]
+        for index, frame in enumerate(frames):
+            assert math.isclose(frame.timestamp, index * 0.033)
+            assert np.array_equal(frame.color, rs_colour(index))
+            assert_plane(frame, 1000)
+
+
+def test_realsense_playback_skips_frames_without_a_partner(realsense_recordings):
+    frames = read_recording(realsense_recordings["gaps"])
+    assert [f.id for f in frames] == ["000000", "000001"]
+    for frame, index in zip(frames, (1, 4), strict=True):
+        assert math.isclose(frame.timestamp, index * 0.033)
+        assert np.array_equal(frame.color, rs_colour(index))
+        assert_plane(frame, RS_GAPS_PLANES_MM[index])
+
+
 def test_realsense_stalled_stream_times_out_naming_the_device(realsense_recordings):
     with open_camera("realsense", playback=realsense_recordings["long"],
                      timeout_s=0.2) as camera:
-        camera._playback.pause()                   # the stream stops as if unplugged
+        # Paused before it starts (on the first read), the depth stream delivers nothing,
+        # as if unplugged. (Pausing a playing recording waits up to 10 s in the SDK.)
+        camera._recording.depth.playback.pause()
         started = time.monotonic()
         with pytest.raises(CameraTimeout, match=r"RealSense recording .*planes-long.db3: no "
                                                 r"frame within 0.2 s"):
-            for _ in range(12):                    # a few frame sets may wait in the queue
-                camera.read()
+            camera.read()
         assert time.monotonic() - started < 2.0
-        camera._playback.resume()
-        with pytest.raises(EndOfRecording, match="ended after 12 frames"):
-            for _ in range(13):
-                camera.read()
 
 
 def test_realsense_errors_without_a_camera(tmp_path):
