@@ -22,7 +22,10 @@ implements it (written from the firmware):
   the driver drops what came unasked; a board that is still sending after
   :data:`DRAIN_LIMIT_S` babbles, which is a fault. With the default
   ``timeout_s`` (:data:`DEFAULT_TIMEOUT_S`) and ``retries``, a board that
-  babbles or stays silent once connected is a fault within 1 s. Connecting is
+  babbles or stays silent once connected is a fault within 1 s. A host that is
+  not scheduled for a while (a loaded machine) never makes a healthy board
+  look silent or babbling: a read always looks once more after its deadline,
+  and a drain needs bytes in two reads after its limit. Connecting is
   separate: the board resets as its port opens, and the driver asks
   ``CMD_READY`` for up to ``boot_timeout_s`` (5 s by default) before it gives
   up.
@@ -72,6 +75,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import select
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -103,6 +107,7 @@ _log = logging.getLogger(__name__)
 
 DEFAULT_BAUDRATE = 115200
 DEFAULT_TIMEOUT_S = 0.2           # one reply: 4 tries x 0.2 s, a silent board faults in < 1 s
+DEFAULT_RETRIES = 3               # resends of a request without a valid reply
 SLICE_S = 0.020                   # one CMD_STEPS slice: the FPGA's 50 Hz window (s)
 FPGA_STEP_COEFF = 500000          # FPGA period = coeff // steps per slice
 MAX_EXACT_SLICE_STEPS = 730       # every count up to this survives coeff // (coeff // n)
@@ -117,6 +122,7 @@ STOP_SETTLE_SLICES = 5           # after a stop, counters unchanged this many sl
 BOARD_QUEUE_SLOTS = 199           # CMD_QUEUE_SIZE 200, a ring buffer with one slot free
 COUNTER_SIGNS = (1, 1, -1)        # a set direction bit means +steps for base, rear; - forearm
 _READ_POLL_S = 0.01               # pyserial read timeout: how often deadlines are checked
+_DRAIN_CHUNK = 4096               # a drain's read: more than a healthy board ever owes
 _WRITE_TIMEOUT_S = 0.2            # a write the port does not take by then: the link failed
 RESYNC_QUIET_S = 2 * _READ_POLL_S  # after a resync, this much silence: the board is done
 BOOT_QUIET_S = 0.05               # after the boot, this much silence: old READYs all answered
@@ -223,7 +229,8 @@ def read_exactly(read: Callable[[int], bytes], size: int, deadline: float,
     size : int
         Bytes wanted; never more are asked for, so a later reply stays unread.
     deadline : float
-        ``clock()`` time after which whatever came is returned (s).
+        ``clock()`` time after which whatever came is returned (s); a read begun
+        after it is the last, so at least one read is always made.
     clock : callable
         The time (s).
     abort : callable, optional
@@ -235,8 +242,13 @@ def read_exactly(read: Callable[[int], bytes], size: int, deadline: float,
         ``size`` bytes, or fewer when the deadline passed (or ``abort``) first.
     """
     data = bytearray()
-    while len(data) < size and clock() < deadline and not (abort is not None and abort()):
+    while len(data) < size and not (abort is not None and abort()):
+        # Past the deadline, one last read: a host that was not scheduled until then
+        # still takes what the board sent meanwhile instead of calling it silent.
+        expired = clock() >= deadline
         data += read(size - len(data))
+        if expired:
+            break
     return bytes(data)
 
 
@@ -392,7 +404,7 @@ class DobotRobot(SerialArm):
 
     def __init__(self, rig: RigSpec, port: str, baudrate: int = DEFAULT_BAUDRATE,
                  timeout_s: float = DEFAULT_TIMEOUT_S, *, boot_timeout_s: float = 5.0,
-                 retries: int = 3,
+                 retries: int = DEFAULT_RETRIES,
                  servo_wait_s: float = 0.5, position: Mapping[str, float] | None = None):
         if len(rig.joints) != 3:
             raise ValueError(f"open-dobot drives 3 joints, rig {rig.name} has {len(rig.joints)}")
@@ -574,9 +586,16 @@ class DobotRobot(SerialArm):
 
     # --- connection -----------------------------------------------------------------------
     def _connect(self) -> None:
-        # pyserial's write waits at most this; flush (tcdrain) has no timeout, so it is
-        # never called: write() has handed every byte to the kernel when it returns.
-        self._serial.write_timeout = _WRITE_TIMEOUT_S
+        # Writes never block (write_timeout 0): _send_whole waits for the port itself.
+        # pyserial's own write timeout also fires after every byte went, when the host
+        # was not scheduled for that long, which would fault a healthy link. flush
+        # (tcdrain) has no timeout, so it is never called.
+        try:
+            self._write_fd: int | None = self._serial.fileno()
+            self._serial.write_timeout = 0
+        except (AttributeError, OSError, ValueError):    # no fileno (not POSIX)
+            self._write_fd = None
+            self._serial.write_timeout = _WRITE_TIMEOUT_S
         # The board resets as the port opens: ask until it answers, within boot_timeout_s.
         deadline = time.monotonic() + self.boot_timeout_s
         frame, crc = encode_frame(DobotCommand.READY)
@@ -800,10 +819,33 @@ class DobotRobot(SerialArm):
         self.stats.requests += 1
         with self._tx:
             try:
-                self._serial.write(data)
+                self._send_whole(data)
             except _link_errors() as error:
                 raise self._fail(self._error(RobotLinkError, f"the serial link failed: "
                                              f"{error}")) from None
+
+    def _send_whole(self, data: bytes) -> None:
+        """Hand every byte of ``data`` to the port within :data:`_WRITE_TIMEOUT_S`.
+
+        The port is looked at once more after the deadline, and the clock only
+        counts while bytes are left: a host not scheduled for a while never turns
+        a write the port took into a timeout.
+        """
+        if self._write_fd is None:
+            self._serial.write(data)               # pyserial's write timeout
+            return
+        import serial
+
+        deadline = time.monotonic() + _WRITE_TIMEOUT_S
+        while data:
+            expired = time.monotonic() >= deadline      # then one last look at the port
+            _, writable, _ = select.select(
+                [], [self._write_fd], [], 0.0 if expired else
+                max(deadline - time.monotonic(), 0.0))
+            if writable:
+                data = data[self._serial.write(data):]
+            elif expired:
+                raise serial.SerialTimeoutException("Write timeout")
 
     def _read_exact(self, size: int, deadline: float,
                     abort: Callable[[], bool] | None = None) -> bytes:
@@ -817,8 +859,12 @@ class DobotRobot(SerialArm):
     def _drain(self, quiet_s: float, deadline: float | None = None) -> None:
         """Drop what the board sent unasked, reading until ``quiet_s`` of silence.
 
-        The drain ends by :data:`DRAIN_LIMIT_S` (or ``deadline``) whatever comes: a
-        board that is still sending then babbles, which is a fault.
+        A board still sending after :data:`DRAIN_LIMIT_S` (or ``deadline``) babbles,
+        which is a fault: bytes in two reads begun after the limit. One such read is
+        not enough: a host that was not scheduled for a while reads everything that
+        came meanwhile (a late reply, say) at once, past the limit, and a healthy
+        board then falls silent. So the drain ends at most ``quiet_s`` and two reads
+        after the limit, whatever comes.
         """
         try:
             self._serial.reset_input_buffer()
@@ -827,19 +873,20 @@ class DobotRobot(SerialArm):
             began = now = time.monotonic()
             limit = now + DRAIN_LIMIT_S if deadline is None else min(now + DRAIN_LIMIT_S,
                                                                      deadline)
-            quiet_until, dropped = now + quiet_s, 0
+            quiet_until, dropped, late_reads = now + quiet_s, 0, 0
             while now < quiet_until:
-                if now >= limit:
-                    if not dropped:
-                        return                     # out of time, and nothing came
+                late = now >= limit
+                chunk = self._serial.read(_DRAIN_CHUNK)
+                now = time.monotonic()
+                if not chunk:
+                    continue
+                dropped += len(chunk)
+                quiet_until = now + quiet_s        # silence starts again after each byte
+                late_reads += late
+                if late_reads >= 2:
                     raise self._fail(self._error(
                         RobotProtocolError, f"the board keeps sending unasked ({dropped} "
                         f"bytes in {now - began:.2f} s): the line babbles"))
-                chunk = self._serial.read(256)
-                now = time.monotonic()
-                if chunk:                          # silence starts again after each byte
-                    dropped += len(chunk)
-                    quiet_until = now + quiet_s
         except _link_errors() as error:
             raise self._fail(self._error(RobotLinkError, f"the serial link failed: {error}")
                              ) from None
@@ -854,7 +901,7 @@ class DobotRobot(SerialArm):
             return
         frame, _ = encode_frame(DobotCommand.EMERGENCY_STOP)
         with self._tx:
-            self._serial.write(RESYNC + frame)
+            self._send_whole(RESYNC + frame)
 
 
 def _on_the_way(counters: Sequence[int], start: Sequence[int], end: Sequence[int]) -> bool:

@@ -20,10 +20,15 @@ from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from drivers.dobot import (
+    DEFAULT_RETRIES,
     DEFAULT_TIMEOUT_S,
+    DRAIN_LIMIT_S,
     GRIPPER_RANGE,
     MAX_EXACT_SLICE_STEPS,
     RESYNC,
+    RESYNC_QUIET_S,
+    SLICE_S,
+    STOP_BUDGET_S,
     DobotCommand,
     DobotReplyError,
     DobotRobot,
@@ -57,6 +62,15 @@ from tests.drivers.arm_probe import ArmProbe
 DEG = math.pi / 180
 SPU = 88.889 / DEG                     # the Dobot rig's steps per rad
 
+# Timing. The driver promises a fault within 1 s on a babbling or silent port, and a
+# stop() that returns within 1 s whatever the port does. The tests allow LOAD_FACTOR
+# times the designed bound: far below a hang or an ignored deadline, and above what
+# a loaded 2-core CI machine adds. test_the_deadlines_keep_the_promise_on_paper checks
+# the design itself against the promise, without a clock.
+PROMISE_S = 1.0
+LOAD_FACTOR = 3
+FAULT_BOUND_S = LOAD_FACTOR * PROMISE_S
+
 
 class FlakyPort:
     """A pyserial port that spoils frames as ``plan`` says.
@@ -67,7 +81,8 @@ class FlakyPort:
     sends ``data`` (bytes the board drops at once) before the frame. ``spoiled``
     counts the frames the board cannot have taken, ``noisy`` the noise before
     good frames. ``garble_reply`` flips a bit of the next reply read for that
-    command byte.
+    command byte. A write always reports the whole frame taken, as a port does
+    when the line (not the port) spoils it.
     """
 
     def __init__(self, port, plan=()):
@@ -91,17 +106,18 @@ class FlakyPort:
             return self._port.write(data)
         if action[0] == "noise":
             self.noisy += 1
-            return self._port.write(action[1] + data)
+            self._port.write(action[1] + data)
+            return len(data)
         if action[0] == "cut" and action[1] >= len(data):
             return self._port.write(data)                       # nothing to cut
         self.spoiled += 1
         if action[0] == "flip":
             body = bytearray(data)
             body[(action[1] // 8) % len(body)] ^= 1 << (action[1] % 8)
-            return self._port.write(bytes(body))
-        if action[0] == "cut":
-            return self._port.write(data[:action[1]])
-        return len(data)                                        # dropped on the way
+            self._port.write(bytes(body))
+        elif action[0] == "cut":
+            self._port.write(data[:action[1]])
+        return len(data)                                        # (or dropped on the way)
 
     def read(self, size: int = 1) -> bytes:
         data = self._port.read(size)
@@ -118,9 +134,14 @@ def dobot():
 
 @contextmanager
 def connected(sim, arm=None, firmware=None, **options):
-    """A FakeOpenDobot on ``arm`` (default the rig's) and a DobotRobot on its port."""
+    """A FakeOpenDobot on ``arm`` (default the rig's) and a DobotRobot on its port.
+
+    The default ``timeout_s`` of 1 s is far above what the fake needs: where a test
+    is not about timeouts, a loaded machine that leaves the fake's threads waiting
+    for a few hundred ms must not look like a board that failed.
+    """
     firmware = {"time_scale": 0.0, "boot_delay_s": 0.05, **(firmware or {})}
-    options = {"timeout_s": 0.3, "servo_wait_s": 0.0, **options}
+    options = {"timeout_s": 1.0, "servo_wait_s": 0.0, **options}
     with FakeOpenDobot(arm or sim.arm, **firmware) as fw:
         robot = DobotRobot(sim.rig, fw.port, **options)
         try:
@@ -139,6 +160,27 @@ def wait_until(condition, timeout_s: float = 2.0) -> bool:
 
 def start_steps(rig) -> tuple[int, ...]:
     return tuple(round(j.start * j.steps_per_unit) for j in rig.joints)
+
+
+def when(condition, action, timeout_s: float = 10.0) -> threading.Thread:
+    """In a thread: ``action()`` as soon as ``condition()`` holds (never after ``timeout_s``).
+
+    Faults land at a point of the protocol (say, once the board holds a whole move)
+    rather than at a wall-clock time that a loaded machine may reach anywhere.
+    """
+    def watch():
+        if wait_until(condition, timeout_s):
+            action()
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
+
+
+def slices_of(degrees: float, speed: float) -> int:
+    """Slices the driver plans for a base move of ``degrees`` at ``speed`` (60 deg/s max)."""
+    cap = math.floor(speed * 60 * 88.889 * SLICE_S)
+    return math.ceil(round(degrees * 88.889) / cap)
 
 
 # ----------------------------------------------------------------------------- happy path
@@ -249,10 +291,28 @@ def test_move_past_a_soft_limit_is_refused_before_sending_and_nothing_moves(dobo
 
 
 def test_a_full_queue_is_waited_out_and_the_move_is_exact(dobot):
+    class HoldFirstSlice(ArmProbe):
+        """The board's first slice waits until the driver has met a full queue.
+
+        So the queue fills however slowly a loaded machine runs the driver.
+        """
+
+        robot = None
+
+        def move_steps(self, steps, duration_s, **options):
+            if not self.moves():
+                wait_until(lambda: self.robot.stats.queue_full > 0, 10.0)
+            super().move_steps(steps, duration_s, **options)
+
+    probe = HoldFirstSlice(dobot.arm)
     start = dobot.joint_positions()["base"]
-    with connected(dobot, firmware={"time_scale": 0.25}) as (_, robot):  # 5 ms per slice
+    # 5 ms per slice; a timeout_s of 1 s gives the held board time to run again before
+    # the driver calls the full queue a board that runs no slices.
+    with connected(dobot, arm=probe, firmware={"time_scale": 0.25}, timeout_s=1.0) as (
+            _, robot):
+        probe.robot = robot
         robot.move_joints({"base": 80 * DEG}, speed=0.25)              # 274 slices
-        assert robot.stats.slices == math.ceil(round(80 * DEG * SPU) / 26) > DOBOT_QUEUE_SIZE
+        assert robot.stats.slices == slices_of(80, 0.25) > DOBOT_QUEUE_SIZE
         assert robot.stats.queue_full > 0
         assert robot.counters()[0] == round(80 * DEG * SPU)
     assert dobot.joint_positions()["base"] - start == pytest.approx(80 * DEG, abs=2 / SPU)
@@ -262,7 +322,7 @@ def test_a_full_queue_is_waited_out_and_the_move_is_exact(dobot):
 
 def test_a_frame_the_board_drops_is_resent_once(dobot):
     probe = ArmProbe(dobot.arm)
-    with connected(dobot, arm=probe) as (_, robot):
+    with connected(dobot, arm=probe, timeout_s=0.5) as (_, robot):    # 3 frames time out
         robot._serial = FlakyPort(robot._serial, [None, ("flip", 8 * 19 + 3), ("cut", 9),
                                                   ("drop",), ("noise", b"\x80\xfe")])
         robot.move_joints({"base": 4 * DEG}, speed=1.0)                # 4 slices
@@ -303,17 +363,23 @@ def test_counters_that_moved_behind_the_drivers_back_mean_a_reset(dobot):
 # ----------------------------------------------------------------------------- faults
 
 def test_stop_from_another_thread_cuts_a_move_short_and_the_driver_goes_on(dobot):
-    with connected(dobot, firmware={"time_scale": 1.0}) as (_, robot):
+    probe = ArmProbe(dobot.arm)
+    with connected(dobot, arm=probe, firmware={"time_scale": 1.0}) as (_, robot):
         start = dobot.joint_positions()["base"]
-        timer = threading.Timer(0.3, robot.stop)
-        timer.start()
-        t0 = time.monotonic()
+        stopped_at = []
+
+        def stop():
+            stopped_at.append(time.monotonic())
+            robot.stop()
+
+        # Once the arm is under way: 5 of the move's 135 slices (2.7 s) ran.
+        stopper = when(lambda: len(probe.moves()) >= 5, stop)
         with pytest.raises(RobotStoppedError, match="cut short by stop"):
-            robot.move_joints({"base": 60 * DEG}, speed=1.0)           # 1 s
-        assert time.monotonic() - t0 < 0.8
-        timer.join()
+            robot.move_joints({"base": 80 * DEG}, speed=0.5)
+        assert time.monotonic() - stopped_at[0] < FAULT_BOUND_S
+        stopper.join()
         done = robot.counters()[0]
-        assert 0 < done < round(60 * DEG * SPU)
+        assert 0 < done < round(80 * DEG * SPU)
         assert robot.logical_position()["base"] == pytest.approx(done / SPU)
         assert dobot.joint_positions()["base"] - start == pytest.approx(done / SPU,
                                                                         abs=2 / SPU)
@@ -322,14 +388,20 @@ def test_stop_from_another_thread_cuts_a_move_short_and_the_driver_goes_on(dobot
 
 
 def test_a_port_that_disappears_mid_move_raises_promptly(dobot):
-    with connected(dobot, firmware={"time_scale": 1.0}) as (fw, robot):
-        timer = threading.Timer(0.3, fw.close)
-        timer.start()
-        t0 = time.monotonic()
+    probe = ArmProbe(dobot.arm)
+    with connected(dobot, arm=probe, firmware={"time_scale": 1.0},
+                   timeout_s=DEFAULT_TIMEOUT_S) as (fw, robot):
+        closed_at = []
+
+        def vanish():
+            closed_at.append(time.monotonic())
+            fw.close()
+
+        closer = when(lambda: len(probe.moves()) >= 3, vanish)        # under way
         with pytest.raises((RobotLinkError, RobotTimeoutError)) as caught:
-            robot.move_joints({"base": 60 * DEG}, speed=1.0)           # 1 s
-        assert time.monotonic() - t0 < 2.0
-        timer.join()
+            robot.move_joints({"base": 80 * DEG}, speed=0.5)           # 2.7 s
+        assert time.monotonic() - closed_at[0] < FAULT_BOUND_S
+        closer.join()
         assert caught.value.port == fw.port and fw.port in str(caught.value)
         assert caught.value.command.startswith("CMD_")
         with pytest.raises(RobotFaultedError):
@@ -340,23 +412,30 @@ def test_replies_that_never_come_time_out_and_stop_the_arm(dobot):
     with connected(dobot, firmware={"time_scale": 1.0}, timeout_s=0.1, retries=2) as (fw,
                                                                                      robot):
         start = dobot.joint_positions()["base"]
+        mark, slices, muted_at = len(fw.received), slices_of(80, 0.5), []
 
         def mute():
-            fw._send = lambda data: None                               # the board goes mute
+            muted_at.append(time.monotonic())
+            fw.inject("silent")                                        # the board goes mute
 
-        timer = threading.Timer(0.25, mute)
-        timer.start()
-        t0 = time.monotonic()
+        # Once the board holds the whole move (2.7 s), which it has only begun to run:
+        # the driver is waiting for the counters.
+        muter = when(lambda: steps_taken_since(fw, mark) == slices, mute)
         with pytest.raises(RobotTimeoutError, match="no valid reply in 3 tries") as caught:
-            robot.move_joints({"base": 60 * DEG}, speed=1.0)           # 1 s
-        assert time.monotonic() - t0 < 1.0
-        timer.join()
+            robot.move_joints({"base": 80 * DEG}, speed=0.5)
+        assert time.monotonic() - muted_at[0] < FAULT_BOUND_S
+        muter.join()
         assert caught.value.command == "CMD_GET_COUNTERS"
-        time.sleep(0.05)                                               # the running slice
-        still = dobot.joint_positions()["base"]
-        time.sleep(0.2)
-        assert dobot.joint_positions()["base"] == still                # the queue was cleared
-        assert 0 < still - start < 50 * DEG
+        # The emergency stop cleared the queue: the arm comes to rest short of the target.
+        assert wait_until(lambda: fw.emergency_stops > 0)
+        positions = [dobot.joint_positions()["base"]]
+
+        def at_rest():
+            positions.append(dobot.joint_positions()["base"])
+            return positions[-1] == positions[-2]
+
+        assert wait_until(lambda: time.sleep(5 * SLICE_S) or at_rest(), 5.0)
+        assert 0 < positions[-1] - start < (80 - 1) * DEG
 
 
 def test_an_arm_that_stops_moving_is_a_timeout(dobot):
@@ -374,7 +453,8 @@ def test_a_silent_port_times_out_at_connection():
         t0 = time.monotonic()
         with pytest.raises(RobotTimeoutError, match="no answer to CMD_READY") as caught:
             DobotRobot(load_rig("dobot"), port, timeout_s=0.1, boot_timeout_s=0.3)
-        assert time.monotonic() - t0 < 1.5
+        # Designed: the boot timeout, then at most one more try and its resync.
+        assert time.monotonic() - t0 < LOAD_FACTOR * (0.3 + 0.1 + DRAIN_LIMIT_S)
         assert caught.value.command == "CMD_READY" and port in str(caught.value)
     finally:
         os.close(slave)
@@ -397,7 +477,7 @@ def test_fake_open_dobot_brings_the_arm_to_rest_when_a_stop_lands_mid_slice(dobo
     with FakeOpenDobot(probe, time_scale=1.0, boot_delay_s=0.05) as fw:
         host = serial.Serial(fw.port, 115200, timeout=1.0)
         try:
-            time.sleep(0.2)                                  # the boot
+            assert wait_until(lambda: fw.boots == 1)         # the boot
             piece = encode_steps_payload((100, 0, 0), GRIPPER_RANGE[1], 0)
             for _ in range(20):
                 host.write(encode_frame(DobotCommand.STEPS, piece)[0])
@@ -543,11 +623,8 @@ def test_spoiled_frames_are_resent_until_the_move_is_exact(shared_robot, plan, s
 #
 # The fake board misbehaves on request (FakeOpenDobot.inject). Each test drives the real
 # driver through one fault, with the driver's default timeouts: the right typed error
-# within a bound well above what the driver needs (about 0.9 s at most) and far below a
-# hang, the emergency stop written, and no belief in a move that did not happen.
-
-FAULT_BOUND_S = 1.5                    # the driver promises 1 s; margin for a loaded machine
-
+# within FAULT_BOUND_S (well above what the driver needs, about 0.9 s at most, and far
+# below a hang), the emergency stop written, and no belief in a move that did not happen.
 
 def bounded(call, bound_s: float = FAULT_BOUND_S):
     """Run ``call()`` in a thread; its error (or None) and the seconds it took.
@@ -593,6 +670,19 @@ def assert_stopped_and_believed_nothing(fw, robot, stops_before, belief_before):
         robot.move_joints({"base": 0.01})
 
 
+def test_the_deadlines_keep_the_promise_on_paper():
+    """The designed worst cases of the default deadlines stay within PROMISE_S.
+
+    A try waits ``timeout_s`` and one more poll; a resync's drain ends after
+    RESYNC_QUIET_S of silence; a drain past its limit, or the last read of a
+    stop past its budget, adds at most a quiet window and two polls.
+    """
+    silent = (DEFAULT_RETRIES + 1) * (DEFAULT_TIMEOUT_S + RESYNC_QUIET_S)
+    babble = DEFAULT_TIMEOUT_S + DRAIN_LIMIT_S + 2 * RESYNC_QUIET_S
+    stop = STOP_BUDGET_S + 2 * RESYNC_QUIET_S
+    assert max(silent, babble, stop) < PROMISE_S
+
+
 @pytest.mark.parametrize("fault", ["babble", "silent"])
 def test_stop_returns_within_the_bound_on_a_babbling_or_silent_port(dobot, fault):
     with faulty(dobot) as (fw, robot):
@@ -611,10 +701,10 @@ def test_stop_returns_within_the_bound_on_a_babbling_or_silent_port(dobot, fault
 def test_stop_returns_at_once_on_a_vanished_or_closed_port(dobot):
     with faulty(dobot) as (fw, robot):
         fw.close()                                                     # the board vanished
-        error, _ = bounded(robot.stop, 0.5)
+        error, _ = bounded(robot.stop)
         assert error is None and isinstance(robot.faulted, RobotLinkError)
         robot.close()
-        error, _ = bounded(robot.stop, 0.5)
+        error, _ = bounded(robot.stop)
         assert error is None
 
 
@@ -733,14 +823,17 @@ def test_counters_a_stop_finds_off_the_way_of_any_move_are_a_fault_not_adopted(d
 
 
 def test_a_reset_in_the_middle_of_a_move_is_a_fault(dobot):
+    """The board resets once it holds the whole move: its counters jump off the way."""
     with faulty(dobot, time_scale=1.0) as (fw, robot):
-        before = robot.logical_position()
-        timer = threading.Timer(0.3, fw.inject, ("reset",))
-        timer.start()
-        error, _ = bounded(lambda: robot.move_joints({"base": 60 * DEG}, speed=1.0), 3.0)
-        timer.join()
-        assert isinstance(error, (RobotProtocolError, RobotTimeoutError))
-        assert robot.logical_position() == before
+        before, stops, mark = robot.logical_position(), fw.emergency_stops, len(fw.received)
+        slices = slices_of(80, 0.5)                                    # 2.7 s
+        resetter = when(lambda: steps_taken_since(fw, mark) == slices,
+                        lambda: fw.inject("reset"))
+        error, _ = bounded(lambda: robot.move_joints({"base": 80 * DEG}, speed=0.5),
+                           LOAD_FACTOR * slices * SLICE_S)
+        resetter.join()
+        assert isinstance(error, RobotProtocolError) and "left the way" in str(error)
+        assert_stopped_and_believed_nothing(fw, robot, stops, before)
 
 
 def test_fault_injection_rejects_unknown_faults(dobot):
