@@ -122,7 +122,9 @@ def write_calibration(path: str | Path, record: CalibrationRecord) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = (json.dumps(record.to_dict(), indent=1) + "\n").encode()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    # Named as drivers.files.write_atomically names its own, so that a run folder's
+    # clean-up knows a leftover of a killed write for what it is.
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)

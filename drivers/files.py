@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -57,13 +58,18 @@ def write_json(path: str | os.PathLike, document, indent: int | None = 1) -> Non
     write_atomically(path, (text + "\n").encode())
 
 
-def _is_temporary_of(name: str, owned_names: set[str]) -> bool:
-    """Whether ``name`` is a temporary file :func:`write_atomically` left for one of
-    ``owned_names`` (a write killed before its rename)."""
-    if not name.startswith(TEMPORARY_PREFIX):
-        return False
-    stem = name[len(TEMPORARY_PREFIX):]
-    return any(stem.startswith(f"{owned}.") for owned in owned_names)
+# mkstemp's names: the prefix, 8 characters of its alphabet, the suffix.
+_TEMPORARY_NAME = re.compile(r"\.(?P<name>.+)\.[a-z0-9_]{8}(?P<suffix>\.[^.]*)?")
+
+
+def temporary_target(name: str) -> str | None:
+    """The file name whose :func:`write_atomically` (or ``calibration.store``'s write,
+    which names its temporary files the same way) left the temporary file ``name``
+    behind, or None when ``name`` is not shaped exactly like one."""
+    match = _TEMPORARY_NAME.fullmatch(name)
+    if match is None or Path(match["name"]).suffix != (match["suffix"] or ""):
+        return None
+    return match["name"]
 
 
 class OwnedFolder:
@@ -168,7 +174,7 @@ class OwnedFolder:
             for name in sorted(files):
                 relative = prefix + name
                 if relative == MANIFEST_NAME or relative in owned or \
-                        _is_temporary_of(name, names_here):
+                        temporary_target(name) in names_here:
                     continue
                 found.append(Path(folder) / name)
             for name in sorted(dirs):

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from drivers.dataset import DatasetCamera, display_name
 from drivers.documents import DocumentError, parse_json, read_document
 from drivers.errors import DriverError
-from drivers.files import TEMPORARY_PREFIX, write_atomically
+from drivers.files import TEMPORARY_PREFIX, temporary_target, write_atomically
 from pointgrasp.errors import PointgraspError
 from pointgrasp.scene import PerceptionParams
 
@@ -399,7 +399,7 @@ def _run_batch_locked(out: Path, tasks: list[FrameTask], workers: int, executor:
     _write_manifest(out, tasks, params, seed, overlay)
     for folder in (out / "frames", out / "overlays"):    # temporary files of a killed run
         for stale in folder.rglob(f"{TEMPORARY_PREFIX}*"):
-            if stale.is_file():
+            if stale.is_file() and temporary_target(stale.name) is not None:
                 stale.unlink(missing_ok=True)
     todo = [t for t in tasks if not _done(frame_path(out, t.key))]
     earlier_failures = _read_failures(out / "failures.jsonl")

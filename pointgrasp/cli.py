@@ -8,12 +8,9 @@ when some frames failed (or the run stopped early) and the others are done.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -289,25 +286,14 @@ def cmd_run(args) -> int:
                   baudrate=args.baudrate, objects=objects, targets=targets) as rig:
         if args.overwrite:
             files.clear()
-        run = GraspRun(rig, out, seed=args.seed, progress=progress)
-        try:
+        # Leaving the run on any exception (a signal, a bad file) stops the arm first.
+        with GraspRun(rig, out, seed=args.seed, progress=progress) as run:
             try:
                 run.calibrate(args.calibration, args.method)
             except (DriverError, PerceptionError, CalibrationError) as exc:
-                run.stopped = f"calibration: {exc}"      # a fault, not bad input: exit 1
-                rig.robot.stop()
+                run.stop(f"calibration: {exc}")      # a fault, not bad input: exit 1
             else:
                 run.run()
-        except BaseException as exc:   # a signal, a bad file: stop the arm, keep the record
-            run.stopped = run.stopped or str(exc) or type(exc).__name__
-            try:
-                rig.robot.stop()
-            except DriverError:
-                pass
-            run.log(f"stopped: {run.stopped}; the arm was told to stop")
-            raise
-        finally:
-            run.close()
     report = run.report()
     if args.json:
         print(json.dumps(report))
@@ -712,43 +698,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-@contextlib.contextmanager
-def stop_on_signals():
-    """SIGTERM and SIGINT raise :class:`Interrupted` in the main thread, once.
-
-    The command's clean-up (stop the robot, write its record) then runs with both
-    signals only noted, so a second signal cannot cut the stop short. Commands that
-    drive a robot run inside it; the previous handlers come back afterwards.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    watched = (signal.SIGTERM, signal.SIGINT)
-    previous = {number: signal.getsignal(number) for number in watched}
-
-    def while_stopping(number, _frame) -> None:
-        print(f"pointgrasp: {signal.Signals(number).name}: still stopping the robot",
-              file=sys.stderr)
-
-    def first(number, _frame) -> None:
-        for watched_number in watched:
-            signal.signal(watched_number, while_stopping)
-        raise Interrupted(signal.Signals(number).name)
-
-    for number in watched:
-        signal.signal(number, first)
-    try:
-        yield
-    finally:
-        for number, handler in previous.items():
-            signal.signal(number, handler)
-
-
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         if not getattr(args, "drives_robot", False):
             return args.handler(args)
+        from pointgrasp.signals import stop_on_signals
+
         with stop_on_signals():
             return args.handler(args)
     except Interrupted as exc:

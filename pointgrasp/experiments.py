@@ -362,15 +362,13 @@ def grasp_experiment(trials: int = 60, seed: int = 0, per_set: int = 5,
                 sim.remove_object(k)
                 return True
 
-            run = GraspRun(OpenRig(rig, sim.robot, sim.camera, sim), root / f"set{set_index:02d}",
-                           seed=set_index)
-            try:
-                run.calibrate()
-                run.run(after_place=evaluate)
-            except (PerceptionError, CalibrationError) as exc:
-                run.stopped = str(exc)
-            finally:
-                run.close()
+            with GraspRun(OpenRig(rig, sim.robot, sim.camera, sim),
+                          root / f"set{set_index:02d}", seed=set_index) as run:
+                try:
+                    run.calibrate()
+                    run.run(after_place=evaluate)
+                except (PerceptionError, CalibrationError) as exc:
+                    run.stopped = str(exc)
             reasons = {p.object: p.reason for p in run.picks if p.reason}
             for k in range(len(sim.objects)):
                 result = outcome.get(k)

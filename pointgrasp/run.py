@@ -48,6 +48,7 @@ from pointgrasp.patches import PatchParams
 from pointgrasp.rigs import OpenRig
 from pointgrasp.scene import DetectedObject, PerceptionParams, Scene, perceive
 from pointgrasp.servo import BacklashCompensator, ServoError, servo_scara
+from pointgrasp.signals import signals_deferred
 from pointgrasp.viz import draw_markers, draw_overlay, write_image
 
 
@@ -270,9 +271,33 @@ class GraspRun:
                            "stopped": {"reason": self.stopped} if self.stopped else None,
                            "folder": str(self.folder)})
 
+    def stop(self, reason: str) -> None:
+        """Stop the arm first (best effort), then note why the run ended."""
+        self.stopped = self.stopped or reason
+        with signals_deferred():
+            try:
+                self.rig.robot.stop()
+            except DriverError:
+                pass
+            self.log(f"stopped: {self.stopped}; the arm was told to stop")
+
     def close(self) -> None:
-        self.files.write_json(self.folder / "run.json", self.report())
-        self._log.close()
+        """Write ``run.json`` (a signal meanwhile waits until it is written) and the log."""
+        with signals_deferred():
+            self.files.write_json(self.folder / "run.json", self.report())
+            self._log.close()
+
+    def __enter__(self) -> GraspRun:
+        return self
+
+    def __exit__(self, exc_type, exc, traceback) -> None:
+        """Leaving on any exception (a signal, a bad file) stops the arm, then the record
+        is written with the reason; the exception goes on."""
+        try:
+            if exc_type is not None:
+                self.stop(str(exc) or exc_type.__name__)
+        finally:
+            self.close()
 
     # --- calibration -------------------------------------------------------------------------
     def calibrate(self, stored: str | Path | None = None, method: str = "least_squares") -> None:
@@ -619,14 +644,9 @@ class GraspRun:
                 seen = self.look("scene")
         except (ServoError, DriverError, JointLimitError, PerceptionError,
                 ParameterError) as exc:
-            self.stopped = str(exc)
             if active is not None and not active.reason:
                 active.reason = str(exc)
-            try:
-                self.rig.robot.stop()
-            except DriverError:
-                pass
-            self.log(f"stopped: {exc}")
+            self.stop(str(exc))
         return self.picks
 
     def _grasp_with_retry(self, pick: Pick, seen: _Seen, planned: _Planned, target_id: int,

@@ -55,10 +55,14 @@ def test_leftovers_of_an_interrupted_write_and_a_torn_manifest_are_ours(tmp_path
     folder.write(tmp_path / "frames" / "run.json", b"{}")
     # A write killed before its rename leaves its temporary file; a kill while the
     # manifest grew leaves half a line (naming a file not yet begun).
-    (tmp_path / "frames" / ".run.json.k2j3h4.json").write_bytes(b"{")
+    (tmp_path / "frames" / ".run.json.k2j3h4_x.json").write_bytes(b"{")
     with open(tmp_path / MANIFEST_NAME, "ab") as handle:
         handle.write(b'"frames/late')
     assert OwnedFolder(tmp_path).foreign() == []
+    # A hidden file of the user's that merely starts like one is not ours.
+    (tmp_path / "frames" / ".run.json.bak").write_text("mine")
+    assert [p.name for p in OwnedFolder(tmp_path).foreign()] == [".run.json.bak"]
+    (tmp_path / "frames" / ".run.json.bak").unlink()
     OwnedFolder(tmp_path).clear()
     assert os.listdir(tmp_path) == []
 

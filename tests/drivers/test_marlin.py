@@ -290,7 +290,7 @@ def test_too_many_resends_are_a_fault_and_stop_the_arm(vicra):
         with pytest.raises(RobotProtocolError, match="refused 3 times"):
             robot.move_joints({"shoulder": 1 * DEG})
         assert wait_until(lambda: vicra.arm.halted)                  # M112 went out
-        assert robot._serial.written[-1] == b"M112\n"
+        assert robot._serial.written[-1] == b"\nM112\n"    # on a line of its own
         with pytest.raises(RobotFaultedError, match="connect again"):
             robot.move_joints({"shoulder": 1 * DEG})
 

@@ -74,7 +74,11 @@ def test_second_run_skips_what_is_done(damaged, tmp_path):
     out = tmp_path / "out"
     first = run_batch([damaged], out, workers=1, progress=False)
     stamps = {p.name: p.stat().st_mtime_ns for p in frame_files(out)}
+    (out / "frames" / ".gitkeep").write_text("")            # hidden, and not the batch's
+    (out / "frames" / ".000000.json.k2j3h4_x.json").write_text("{")   # a killed write's
     second = run_batch([damaged], out, workers=1, progress=False)
+    assert (out / "frames" / ".gitkeep").exists()
+    assert not (out / "frames" / ".000000.json.k2j3h4_x.json").exists()
     assert (first.processed, second.processed, second.skipped) == (3, 0, 3)
     assert len(second.failures) == 3                        # failures are retried
     assert {p.name: p.stat().st_mtime_ns for p in frame_files(out)} == stamps

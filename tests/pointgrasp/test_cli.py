@@ -174,32 +174,6 @@ def test_record_from_a_dataset_camera_round_trips(tmp_path):
     assert missing.returncode == 2 and len(missing.stderr.strip().splitlines()) == 1
 
 
-def test_a_second_signal_does_not_cut_the_stop_short():
-    """The first SIGTERM raises once; during the clean-up further signals are only noted."""
-    import signal
-    import threading
-    import time
-
-    from pointgrasp.cli import stop_on_signals
-    from pointgrasp.errors import Interrupted
-
-    before = signal.getsignal(signal.SIGTERM)
-    stopped = []
-    with pytest.raises(Interrupted) as caught, stop_on_signals():
-        try:
-            signal.pthread_kill(threading.get_ident(), signal.SIGTERM)
-            time.sleep(10)                   # the handler interrupts the wait at once
-        finally:
-            # The clean-up: a second SIGTERM and a Ctrl-C arrive while it runs.
-            signal.pthread_kill(threading.get_ident(), signal.SIGTERM)
-            signal.pthread_kill(threading.get_ident(), signal.SIGINT)
-            time.sleep(0.05)
-            stopped.append(True)
-    assert stopped == [True]
-    assert caught.value.signal_name == "SIGTERM" and caught.value.exit_code == 1
-    assert signal.getsignal(signal.SIGTERM) is before
-
-
 def test_leaving_a_rig_on_an_error_stops_the_arm():
     from drivers.rig import load_rig
     from drivers.sim import SimRig
