@@ -37,14 +37,21 @@ def _plain(value):
     return value
 
 
-MAX_DEPTH = 32                  # a calibration file nests 5 levels deep
-MAX_INTEGER_DIGITS = 19         # int64; int() of thousands of digits raises ValueError
+# The same limits as drivers/documents.py, which reads the drivers' files; the layers keep
+# calibration/ from importing it. A calibration file nests 5 levels deep.
+MAX_DEPTH = 64
+MAX_INTEGER_BITS = 64
+_MAX_INTEGER_TEXT = 40          # int() of thousands of digits raises ValueError
 
 
 def _bounded_int(text: str) -> int:
-    if len(text.lstrip("-")) > MAX_INTEGER_DIGITS:
-        raise ValueError(f"an integer of {len(text)} digits")
-    return int(text)
+    if len(text) > _MAX_INTEGER_TEXT:
+        raise ValueError(f"an integer of {len(text)} digits does not fit in "
+                         f"{MAX_INTEGER_BITS} bits")
+    value = int(text)
+    if value.bit_length() > MAX_INTEGER_BITS - 1:
+        raise ValueError(f"an integer does not fit in {MAX_INTEGER_BITS} bits")
+    return value
 
 
 def parse_document(data: bytes) -> object:

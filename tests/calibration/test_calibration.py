@@ -488,8 +488,8 @@ def test_reading_any_file_gives_a_record_or_a_calibration_file_error(tmp_path_fa
 
 
 @pytest.mark.parametrize("text, reason", [
-    ("[" * 100_000 + "]" * 100_000, "nested deeper than 32 levels"),
-    ('{"a":' * 100_000 + "1" + "}" * 100_000, "nested deeper than 32 levels"),
+    ("[" * 100_000 + "]" * 100_000, "nested deeper than 64 levels"),
+    ('{"a":' * 100_000 + "1" + "}" * 100_000, "nested deeper than 64 levels"),
     ('{"format": "pointgrasp-calibration", "version": ' + "9" * 5000 + "}",
      "an integer of 5000 digits"),
     ('{"format": "pointgrasp-calibration", "rig": "\\udc80"}', "not valid Unicode"),

@@ -51,7 +51,7 @@ def test_perceive_refuses_a_hostile_camera_json(small_dataset, capsys, text, rea
 
 
 @pytest.mark.parametrize("text, reason", [
-    (DEEP_JSON, "nested deeper than 32 levels"),
+    (DEEP_JSON, "nested deeper than 64 levels"),
     ('{"format": "pointgrasp-calibration", "version": ' + HUGE_INTEGER + "}", "5000 digits"),
 ])
 def test_calibrate_and_run_refuse_a_hostile_calibration_file(tmp_path, capsys, text, reason):
