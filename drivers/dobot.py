@@ -75,7 +75,6 @@ from __future__ import annotations
 import enum
 import logging
 import math
-import select
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -91,6 +90,7 @@ from drivers.serial_robot import (
     RobotStoppedError,
     RobotTimeoutError,
     SerialArm,
+    send_whole,
 )
 
 if TYPE_CHECKING:
@@ -586,7 +586,7 @@ class DobotRobot(SerialArm):
 
     # --- connection -----------------------------------------------------------------------
     def _connect(self) -> None:
-        # Writes never block (write_timeout 0): _send_whole waits for the port itself.
+        # Writes never block (write_timeout 0): send_whole waits for the port itself.
         # pyserial's own write timeout also fires after every byte went, when the host
         # was not scheduled for that long, which would fault a healthy link. flush
         # (tcdrain) has no timeout, so it is never called.
@@ -819,33 +819,11 @@ class DobotRobot(SerialArm):
         self.stats.requests += 1
         with self._tx:
             try:
-                self._send_whole(data)
+                send_whole(self._serial, self._write_fd, data,
+                           time.monotonic() + _WRITE_TIMEOUT_S)
             except _link_errors() as error:
                 raise self._fail(self._error(RobotLinkError, f"the serial link failed: "
                                              f"{error}")) from None
-
-    def _send_whole(self, data: bytes) -> None:
-        """Hand every byte of ``data`` to the port within :data:`_WRITE_TIMEOUT_S`.
-
-        The port is looked at once more after the deadline, and the clock only
-        counts while bytes are left: a host not scheduled for a while never turns
-        a write the port took into a timeout.
-        """
-        if self._write_fd is None:
-            self._serial.write(data)               # pyserial's write timeout
-            return
-        import serial
-
-        deadline = time.monotonic() + _WRITE_TIMEOUT_S
-        while data:
-            expired = time.monotonic() >= deadline      # then one last look at the port
-            _, writable, _ = select.select(
-                [], [self._write_fd], [], 0.0 if expired else
-                max(deadline - time.monotonic(), 0.0))
-            if writable:
-                data = data[self._serial.write(data):]
-            elif expired:
-                raise serial.SerialTimeoutException("Write timeout")
 
     def _read_exact(self, size: int, deadline: float,
                     abort: Callable[[], bool] | None = None) -> bytes:
@@ -901,7 +879,8 @@ class DobotRobot(SerialArm):
             return
         frame, _ = encode_frame(DobotCommand.EMERGENCY_STOP)
         with self._tx:
-            self._send_whole(RESYNC + frame)
+            send_whole(self._serial, self._write_fd, RESYNC + frame,
+                       time.monotonic() + _WRITE_TIMEOUT_S)
 
 
 def _on_the_way(counters: Sequence[int], start: Sequence[int], end: Sequence[int]) -> bool:

@@ -55,10 +55,19 @@ The host protocol it speaks
   :class:`~drivers.serial_robot.RobotError` naming the port and the last command,
   and then refuses every call (``RobotFaultedError``) until a new one connects.
 - ``stop()`` (any thread) sends ``M410`` (quick stop: planned moves dropped) and waits
-  :data:`STOP_ANSWER_S` for its ``ok``; without one (a silent, halted or rebooted
-  board) it sends ``M112``. A move under way raises
+  for its ``ok`` until :data:`STOP_ANSWER_S` after the call; without one (a silent,
+  halted or rebooted board, a port that takes no bytes) it sends ``M112`` within
+  :data:`STOP_WRITE_S` more. Both go out on a line of their own (``\\nM410\\n``), so
+  Marlin's emergency parser, which reads byte by byte and starts again at each
+  newline, sees them even after a line cut off mid-write. ``stop()`` returns within
+  :data:`STOP_BOUND_S` whatever the port does: no write waits for the port to drain
+  (``tcdrain`` has no timeout), each waits only until its deadline. No numbered line
+  goes out once a stop was asked for; an ``ok`` while ``M410`` is the oldest line
+  unanswered is ``M410``'s. A move under way raises
   :class:`~drivers.serial_robot.RobotStoppedError`; the driver is then stopped like
   after a fault. ``stop()`` itself never raises.
+- Writes: every line must be taken by the port within :data:`WRITE_TIMEOUT_S`
+  (else a :class:`~drivers.serial_robot.RobotLinkError`).
 
 Moves: ``move_joints`` checks every target against the rig's soft limits
 before sending anything, then sends one ``G1`` (relative, ``G91``) with ``F``
@@ -147,6 +156,7 @@ from drivers.serial_robot import (
     StepCountError,
     UnexplainedReplyError,
     outside,
+    send_whole,
 )
 
 if TYPE_CHECKING:
@@ -172,6 +182,9 @@ _RESEND_RE = re.compile(r"(?:resend:|rs)\s*n?\s*(\d+)", re.IGNORECASE)
 _M114_RE = re.compile(r"([XYZE]):\s*([-+]?\d+(?:\.\d*)?)")
 _COMMANDS_WITH_OUTPUT = ("M114", "M115")   # lines before their ok are their output
 STOP_ANSWER_S = 0.5             # how long stop() waits for M410's ok before M112
+STOP_WRITE_S = 0.1              # how long M112 may take to go out after that
+STOP_BOUND_S = STOP_ANSWER_S + READ_POLL_S + STOP_WRITE_S   # stop() returns by then
+WRITE_TIMEOUT_S = 1.0           # a line the port does not take by then: the link failed
 
 
 # ----------------------------------------------------------------------------- replies
@@ -419,6 +432,8 @@ class MarlinRobot(SerialArm):
         self._advanced_ok: bool | None = None   # learnt from the first ok's shape
         self._io = threading.Lock()             # held by whoever reads the port
         self._stop_lock = threading.Lock()
+        self._quick_stop_answered = threading.Event()   # M410's ok came (any reader)
+        self._write_fd: int | None = None       # select()ed for room before each write
         self._open(READ_POLL_S)
 
     # --- the Robot protocol ---------------------------------------------------------------
@@ -491,20 +506,21 @@ class MarlinRobot(SerialArm):
 
         Safe from another thread during a move (that move raises
         :class:`~drivers.serial_robot.RobotStoppedError`), and from a second caller
-        while a stop is under way (it waits for that one). Returns within about
-        ``STOP_ANSWER_S`` whatever the port does; a port that is already gone is logged,
-        not raised, so that the error that made the caller stop is the one it sees. The
-        driver then refuses every call until a new one connects (after ``M112`` the
-        board is halted until it is reset).
+        while a stop is under way (it waits for that one). Returns within
+        :data:`STOP_BOUND_S` whatever the port does (each write waits for room only
+        until its deadline, never for the port to drain); a port that is already gone
+        or takes no bytes is logged, not raised, so that the error that made the caller
+        stop is the one it sees. The driver then refuses every call until a new one
+        connects (after ``M112`` the board is halted until it is reset).
         """
         if self._closed:
             return
         if not self._stop_lock.acquire(blocking=False):
-            if self._stop_lock.acquire(timeout=2 * STOP_ANSWER_S):   # let that stop finish
+            if self._stop_lock.acquire(timeout=STOP_BOUND_S):   # let that stop finish
                 self._stop_lock.release()
             return
         try:
-            self._stop_requested = True
+            self._stop_requested = True        # before M410: no numbered line after it
             answered = False
             if not self._halted:
                 try:
@@ -514,7 +530,7 @@ class MarlinRobot(SerialArm):
             if not answered:
                 self._halted = True
                 try:
-                    self._write_raw(b"M112\n")
+                    self._write_raw(b"\nM112\n", deadline=time.monotonic() + STOP_WRITE_S)
                 except Exception:
                     _log.warning("%s: M112 could not be sent", self.port, exc_info=True)
             if self._fault is None:
@@ -528,24 +544,42 @@ class MarlinRobot(SerialArm):
             self._stop_lock.release()
 
     def _quick_stop(self, deadline: float) -> bool:
-        """Send ``M410`` and wait until its ``ok`` (after those of the lines before it)."""
-        self._write_raw(b"M410\n", answer=None)
+        """Send ``M410`` and wait until its ``ok`` (after those of the lines before it).
+
+        The leading newline ends a line that a failed write cut off, so that the
+        emergency parser reads ``M410`` on a line of its own. Whoever reads the port
+        takes M410's ``ok`` (:meth:`_take_quick_stop_ok`).
+        """
+        self._quick_stop_answered.clear()
+        self._write_raw(b"\nM410\n", answer=None, deadline=deadline)
         if not self._io.acquire(timeout=max(deadline - time.monotonic(), 0.0)):
             return False                       # a reader that does not let go: no answer
         try:
-            while time.monotonic() < deadline:
+            while not self._quick_stop_answered.is_set() and time.monotonic() < deadline:
                 if not self._pending:
                     self._pending.extend(self._read_some())
                 while self._pending:
                     reply = self._pending.popleft()
                     if reply.kind in (ReplyKind.HALTED, ReplyKind.START):
                         return False
-                    if reply.kind is ReplyKind.OK and self._outstanding:
-                        if self._outstanding.popleft() is None:
-                            return True        # M410's own ok: the board took it
-            return False
+                    if (reply.kind is ReplyKind.OK and not self._take_quick_stop_ok(reply)
+                            and self._outstanding):
+                        self._outstanding.popleft()    # the ok of a line sent before M410
+                    if self._quick_stop_answered.is_set():
+                        break
+            return self._quick_stop_answered.is_set()
         finally:
             self._io.release()
+
+    def _take_quick_stop_ok(self, reply: MarlinReply) -> bool:
+        """Whether ``reply`` is M410's ``ok``: an ok while M410 is the oldest line
+        unanswered (Marlin answers lines in order). It is taken if so."""
+        if not (reply.kind is ReplyKind.OK and self._outstanding
+                and self._outstanding[0] is None):
+            return False
+        self._outstanding.popleft()
+        self._quick_stop_answered.set()
+        return True
 
     def close(self) -> None:
         """Close the port (idempotent). Moves already finished; nothing is sent."""
@@ -597,6 +631,16 @@ class MarlinRobot(SerialArm):
 
     # --- connection -----------------------------------------------------------------------
     def _connect(self) -> None:
+        # Writes never block (write_timeout 0): send_whole waits for room itself, until
+        # a deadline. pyserial's own write timeout also fires after every byte went when
+        # the host was not scheduled for that long, and flush() (tcdrain) has no timeout
+        # at all, so neither is used.
+        try:
+            self._write_fd = self._serial.fileno()
+            self._serial.write_timeout = 0
+        except (AttributeError, OSError, ValueError):    # no fileno (not POSIX)
+            self._write_fd = None
+            self._serial.write_timeout = WRITE_TIMEOUT_S
         self._wait_for_boot()
         self._exchange(0, "M110 N0")           # line numbers start again at 1
         self._next_line = 1
@@ -723,6 +767,8 @@ class MarlinRobot(SerialArm):
             reply = self._pending.popleft()
             if reply.kind in (ReplyKind.ECHO, ReplyKind.BUSY):
                 continue
+            if self._take_quick_stop_ok(reply):    # stop() came before this line went
+                raise self._error(RobotStoppedError, "cut short by stop() (M410): not sent")
             if reply.kind is ReplyKind.START:
                 raise self._fail(self._error(FirmwareRestartError, "the board restarted (it "
                                              "printed 'start'): its position is lost"))
@@ -749,6 +795,8 @@ class MarlinRobot(SerialArm):
             reply = self._next_reply(deadline, allowance)
             kind = reply.kind
             if kind is ReplyKind.OK:
+                if self._take_quick_stop_ok(reply):
+                    raise self._error(RobotStoppedError, "cut short by stop() (M410)")
                 if resend_from is None:
                     self._check_ok(reply, number)
                     if self._outstanding:
@@ -767,7 +815,7 @@ class MarlinRobot(SerialArm):
                         RobotProtocolError, f"line {number} was refused {resends} times"))
                 resend_from = None
                 self.stats.resends += 1
-                self._write_line(wire, None)   # the same line again: still one outstanding
+                self._write_line(wire, False)  # the same line again: still one outstanding
                 deadline = time.monotonic() + allowance
             elif kind is ReplyKind.RESEND:
                 if reply.line is None:
@@ -833,26 +881,42 @@ class MarlinRobot(SerialArm):
         self.stats.replies += len(replies)
         return replies
 
-    def _write_line(self, wire: bytes, number: int | None) -> None:
+    def _write_line(self, wire: bytes, answer: int | bool) -> None:
+        """Write a numbered line (``answer``: its number, False for a resend), unless a
+        stop was asked for."""
         self.stats.lines_sent += 1
         try:
-            self._write_raw(wire, answer=number)
+            self._write_raw(wire, answer=answer, unless_stopped=True)
+        except RobotStoppedError:
+            raise
         except RobotError as error:
             raise self._fail(error) from None
 
-    def _write_raw(self, data: bytes, answer: int | None | bool = False) -> None:
-        """Write ``data``; ``answer`` (a line number, None for an unnumbered line) is
-        counted as outstanding in the same breath, False for nothing to count."""
+    def _write_raw(self, data: bytes, answer: int | None | bool = False, *,
+                   deadline: float | None = None, unless_stopped: bool = False) -> None:
+        """Write ``data`` whole by ``deadline`` (default :data:`WRITE_TIMEOUT_S` from now).
+
+        ``answer`` (a line number, None for an unnumbered line) is counted as
+        outstanding in the same breath, False for nothing to count. With
+        ``unless_stopped`` nothing goes out once stop() was asked for: stop() sets
+        that before it writes M410 under the same lock, so no line follows M410.
+        """
         import serial
 
+        if deadline is None:
+            deadline = time.monotonic() + WRITE_TIMEOUT_S
+        if not self._write_lock.acquire(timeout=max(deadline - time.monotonic(), 0.0)):
+            raise self._error(RobotLinkError, "the port is still busy with another write")
         try:
-            with self._write_lock:
-                if answer is not False:
-                    self._outstanding.append(answer)
-                self._serial.write(data)
-                self._serial.flush()
+            if unless_stopped and self._stop_requested:
+                raise self._error(RobotStoppedError, "cut short by stop(): not sent")
+            if answer is not False:
+                self._outstanding.append(answer)
+            send_whole(self._serial, self._write_fd, data, deadline)
         except (serial.SerialException, OSError) as error:
             raise self._error(RobotLinkError, f"the serial link failed: {error}") from None
+        finally:
+            self._write_lock.release()
 
     def _check_fw_limit(self, name: str, target: float, command: str) -> None:
         """The soft-limit check in Marlin's units, exactly as the firmware sums positions."""
@@ -864,6 +928,6 @@ class MarlinRobot(SerialArm):
                 f"{target:.2f} {unit}, outside its limits {lo:g}..{hi:g} {unit}", command=command)
 
     def _emergency_stop_on_fault(self) -> None:
-        if not self._closed:
-            self._write_raw(b"M112\n")
+        if not self._closed:                   # on a line of its own, as in stop()
+            self._write_raw(b"\nM112\n", deadline=time.monotonic() + STOP_WRITE_S)
 

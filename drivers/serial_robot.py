@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import logging
 import math
+import select
+import time
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
@@ -145,6 +147,40 @@ def open_serial(port: str, baudrate: int, read_timeout_s: float) -> serial.Seria
 
 
 # ----------------------------------------------------------------------------- base class
+
+def send_whole(port, fd: int | None, data: bytes, deadline: float) -> None:
+    """Hand every byte of ``data`` to a non-blocking ``port`` by ``deadline`` (monotonic s).
+
+    ``fd`` is the port's file descriptor, ``select``-ed for room (None: the port has
+    none, and pyserial's own write timeout applies). The port is looked at once more
+    after the deadline, so a host that was not scheduled for a while does not turn a
+    write the port would take into a failure; a port that reports room but takes
+    nothing is not spun on.
+
+    Raises
+    ------
+    serial.SerialTimeoutException
+        When bytes are left at the deadline: the link is stalled.
+    """
+    if fd is None:
+        port.write(data)
+        return
+    while data:
+        expired = time.monotonic() >= deadline          # then one last look at the port
+        _, writable, _ = select.select([], [fd], [], 0.0 if expired else
+                                       max(deadline - time.monotonic(), 0.0))
+        taken = port.write(data) if writable else 0
+        data = data[taken:]
+        if data and not taken:
+            if expired:
+                import serial
+
+                raise serial.SerialTimeoutException(
+                    f"the port took no more bytes in time ({len(data)} left): the link is "
+                    f"stalled")
+            if writable:                                  # room reported, none taken
+                time.sleep(0.005)
+
 
 class SerialArm:
     """Joint bookkeeping, fault state and context management of a serial robot driver.

@@ -592,15 +592,21 @@ def test_bad_crc_is_dropped_without_reply(dobot):
 
 
 def test_full_queue_refuses_steps_until_emergency_stop(dobot):
-    with open_dobot(dobot.arm, time_scale=50.0) as (_, host):     # 1 s per slice
-        assert host.request(steps_frame(1, 0, 0), 1) == b"\x01"   # starts running
-        time.sleep(0.1)
+    # 10 s per slice: ~200 round trips fill the queue long before the running slice
+    # ends and frees a slot, even on a loaded machine.
+    with open_dobot(dobot.arm, time_scale=500.0) as (fw, host):
         t0 = time.monotonic()
+        assert host.request(steps_frame(1, 0, 0), 1) == b"\x01"   # starts running
+        deadline = t0 + 10.0
+        while fw._board._queue and time.monotonic() < deadline:   # the board took it
+            time.sleep(0.01)
+        assert not fw._board._queue
         for _ in range(DOBOT_QUEUE_SIZE - 1):
             assert host.request(steps_frame(1, 0, 0), 1) == b"\x01"
         assert host.request(steps_frame(1, 0, 0), 1) == b"\x00"
         assert host.request(frame(OpenDobotCommand.LASER_ON, b"\x01"), 1) == b"\x00"
-        assert time.monotonic() - t0 < 0.8
+        # The premise: all of it within the first slice (10 s); typically well under 1 s.
+        assert time.monotonic() - t0 < 5.0
         stop = frame(OpenDobotCommand.EMERGENCY_STOP)
         assert host.silence(stop, wait_s=0.3) == stop[-2:]       # the request's CRC echoed
         assert host.request(steps_frame(1, 0, 0), 1) == b"\x01"

@@ -12,6 +12,7 @@ import dataclasses
 import math
 import os
 import re
+import select
 import threading
 import time
 import tty
@@ -26,6 +27,8 @@ from drivers.marlin import (
     MAX_REPLY_LINE,
     READ_POLL_S,
     STOP_ANSWER_S,
+    STOP_BOUND_S,
+    WRITE_TIMEOUT_S,
     MarlinReplyParser,
     MarlinRobot,
     ReplyKind,
@@ -398,6 +401,158 @@ def test_stop_from_another_thread_cuts_a_move_short(vicra):
         assert robot.logical_position()["shoulder"] == 0.0           # not believed
     assert not vicra.arm.halted                                      # M410 sufficed
     assert probe.moves() == [] and vicra.joint_positions() == truth  # the block never ran
+
+
+@contextmanager
+def board_stops_reading(fw, robot):
+    """The board stops reading its port (its serial thread blocks in ``feed``) and the
+    host's side of the pseudo-terminal is filled until it takes no more bytes; the
+    board reads again on leaving. Newlines fill it: Marlin drops empty lines."""
+    board, released, blocked = fw._board, threading.Event(), threading.Event()
+    feed = board.feed
+
+    def stalled_feed(data: bytes) -> None:
+        blocked.set()
+        released.wait(30.0)
+        feed(data)
+
+    board.feed = stalled_feed
+    fd = robot._serial.fileno()
+    try:
+        os.write(fd, b"\n")
+        assert blocked.wait(10.0)
+        # The kernel moves bytes on between its buffers a little after a write, so the
+        # port is full once it has had no room for a while.
+        while select.select([], [fd], [], 0.3)[1]:
+            try:
+                while True:
+                    os.write(fd, b"\n" * 1024)    # pyserial's port is non-blocking
+            except BlockingIOError:
+                pass
+        yield
+    finally:
+        released.set()
+
+
+class NeverDrainingPort:
+    """The driver's port, whose ``flush`` (``tcdrain``) waits as on a stalled USB
+    endpoint: a pseudo-terminal drains at once, a USB CDC link that is not read never
+    does. The bytes themselves go through the real pseudo-terminal."""
+
+    def __init__(self, port):
+        self._port = port
+        self.drained = threading.Event()
+
+    def __getattr__(self, name):
+        return getattr(self._port, name)
+
+    def flush(self):
+        self.drained.wait(30.0)
+
+
+def test_stop_on_a_port_that_takes_no_bytes_returns_within_its_bound(vicra):
+    with connected(vicra, timeout_s=30.0) as (fw, robot), board_stops_reading(fw, robot):
+        robot._serial = NeverDrainingPort(robot._serial)
+        t0 = time.monotonic()
+        robot.stop()                                     # logs M410 and M112 unsent
+        # Designed: STOP_BOUND_S (M410 until STOP_ANSWER_S, M112 STOP_WRITE_S more). A
+        # driver that waits for the port to drain would hang; one that relies on
+        # pyserial's write timeout (1 s a write) would take 2 s for M410 and M112.
+        assert time.monotonic() - t0 < 3 * STOP_BOUND_S
+        with pytest.raises(RobotFaultedError, match="M112"):
+            robot.move_joints({"shoulder": 0.1})
+        robot._serial.drained.set()
+
+
+def test_a_line_the_port_does_not_take_is_a_link_error_in_bounded_time(vicra):
+    with connected(vicra, timeout_s=30.0) as (fw, robot), board_stops_reading(fw, robot):
+        robot._serial = NeverDrainingPort(robot._serial)
+        t0 = time.monotonic()
+        with pytest.raises(RobotLinkError, match="stalled") as caught:
+            robot.move_joints({"shoulder": 1 * DEG})
+        # Designed: WRITE_TIMEOUT_S for the line, STOP_BOUND_S at most for the M112 after.
+        assert time.monotonic() - t0 < 3 * (WRITE_TIMEOUT_S + STOP_BOUND_S)
+        assert caught.value.command.startswith("G1 X1 F")
+        robot._serial.drained.set()
+
+
+class LineCuttingPort:
+    """The driver's port, where the first ``G1`` line stops half way: the port takes
+    half of it, then no more bytes (each later write of its rest takes none)."""
+
+    def __init__(self, port):
+        self._port = port
+        self.cut: bytes | None = None
+
+    def __getattr__(self, name):
+        return getattr(self._port, name)
+
+    def write(self, data: bytes):
+        if self.cut is None and data.startswith(b"N") and b" G1 " in data:
+            self.cut = data[:len(data) // 2]
+            return self._port.write(self.cut)
+        if self.cut is not None and not data.startswith((b"N", b"\n")):
+            time.sleep(0.01)                         # the rest of the cut line: no room
+            return 0
+        return self._port.write(data)
+
+
+def test_m112_after_a_line_cut_mid_write_is_on_a_line_of_its_own(vicra):
+    with connected(vicra, timeout_s=30.0) as (fw, robot):
+        robot._serial = port = LineCuttingPort(robot._serial)
+        with pytest.raises(RobotLinkError, match="stalled"):
+            robot.move_joints({"shoulder": 1 * DEG})
+        # Marlin's emergency parser reads byte by byte and starts again at a newline:
+        # "N5 G1 XM112" is no M112, "N5 G1 X" then "M112" is.
+        assert wait_until(lambda: vicra.arm.halted)
+        half = port.cut.decode().strip()
+        assert fw.received[-2:] == [half, "M112"]
+
+
+def stop_once_draining(fw, robot, wait_for_ok: bool):
+    """Arm the port so that ``stop()`` runs from another thread at the first look at the
+    input after this (the check before the next line goes out): it waits until the
+    board has M410, and with ``wait_for_ok`` until M410's ok is in the input too. The
+    stop thread is returned."""
+    port = robot._serial
+    thread = threading.Thread(target=robot.stop)
+
+    class StopWhenDraining:
+        def __getattr__(self, name):
+            return getattr(port, name)
+
+        @property
+        def in_waiting(self):
+            if not thread.is_alive() and thread.ident is None:
+                thread.start()
+                assert wait_until(lambda: "M410" in fw.received)
+                if wait_for_ok:
+                    assert wait_until(lambda: port.in_waiting > 0)
+            return port.in_waiting
+
+    robot._serial = StopWhenDraining()
+    return thread
+
+
+@pytest.mark.parametrize("advanced_ok", [False, True], ids=["ok", "advanced_ok"])
+@pytest.mark.parametrize("wait_for_ok", [True, False], ids=["ok_waiting", "ok_on_the_way"])
+def test_a_stop_racing_the_next_line_is_a_clean_m410(vicra, wait_for_ok, advanced_ok):
+    probe = ArmProbe(vicra.arm)
+    with connected(vicra, arm=probe, firmware={"advanced_ok": advanced_ok},
+                   timeout_s=30.0) as (fw, robot):
+        lines_before = len(fw.received)
+        stopper = stop_once_draining(fw, robot, wait_for_ok)
+        # stop() comes after move_joints checked for one and before its G1 goes out:
+        # M410's ok is then the only one due (waiting in the input, or on its way).
+        with pytest.raises(RobotStoppedError, match="not sent"):
+            robot.move_joints({"shoulder": 10 * DEG}, speed=2.0)
+        stopper.join(10.0)
+        assert not stopper.is_alive()
+        assert fw.received[lines_before:] == ["M410"]        # no G1 after the M410
+        assert isinstance(robot.faulted, RobotStoppedError)  # M410 answered: no M112
+        time.sleep(5 * READ_POLL_S)                          # an M112 would be there now
+        assert "M112" not in fw.received and not vicra.arm.halted
+        assert probe.moves() == []
 
 
 def test_a_port_that_disappears_mid_move_raises_promptly(vicra):
