@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
+from hypothesis import strategies as st
 
 from drivers.dataset import DatasetWriter
 from drivers.frames import Intrinsics
@@ -21,6 +22,14 @@ settings.register_profile("repeatable", derandomize=True, database=None, deadlin
                           suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("explore", deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
+
+# Any JSON document, NaN and infinities included: what a hostile file can hold.
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=6),
+    lambda children: st.lists(children, max_size=4)
+    | st.dictionaries(st.text(max_size=4), children, max_size=4),
+    max_leaves=30)
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 

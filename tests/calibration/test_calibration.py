@@ -35,7 +35,7 @@ from calibration.store import (
     read_calibration,
     write_calibration,
 )
-from tests.conftest import realdata
+from tests.conftest import json_values, realdata
 
 unit_vectors = st.lists(st.floats(-1, 1), min_size=3, max_size=3).map(np.array).filter(
     lambda v: np.linalg.norm(v) > 0.3).map(lambda v: v / np.linalg.norm(v))
@@ -456,12 +456,6 @@ def test_degenerate_sensor_data_is_refused():
 
 
 # --- calibration files: hostile documents -------------------------------------------------------
-json_values = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True)
-    | st.text(max_size=6),
-    lambda children: st.lists(children, max_size=4)
-    | st.dictionaries(st.text(max_size=4), children, max_size=4),
-    max_leaves=30)
 
 
 @settings(max_examples=200, deadline=None)

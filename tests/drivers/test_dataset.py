@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from drivers.dataset import DatasetCamera, DatasetWriter, read_camera_json
 from drivers.errors import DatasetError, FrameError
 from drivers.frames import Intrinsics, RGBDFrame
+from tests.conftest import json_values as plain_values
 
 K = Intrinsics(525.0, 525.0, 31.5, 23.5, 64, 48)
 CAMERA = {"width": 64, "height": 48, "fx": 525.0, "fy": 525.0, "cx": 31.5, "cy": 23.5,
@@ -177,12 +178,6 @@ def test_tum_bad_line(tmp_path, line):
 
 
 # --- the safe JSON / YAML loaders ---------------------------------------------------------------
-plain_values = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True)
-    | st.text(max_size=6),
-    lambda children: st.lists(children, max_size=4)
-    | st.dictionaries(st.text(max_size=4), children, max_size=4),
-    max_leaves=30)
 
 
 def _depth(value) -> int:
