@@ -9,7 +9,7 @@ camera-frame points (m) or depth images:
   optical ray closest to that line.
 - :func:`fit_depth_bend`: the radial bend of the depth, from one view of a plane.
 - :func:`sigma_depth_from_plane`: the points of a plane (found by RANSAC and refitted
-  by least squares, see ``pointgrasp.plane``) deviate from it along their optical
+  by least squares, see ``pointgrasp.perception.plane``) deviate from it along their optical
   rays; the deviations' spread is sigma_d.
 """
 

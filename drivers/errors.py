@@ -15,3 +15,7 @@ class DatasetError(DriverError):
 
 class FrameError(DriverError, ValueError):
     """One frame is unusable: unreadable image, wrong size or type, bad values."""
+
+
+class OutOfReachError(DriverError, ValueError):
+    """A point the arm cannot reach, or a tool angle beyond its limits (inverse kinematics)."""

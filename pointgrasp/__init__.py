@@ -12,13 +12,13 @@ The perception API::
 """
 
 from pointgrasp.errors import NoDepthError, NoPlaneError, PerceptionError, PointgraspError
-from pointgrasp.grasp import Box, Grasp, GraspParams
-from pointgrasp.marker import MarkerDetector, MarkerFrame, MarkerMeasurement, MarkerNoise
-from pointgrasp.objects import ObjectParams
-from pointgrasp.patches import PatchParams
-from pointgrasp.plane import Plane, segment_plane
-from pointgrasp.scene import DetectedObject, PerceptionParams, Scene, perceive
-from pointgrasp.tracker import MarkerTracker, TrackUpdate
+from pointgrasp.markers.detection import MarkerDetector, MarkerFrame, MarkerMeasurement, MarkerNoise
+from pointgrasp.markers.tracker import MarkerTracker, TrackUpdate
+from pointgrasp.perception.grasp import Box, Grasp, GraspParams
+from pointgrasp.perception.objects import ObjectParams
+from pointgrasp.perception.patches import PatchParams
+from pointgrasp.perception.plane import Plane, segment_plane
+from pointgrasp.perception.scene import DetectedObject, PerceptionParams, Scene, perceive
 
 __version__ = "0.1.0"
 

@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from drivers.errors import DriverError
-from drivers.rig import RigSpec
+from drivers.rigs.spec import RigSpec
 from drivers.sim.profile import ErrorProfile, RigErrors
 from drivers.sim.stepper import Stepper
 from drivers.sim.world import (
@@ -69,7 +69,7 @@ class SimArm:
         self.halted = False
 
     def joint(self, name: str):
-        """The :class:`~drivers.rig.JointSpec` of a stepper joint."""
+        """The :class:`~drivers.rigs.spec.JointSpec` of a stepper joint."""
         return self.rig.joint(name)
 
     def move_steps(self, steps: dict[str, int], duration_s: float, ramp: float = 0.2,

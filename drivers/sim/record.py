@@ -18,7 +18,7 @@ import numpy as np
 from drivers.dataset import DatasetWriter
 from drivers.errors import DriverError
 from drivers.frames import Intrinsics
-from drivers.rig import RigSpec
+from drivers.rigs.spec import RigSpec
 from drivers.sim.arm import SimRig
 from drivers.sim.profile import ErrorProfile
 

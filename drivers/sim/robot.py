@@ -11,14 +11,14 @@ import math
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from drivers.robot import JointLimitError
+from drivers.robots.base import JointLimitError
 
 if TYPE_CHECKING:
     from drivers.sim.arm import SimArm
 
 
 class SimRobot:
-    """A :class:`~drivers.robot.Robot` on a :class:`~drivers.sim.arm.SimArm`."""
+    """A :class:`~drivers.robots.base.Robot` on a :class:`~drivers.sim.arm.SimArm`."""
 
     def __init__(self, arm: SimArm):
         self.arm = arm

@@ -2,7 +2,7 @@
 
 The world frame is the robot frame R of the rig file (z up along the first axis,
 origin where it meets the table's nominal plane). The model is generated from a
-:class:`~drivers.rig.RigSpec`; ArUco markers are textures made with OpenCV.
+:class:`~drivers.rigs.spec.RigSpec`; ArUco markers are textures made with OpenCV.
 Rendering is offscreen (``MUJOCO_GL=egl`` unless set otherwise), colour and the
 z-buffer read back from one pass.
 """
@@ -17,7 +17,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from drivers.rig import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
+from drivers.rigs.spec import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
 from drivers.sim.profile import RigErrors
 
 TIMESTEP_S = 0.002

@@ -19,7 +19,9 @@ import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
-from drivers.dobot import (
+from drivers.errors import DriverError
+from drivers.robots.base import JointLimitError, Robot
+from drivers.robots.dobot import (
     DEFAULT_RETRIES,
     DEFAULT_TIMEOUT_S,
     DRAIN_LIMIT_S,
@@ -44,9 +46,7 @@ from drivers.dobot import (
     slice_steps_of_wire,
     tool_value,
 )
-from drivers.errors import DriverError
-from drivers.robot import JointLimitError, Robot
-from drivers.serial_robot import (
+from drivers.robots.serial_link import (
     RobotFaultedError,
     RobotLimitError,
     RobotLinkError,

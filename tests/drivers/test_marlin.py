@@ -23,7 +23,8 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from drivers.errors import DriverError
-from drivers.marlin import (
+from drivers.robots.base import JointLimitError, Robot
+from drivers.robots.marlin import (
     MAX_REPLY_LINE,
     READ_POLL_S,
     STOP_ANSWER_S,
@@ -37,8 +38,7 @@ from drivers.marlin import (
     gcode_checksum,
     numbered_line,
 )
-from drivers.robot import JointLimitError, Robot
-from drivers.serial_robot import (
+from drivers.robots.serial_link import (
     FirmwareError,
     FirmwareHaltedError,
     FirmwareLimitError,

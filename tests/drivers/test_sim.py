@@ -18,8 +18,8 @@ import pytest
 import yaml
 from scipy.optimize import fsolve
 
-from drivers.rig import rig_path
-from drivers.robot import JointLimitError, Robot
+from drivers.rigs.spec import rig_path
+from drivers.robots.base import JointLimitError, Robot
 from drivers.sim import (
     SIZE_CLASSES,
     ErrorProfile,

@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from drivers.frames import Intrinsics
-from pointgrasp.batch import run_batch
+from pointgrasp.apps.batch import run_batch
 from tests.conftest import write_synthetic_dataset
 
 SMALL = Intrinsics.from_fov(320, 240, 60.0)
@@ -204,7 +204,7 @@ def test_several_datasets_are_kept_apart(tmp_path):
 _HOLDER = """
 import sys, time
 from pathlib import Path
-from pointgrasp.batch import _exclusive
+from pointgrasp.apps.batch import _exclusive
 with _exclusive(Path(sys.argv[1])):
     print("holding", flush=True)
     time.sleep(600)

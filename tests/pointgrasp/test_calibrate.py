@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from drivers.sim import SimRig, load_rig
-from pointgrasp.calibrate import (
+from pointgrasp.errors import PerceptionError
+from pointgrasp.markers.detection import MarkerDetector
+from pointgrasp.tasks.calibrate import (
     BendCorrectedCamera,
     calibrate_least_squares,
     calibrate_two_step,
@@ -21,8 +23,6 @@ from pointgrasp.calibrate import (
     plane_moved,
     supporting_plane,
 )
-from pointgrasp.errors import PerceptionError
-from pointgrasp.marker import MarkerDetector
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -129,7 +129,7 @@ def test_calibration_experiment_reports_every_method():
 
 def test_calibration_through_the_serial_driver_and_fake_firmware():
     """The same procedure over G-code: MarlinRobot talking to the fake Marlin on a pty."""
-    from drivers.marlin import MarlinRobot
+    from drivers.robots.marlin import MarlinRobot
     from drivers.sim.firmware import FakeMarlin
 
     rig = load_rig("vicra")
@@ -146,7 +146,7 @@ def test_calibration_through_the_serial_driver_and_fake_firmware():
 def test_vision_rezeroes_the_vertical_joint():
     """The firmware believes z is at the rig file's start; the arm started up to 20 mm off.
     After the vision homing its belief is within a few mm of the fingertips' true height."""
-    from pointgrasp.calibrate import rezero_height
+    from pointgrasp.tasks.calibrate import rezero_height
 
     rig = load_rig("vicra")
     sim = SimRig(rig, seed=4, objects=0, targets=0)
@@ -186,8 +186,8 @@ def test_a_shoulder_that_barely_turns_gives_no_calibration(method):
     the measure, before any record exists to be written (the commands write only what it
     returns)."""
     from calibration.scara import DegenerateDataError
-    from pointgrasp.calibrate import calibrate_rig
-    from pointgrasp.rigs import OpenRig
+    from pointgrasp.tasks.calibrate import calibrate_rig
+    from pointgrasp.tasks.rigs import OpenRig
 
     rig = load_rig("vicra")
     sim = SimRig(rig, seed=0, profile="ideal", objects=0, targets=0)

@@ -175,9 +175,9 @@ def test_record_from_a_dataset_camera_round_trips(tmp_path):
 
 
 def test_leaving_a_rig_on_an_error_stops_the_arm():
-    from drivers.rig import load_rig
+    from drivers.rigs.spec import load_rig
     from drivers.sim import SimRig
-    from pointgrasp.rigs import OpenRig
+    from pointgrasp.tasks.rigs import OpenRig
 
     sim = SimRig(load_rig("vicra"), seed=0, objects=0, targets=0)
     with pytest.raises(RuntimeError), OpenRig(sim.rig, sim.robot, sim.camera, sim):

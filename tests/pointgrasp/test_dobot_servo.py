@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from calibration.correction import AxisLinear
+from drivers.rigs.kinematics import dobot_ik
 from drivers.sim import SimRig, load_rig
-from pointgrasp.calibrate import measure_marker
-from pointgrasp.experiments import dobot_experiment, dobot_grid
-from pointgrasp.kinematics import dobot_ik
-from pointgrasp.marker import MarkerDetector
-from pointgrasp.servo import ServoError, servo_dobot, vision_tool_position
+from pointgrasp.apps.experiments import dobot_experiment, dobot_grid
+from pointgrasp.control.servo import ServoError, servo_dobot, vision_tool_position
+from pointgrasp.markers.detection import MarkerDetector
+from pointgrasp.tasks.calibrate import measure_marker
 
 RIG = load_rig("dobot")
 

@@ -4,8 +4,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.synthetic import NOISELESS, SceneObject, TabletopScene, look_at, render
-from pointgrasp.grasp import GraspParams, fit_circle, grasp_uncertainty
-from pointgrasp.scene import PerceptionParams, perceive
+from pointgrasp.perception.grasp import GraspParams, fit_circle, grasp_uncertainty
+from pointgrasp.perception.scene import PerceptionParams, perceive
 
 
 def test_sigma_g_is_the_propagated_covariance():

@@ -15,12 +15,12 @@ from contextlib import contextmanager
 import pytest
 
 from drivers.errors import DriverError
-from drivers.robot import JointLimitError
-from drivers.serial_robot import RobotLinkError
+from drivers.robots.base import JointLimitError
+from drivers.robots.serial_link import RobotLinkError
 from drivers.sim import SimRig, load_rig
 from drivers.sim.firmware import FakeMarlin, FakeOpenDobot
 from pointgrasp.cli import UsageError
-from pointgrasp.jog import add_jog_parser, cmd_jog
+from pointgrasp.tasks.jog import add_jog_parser, cmd_jog
 
 
 def parse(argv: list[str]) -> argparse.Namespace:

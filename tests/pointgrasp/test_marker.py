@@ -25,15 +25,15 @@ from calibration.sensor import (
 from drivers.frames import RGBDFrame
 from drivers.sim import ErrorProfile, SimRig, TargetMarker, load_rig
 from pointgrasp.errors import ParameterError
-from pointgrasp.marker import (
+from pointgrasp.markers.detection import (
     FUSED,
     R_BOARD_MARKER,
     RGB_ONLY,
     MarkerDetector,
     MarkerMeasurement,
 )
-from pointgrasp.noise_calibration import calibrate_noise
-from pointgrasp.tracker import MarkerTracker
+from pointgrasp.markers.noise_calibration import calibrate_noise
+from pointgrasp.markers.tracker import MarkerTracker
 from tests.conftest import realdata
 
 REPO = Path(__file__).resolve().parents[2]

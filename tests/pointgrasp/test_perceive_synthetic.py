@@ -8,9 +8,9 @@ import pytest
 from drivers.frames import Intrinsics, RGBDFrame
 from drivers.synthetic import SceneObject, TabletopScene, look_at, random_tabletop, render
 from pointgrasp.errors import ParameterError
-from pointgrasp.evaluate import score_scene
-from pointgrasp.grasp import GraspParams
-from pointgrasp.scene import PerceptionParams, perceive
+from pointgrasp.perception.evaluate import score_scene
+from pointgrasp.perception.grasp import GraspParams
+from pointgrasp.perception.scene import PerceptionParams, perceive
 
 SEEDS = range(10)
 

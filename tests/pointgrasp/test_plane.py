@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pointgrasp.errors import NoPlaneError
-from pointgrasp.plane import segment_plane, segment_supporting_plane
+from pointgrasp.perception.plane import segment_plane, segment_supporting_plane
 
 
 def plane_points(normal, offset, count, noise, rng, outliers=0.3):

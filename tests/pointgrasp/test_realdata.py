@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from drivers.dataset import DatasetCamera
-from pointgrasp.scene import perceive
+from pointgrasp.perception.scene import perceive
 from tests.conftest import realdata
 
 

@@ -12,13 +12,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.rig import load_rig
+from drivers.errors import OutOfReachError
+from drivers.rigs.kinematics import scara_tool_angle
+from drivers.rigs.spec import load_rig
 from drivers.sim import SceneObject, SimRig, TargetMarker
 from pointgrasp.cli import main
-from pointgrasp.errors import ParameterError
-from pointgrasp.kinematics import scara_tool_angle
-from pointgrasp.rigs import OpenRig
-from pointgrasp.run import GraspRun
+from pointgrasp.tasks.rigs import OpenRig
+from pointgrasp.tasks.run import GraspRun
 
 RIG = load_rig("vicra")
 
@@ -86,7 +86,7 @@ def test_tool_angle_geometry(shoulder, elbow, sign, wanted, tilt):
 
 
 def test_tool_angle_refuses_a_marker_out_of_reach():
-    with pytest.raises(ParameterError, match="out of the arm's reach"):
+    with pytest.raises(OutOfReachError, match="out of the arm's reach"):
         scara_tool_angle(np.array([0, 0, 1.0]), np.zeros(3), np.array([0.7, 0, 0]),
                          np.array([1.0, 0, 0]), 0.3, 0.3, 1.0)
 
@@ -206,7 +206,7 @@ def test_a_marker_lost_while_servoing_stops_the_robot(tmp_path):
 
 
 def test_a_lost_serial_link_stops_the_run_and_keeps_the_record(tmp_path):
-    from drivers.marlin import MarlinRobot
+    from drivers.robots.marlin import MarlinRobot
     from drivers.sim.firmware import FakeMarlin
 
     sim = SimRig(RIG, seed=0, objects=1, targets=1)
@@ -248,7 +248,7 @@ def test_run_command_json_and_exit_codes(tmp_path, capsys):
 
 def test_grasp_experiment_reports_the_contract(tmp_path):
     """One set of two grasps: the contract's keys, and each success is the truth's."""
-    from pointgrasp.experiments import grasp_experiment, plot_outcomes
+    from pointgrasp.apps.experiments import grasp_experiment, plot_outcomes
 
     report = grasp_experiment(trials=2, seed=3, per_set=2, folder=tmp_path / "sets")
     assert set(report) >= {"trials", "successes", "success_rate", "failures"}

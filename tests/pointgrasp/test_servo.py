@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from calibration.scara import AxisCalibration
+from drivers.errors import OutOfReachError
 from drivers.sim import SimRig, TargetMarker, load_rig
-from pointgrasp.calibrate import calibrate_least_squares, capture_scara
-from pointgrasp.errors import ParameterError
-from pointgrasp.marker import MarkerDetector
-from pointgrasp.servo import BacklashCompensator, ServoError, scara_step, servo_scara
+from pointgrasp.control.servo import BacklashCompensator, ServoError, scara_step, servo_scara
+from pointgrasp.markers.detection import MarkerDetector
+from pointgrasp.tasks.calibrate import calibrate_least_squares, capture_scara
 
 
 def test_one_step_is_exact_with_a_perfect_model():
@@ -27,7 +27,7 @@ def test_one_step_is_exact_with_a_perfect_model():
     assert step.delta_shoulder == pytest.approx(-0.7, abs=1e-9)
     assert step.delta_elbow == pytest.approx(-0.5, abs=1e-9)
     assert step.delta_z == pytest.approx(-0.1, abs=1e-12)
-    with pytest.raises(ParameterError, match="out of the arm's reach"):
+    with pytest.raises(OutOfReachError, match="out of the arm's reach"):
         scara_step(axis, marker, np.array([0.9, 0.0, 0.3]), a1, a2, 1.0)
 
 
@@ -98,7 +98,7 @@ def test_backlash_is_measured_from_the_marker_track():
     the rig file says, and the arm ends where it started."""
     from dataclasses import replace
 
-    from pointgrasp.calibrate import (
+    from pointgrasp.tasks.calibrate import (
         bring_into_view,
         calibrate_least_squares,
         capture_scara,
@@ -127,7 +127,7 @@ def test_backlash_is_measured_from_the_marker_track():
 def test_only_real_growth_of_the_error_stops_the_robot():
     """Errors wobbling within the tolerance near the goal are noise; growing by more than
     the tolerance three times in a row is divergence, and stops the arm."""
-    from pointgrasp.servo import ServoResult
+    from pointgrasp.control.servo import ServoResult
 
     sim = SimRig(load_rig("vicra"), seed=0, objects=0, targets=0)
     try:

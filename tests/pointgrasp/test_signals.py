@@ -9,12 +9,12 @@ import time
 
 import pytest
 
-from drivers.rig import load_rig
+from drivers.rigs.spec import load_rig
 from drivers.sim import SimRig
 from pointgrasp.errors import Interrupted
-from pointgrasp.rigs import OpenRig
-from pointgrasp.run import GraspRun
-from pointgrasp.signals import signals_deferred, stop_on_signals
+from pointgrasp.tasks.rigs import OpenRig
+from pointgrasp.tasks.run import GraspRun
+from pointgrasp.tasks.signals import signals_deferred, stop_on_signals
 
 
 def _signal_self(number: int) -> None:

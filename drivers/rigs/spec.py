@@ -1,4 +1,4 @@
-"""Rig descriptions: the YAML files in ``data/rigs/`` and their validation.
+"""Rig descriptions: the YAML files in ``drivers/rigs/`` (package data) and their validation.
 
 A rig file gives lengths in mm and angles in degrees, because that is how people
 measure an arm; :func:`load_rig` converts everything to metres and radians and
@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import reprlib
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import cv2
@@ -19,7 +20,8 @@ import numpy as np
 from drivers.documents import DocumentError, read_document
 from drivers.errors import DriverError
 
-RIGS_DIR = Path(__file__).resolve().parents[1] / "data" / "rigs"
+# The rig files ship inside this package (importlib.resources finds them in a wheel too).
+RIGS_DIR = Path(str(resources.files("drivers.rigs")))
 KINDS = ("scara", "dobot")
 JOINTS = {"scara": ("shoulder", "elbow", "z"), "dobot": ("base", "rear_arm", "forearm")}
 JOINT_UNITS = {"shoulder": "deg", "elbow": "deg", "z": "mm", "base": "deg", "rear_arm": "deg",

@@ -22,11 +22,11 @@ from calibration.scara import AxisCalibration, CalibrationError, fit_axis, two_s
 from calibration.sensor import DepthBend, SensorCalibrationError, fit_depth_bend, radius2_image
 from calibration.store import CalibrationFileError, CalibrationRecord, read_calibration
 from drivers.frames import Camera
-from drivers.robot import Robot
-from pointgrasp.cloud import organized_cloud
+from drivers.robots.base import Robot
 from pointgrasp.errors import ParameterError, PerceptionError
-from pointgrasp.marker import MarkerDetector
-from pointgrasp.plane import Plane, segment_supporting_plane
+from pointgrasp.markers.detection import MarkerDetector
+from pointgrasp.perception.cloud import organized_cloud
+from pointgrasp.perception.plane import Plane, segment_supporting_plane
 
 STALE_ANGLE_DEG = 1.0
 SEARCH_STEPS, SEARCH_STEP_DEG = 4, 8.0      # shoulder sweep that looks for the marker
@@ -267,7 +267,7 @@ def capture_cartesian(robot: Robot, camera: Camera, detector: MarkerDetector, ri
     an encoder-less arm is off by its unknown start and lost steps, which a
     least-squares fit over many points averages and a 3-point fit does not.
     """
-    from pointgrasp.kinematics import dobot_ik
+    from drivers.rigs.kinematics import dobot_ik
 
     plane = supporting_plane(camera)
     q = dict(rig.start)
@@ -341,7 +341,7 @@ def axis_from_record(record: CalibrationRecord) -> AxisCalibration:
 
 def calibrate_rig(rig, detector: MarkerDetector, method: str = "least_squares", seed: int = 0
                   ) -> tuple[CalibrationRecord, dict]:
-    """Calibrate an open rig (``pointgrasp.rigs.OpenRig``) by ``method``.
+    """Calibrate an open rig (``pointgrasp.tasks.rigs.OpenRig``) by ``method``.
 
     SCARA: ``least_squares`` or ``two_step`` (paper 002); Dobot: ``least_squares`` or
     ``three_point`` (paper 001). Returns the record to store and a summary (with the
@@ -460,7 +460,7 @@ def estimate_backlash(robot: Robot, camera: Camera, detector: MarkerDetector, ri
     dict
         Per joint: ``backlash`` (rad, not below 0) and ``sigma`` (its standard error).
     """
-    from pointgrasp.kinematics import elbow_from_radius
+    from drivers.rigs.kinematics import elbow_from_radius
 
     a1, a2 = rig.links["a1"], rig.links["a2"]
     elbow_sign = math.copysign(1.0, getattr(robot, "logical", {}).get("elbow", 1.0))

@@ -8,12 +8,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.frames import RGBDFrame
-from pointgrasp.cloud import OrganizedCloud, organized_cloud, to_open3d
 from pointgrasp.errors import ParameterError
-from pointgrasp.grasp import Box, Grasp, GraspParams, patch_grasps, plan_grasp
-from pointgrasp.objects import ObjectParams, SegmentedObject, segment_objects
-from pointgrasp.patches import Patches, PatchParams, segment_patches
-from pointgrasp.plane import Plane, segment_supporting_plane
+from pointgrasp.perception.cloud import OrganizedCloud, organized_cloud, to_open3d
+from pointgrasp.perception.grasp import Box, Grasp, GraspParams, patch_grasps, plan_grasp
+from pointgrasp.perception.objects import ObjectParams, SegmentedObject, segment_objects
+from pointgrasp.perception.patches import Patches, PatchParams, segment_patches
+from pointgrasp.perception.plane import Plane, segment_supporting_plane
 
 
 @dataclass(frozen=True)

@@ -14,11 +14,11 @@ import numpy as np
 
 from calibration.sensor import sigma_depth_from_plane, sigma_rgb_from_line
 from drivers.frames import Camera
-from drivers.robot import Robot
-from pointgrasp.cloud import organized_cloud
+from drivers.robots.base import Robot
 from pointgrasp.errors import PerceptionError
-from pointgrasp.marker import MarkerDetector, MarkerNoise
-from pointgrasp.plane import segment_supporting_plane
+from pointgrasp.markers.detection import MarkerDetector, MarkerNoise
+from pointgrasp.perception.cloud import organized_cloud
+from pointgrasp.perception.plane import segment_supporting_plane
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,7 @@ class NoiseCalibration:
     positions_rgb : ndarray, shape (N, 3)
         The ArUco centres of the vertical line (camera frame, m).
     noise : MarkerNoise
-        The model calibrated through both, for :class:`~pointgrasp.marker.MarkerDetector`.
+        Calibrated through both, for the :class:`~pointgrasp.markers.detection.MarkerDetector`.
     """
 
     sigma_rgb: float

@@ -13,16 +13,16 @@ import math
 import numpy as np
 from scipy.optimize import least_squares
 
-from drivers.rig import RigSpec
-from pointgrasp.errors import ParameterError
+from drivers.errors import OutOfReachError
+from drivers.rigs.spec import RigSpec
 
 
 def elbow_from_radius(radius: float, a1: float, a2: float, sign: float) -> float:
     """The elbow angle q3 (rad) that puts the wrist ``radius`` (m) from the shoulder axis,
-    on the side ``sign`` (+1/-1); a ParameterError when the arm cannot reach it."""
+    on the side ``sign`` (+1/-1); a OutOfReachError when the arm cannot reach it."""
     c = (radius * radius - a1 * a1 - a2 * a2) / (2 * a1 * a2)
     if abs(c) > 1 + 1e-9:
-        raise ParameterError(f"a point {radius * 1000:.0f} mm from the shoulder axis is out of "
+        raise OutOfReachError(f"a point {radius * 1000:.0f} mm from the shoulder axis is out of "
                              f"the arm's reach ({abs(a1 - a2) * 1000:.0f}-"
                              f"{(a1 + a2) * 1000:.0f} mm)")
     return math.copysign(math.acos(max(-1.0, min(1.0, c))), sign)
@@ -34,7 +34,7 @@ def scara_ik(rig: RigSpec, tip: np.ndarray, elbow_sign: float = 1.0) -> dict[str
     x, y = float(tip[0]), float(tip[1])
     c = (x * x + y * y - a1 * a1 - a2 * a2) / (2 * a1 * a2)
     if abs(c) > 1:
-        raise ParameterError(f"({x:.3f}, {y:.3f}) m is out of the arm's reach")
+        raise OutOfReachError(f"({x:.3f}, {y:.3f}) m is out of the arm's reach")
     elbow = math.copysign(math.acos(c), elbow_sign)
     shoulder = math.atan2(y, x) - math.atan2(a2 * math.sin(elbow), a1 + a2 * math.cos(elbow))
     return {"shoulder": shoulder, "elbow": elbow, "z": float(tip[2])}
@@ -54,7 +54,7 @@ def dobot_ik(rig: RigSpec, tip: np.ndarray, guess: dict[str, float] | None = Non
 
     solution = least_squares(residual, [guess["rear_arm"], guess["forearm"]])
     if np.max(np.abs(solution.fun)) > 1e-6:
-        raise ParameterError(f"({tip[0]:.3f}, {tip[1]:.3f}, {tip[2]:.3f}) m is out of reach")
+        raise OutOfReachError(f"({tip[0]:.3f}, {tip[1]:.3f}, {tip[2]:.3f}) m is out of reach")
     return {"base": base, "rear_arm": float(solution.x[0]), "forearm": float(solution.x[1])}
 
 
@@ -98,6 +98,6 @@ def scara_tool_angle(z_axis: np.ndarray, axis_point: np.ndarray, marker: np.ndar
     if angle < low:
         angle += math.pi
     if angle > high:
-        raise ParameterError(f"the tool cannot turn to {math.degrees(angle):.0f} deg (limits "
+        raise OutOfReachError(f"the tool cannot turn to {math.degrees(angle):.0f} deg (limits "
                              f"{math.degrees(low):.0f}-{math.degrees(high):.0f} deg)")
     return angle

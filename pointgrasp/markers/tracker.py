@@ -19,7 +19,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
 from pointgrasp.errors import ParameterError
-from pointgrasp.marker import MarkerMeasurement
+from pointgrasp.markers.detection import MarkerMeasurement
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """VICRA on an Arduino Mega 2560 with RAMPS 1.4, running Marlin 2.x in joint space.
 
-:class:`MarlinRobot` is the :class:`~drivers.robot.Robot` over G-code on a serial
+:class:`MarlinRobot` is the :class:`~drivers.robots.base.Robot` over G-code on a serial
 port (pyserial). It opens the port and waits out the board's reset (an Arduino
 reboots when the port opens), drops the banner, resets the line numbers with
 ``M110``, checks ``M115`` for Marlin, sends ``M84 S0`` so the motors keep
@@ -18,7 +18,7 @@ The host protocol it speaks
   ``ok N<n> P<planner> B<buffer>``, every ``ok`` must have that shape and its ``N``
   must be the outstanding line's; a board that changes shape, an ``N`` of another
   line, or an ``ok`` with no line outstanding is an
-  :class:`~drivers.serial_robot.UnexplainedReplyError` (without ADVANCED_OK a stray
+  :class:`~drivers.robots.serial_link.UnexplainedReplyError` (without ADVANCED_OK a stray
   ``ok`` shows as replies out of step: an ``M114`` answered without its report).
 - Before a line goes out, whatever came unasked must be ``echo:`` or busy. Lines
   before an ``ok`` are output only for ``M114`` and ``M115``; for any other command
@@ -27,32 +27,32 @@ The host protocol it speaks
 - ``Resend: <n>`` (or ``rs <n>``) after a line error (``Error:checksum mismatch``,
   ...): the bare ``ok`` that follows is not an acknowledgement, and the line is sent
   again, at most ``max_resends`` times
-  (:class:`~drivers.serial_robot.RobotProtocolError` beyond). A request for a line
+  (:class:`~drivers.robots.serial_link.RobotProtocolError` beyond). A request for a line
   other than the outstanding one means the board reset: a RobotProtocolError.
 - ``echo:busy: processing``: counted and ignored; it does not extend the wait. Every
   line must be answered within ``timeout_s`` plus twice the time its work should take
   (the move's duration for the ``M400`` after a move), else
-  :class:`~drivers.serial_robot.RobotTimeoutError`. ``busy: paused for user`` /
+  :class:`~drivers.robots.serial_link.RobotTimeoutError`. ``busy: paused for user`` /
   ``input`` (the board waits for a person): a
-  :class:`~drivers.serial_robot.FirmwareError`.
+  :class:`~drivers.robots.serial_link.FirmwareError`.
 - The step check: after each move's ``M400`` the driver sends ``M114`` and requires
   ``Count`` (machine steps) to equal ``round(native x steps per unit)``, Marlin's
   own rounding of the native position (``G92`` shifts only the logical one), one
   step either way allowed only within 1e-3 of a half step. A mismatch (a move lost or
-  cut short) is a :class:`~drivers.serial_robot.StepCountError`; a move is believed
+  cut short) is a :class:`~drivers.robots.serial_link.StepCountError`; a move is believed
   only once its count checks out.
 - ``Error:Move out of range: ...`` (the fake firmware's soft-endstop refusal):
-  :class:`~drivers.serial_robot.FirmwareLimitError`, a
-  :class:`~drivers.robot.JointLimitError`; nothing moved and the driver goes on.
+  :class:`~drivers.robots.serial_link.FirmwareLimitError`, a
+  :class:`~drivers.robots.base.JointLimitError`; nothing moved and the driver goes on.
 - ``Error:Printer halted. kill() called!`` (``!!``, ``Printer stopped due to
-  errors``): :class:`~drivers.serial_robot.FirmwareHaltedError`. ``start``
+  errors``): :class:`~drivers.robots.serial_link.FirmwareHaltedError`. ``start``
   mid-session (the board rebooted, its position is lost):
-  :class:`~drivers.serial_robot.FirmwareRestartError`. Any other ``Error:`` or
+  :class:`~drivers.robots.serial_link.FirmwareRestartError`. Any other ``Error:`` or
   ``echo:Unknown command``: a FirmwareError. A failed read or write:
-  :class:`~drivers.serial_robot.RobotLinkError`.
+  :class:`~drivers.robots.serial_link.RobotLinkError`.
 - Every error above but FirmwareLimitError is a fault: the driver sends ``M112``
   (acted on at once by Marlin's emergency parser), raises the typed
-  :class:`~drivers.serial_robot.RobotError` naming the port and the last command,
+  :class:`~drivers.robots.serial_link.RobotError` naming the port and the last command,
   and then refuses every call (``RobotFaultedError``) until a new one connects.
 - ``stop()`` (any thread) sends ``M410`` (quick stop: planned moves dropped) and waits
   for its ``ok`` until :data:`STOP_ANSWER_S` after the call; without one (a silent,
@@ -64,10 +64,10 @@ The host protocol it speaks
   (``tcdrain`` has no timeout), each waits only until its deadline. No numbered line
   goes out once a stop was asked for; an ``ok`` while ``M410`` is the oldest line
   unanswered is ``M410``'s. A move under way raises
-  :class:`~drivers.serial_robot.RobotStoppedError`; the driver is then stopped like
+  :class:`~drivers.robots.serial_link.RobotStoppedError`; the driver is then stopped like
   after a fault. ``stop()`` itself never raises.
 - Writes: every line must be taken by the port within :data:`WRITE_TIMEOUT_S`
-  (else a :class:`~drivers.serial_robot.RobotLinkError`).
+  (else a :class:`~drivers.robots.serial_link.RobotLinkError`).
 
 Moves: ``move_joints`` checks every target against the rig's soft limits
 before sending anything, then sends one ``G1`` (relative, ``G91``) with ``F``
@@ -83,7 +83,7 @@ Marlin 2.1 on a RAMPS 1.4 (``MOTHERBOARD BOARD_RAMPS_14_EFB`` or a sibling),
 without kinematics: a "Cartesian" machine whose axes are the joints.
 
 ==========================================  =========================================
-``Configuration.h`` / ``_adv.h``            value (VICRA, ``data/rigs/vicra.yaml``)
+``Configuration.h`` / ``_adv.h``            value (VICRA, ``drivers/rigs/vicra.yaml``)
 ==========================================  =========================================
 ``BAUDRATE``                                250000 (the driver's default; any rate
                                             works if both sides agree)
@@ -141,7 +141,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from drivers.serial_robot import (
+from drivers.robots.serial_link import (
     FirmwareError,
     FirmwareHaltedError,
     FirmwareLimitError,
@@ -160,7 +160,7 @@ from drivers.serial_robot import (
 )
 
 if TYPE_CHECKING:
-    from drivers.rig import RigSpec
+    from drivers.rigs.spec import RigSpec
 
 __all__ = [
     "MarlinReply", "MarlinReplyParser", "MarlinRobot", "MarlinStats", "ReplyKind",
@@ -505,7 +505,7 @@ class MarlinRobot(SerialArm):
         and ``M112`` if the board does not answer it within :data:`STOP_ANSWER_S`.
 
         Safe from another thread during a move (that move raises
-        :class:`~drivers.serial_robot.RobotStoppedError`), and from a second caller
+        :class:`~drivers.robots.serial_link.RobotStoppedError`), and from a second caller
         while a stop is under way (it waits for that one). Returns within
         :data:`STOP_BOUND_S` whatever the port does (each write waits for room only
         until its deadline, never for the port to drain); a port that is already gone

@@ -1,6 +1,6 @@
 """Dobot Arm V1.0 with the open-dobot firmware (FPGA board, firmware 1.2).
 
-:class:`DobotRobot` is the :class:`~drivers.robot.Robot` over open-dobot's binary
+:class:`DobotRobot` is the :class:`~drivers.robots.base.Robot` over open-dobot's binary
 protocol at 115200 baud, as :class:`drivers.sim.firmware.FakeOpenDobot`
 implements it (written from the firmware):
 
@@ -61,7 +61,7 @@ implements it (written from the firmware):
   counters that are not where the driver left them, which means the board
   reset) the driver sends ``0xFF x 20`` and ``CMD_EMERGENCY_STOP`` and raises a
   typed
-  :class:`~drivers.serial_robot.RobotError` naming the port and the last
+  :class:`~drivers.robots.serial_link.RobotError` naming the port and the last
   command; it then refuses every call until a new one connects.
 
 Not covered: the RAMPS port of open-dobot (``CMD_BOARD_VERSION`` = 1, period
@@ -82,7 +82,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from drivers.errors import DriverError
-from drivers.serial_robot import (
+from drivers.robots.serial_link import (
     FirmwareError,
     RobotError,
     RobotLinkError,
@@ -94,7 +94,7 @@ from drivers.serial_robot import (
 )
 
 if TYPE_CHECKING:
-    from drivers.rig import RigSpec
+    from drivers.rigs.spec import RigSpec
 
 __all__ = [
     "DobotCommand", "DobotReplyError", "DobotRobot", "DobotStats", "check_reply",

@@ -26,12 +26,21 @@ import numpy as np
 from calibration.scara import AxisCalibration, CalibrationError
 from calibration.store import CalibrationRecord, write_calibration
 from drivers.dataset import DatasetWriter
-from drivers.errors import DriverError
+from drivers.errors import DriverError, OutOfReachError
 from drivers.files import OwnedFolder
 from drivers.frames import RGBDFrame
-from drivers.rig import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
-from drivers.robot import JointLimitError
-from pointgrasp.calibrate import (
+from drivers.rigs.kinematics import scara_tool_angle
+from drivers.rigs.spec import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
+from drivers.robots.base import JointLimitError
+from pointgrasp.control.servo import BacklashCompensator, ServoError, servo_scara
+from pointgrasp.errors import ParameterError, PerceptionError, PointgraspError
+from pointgrasp.markers.detection import MarkerDetector, MarkerFrame
+from pointgrasp.markers.overlay import draw_markers
+from pointgrasp.perception.cloud import organized_cloud
+from pointgrasp.perception.overlay import draw_overlay, write_image
+from pointgrasp.perception.patches import PatchParams
+from pointgrasp.perception.scene import DetectedObject, PerceptionParams, Scene, perceive
+from pointgrasp.tasks.calibrate import (
     axis_from_record,
     bring_into_view,
     calibrate_rig,
@@ -40,16 +49,8 @@ from pointgrasp.calibrate import (
     estimate_backlash,
     rezero_height,
 )
-from pointgrasp.cloud import organized_cloud
-from pointgrasp.errors import ParameterError, PerceptionError, PointgraspError
-from pointgrasp.kinematics import scara_tool_angle
-from pointgrasp.marker import MarkerDetector, MarkerFrame
-from pointgrasp.patches import PatchParams
-from pointgrasp.rigs import OpenRig
-from pointgrasp.scene import DetectedObject, PerceptionParams, Scene, perceive
-from pointgrasp.servo import BacklashCompensator, ServoError, servo_scara
-from pointgrasp.signals import signals_deferred
-from pointgrasp.viz import draw_markers, draw_overlay, write_image
+from pointgrasp.tasks.rigs import OpenRig
+from pointgrasp.tasks.signals import signals_deferred
 
 
 def fold_away(rig: RigSpec, logical: dict[str, float], margin: float = math.radians(4.0)
@@ -199,7 +200,7 @@ class GraspRun:
     Parameters
     ----------
     rig : OpenRig
-        The rig (``pointgrasp.rigs.open_rig``); its arm must start with the marker in view.
+        The rig (``pointgrasp.tasks.rigs.open_rig``); its arm must start with the marker in view.
     folder : path
         The run folder: ``frames/`` (dataset layout), ``overlays/``, ``calibration.json``,
         ``log.txt``, and ``run.json`` when the run ends.
@@ -620,7 +621,7 @@ class GraspRun:
                 for i, p in seen.targets.items():
                     try:
                         self._check_reach(p, f"target marker {i}")
-                    except ParameterError as exc:
+                    except (ParameterError, OutOfReachError) as exc:
                         self.log(str(exc))
                         continue
                     if i not in self._used_targets:
@@ -629,7 +630,7 @@ class GraspRun:
                     planned = self.plan(obj, seen.scene)
                     if not free:
                         raise ParameterError("no free target marker in reach to place it on")
-                except ParameterError as exc:
+                except (ParameterError, OutOfReachError) as exc:
                     pick.reason = str(exc)
                     self.log(f"object {pick.object}: skipped: {exc}")
                     continue
@@ -666,7 +667,7 @@ class GraspRun:
                 return seen
             try:
                 planned = self.plan(again, seen.scene)
-            except ParameterError as exc:
+            except (ParameterError, OutOfReachError) as exc:
                 pick.reason = f"after a failed grasp: {exc}"
                 return seen
         pick.reason = f"still on the table after {pick.attempts} attempts"

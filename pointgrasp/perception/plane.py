@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from pointgrasp.errors import NoPlaneError
-from pointgrasp.geometry import plane_basis
+from pointgrasp.perception.geometry import plane_basis
 
 
 @dataclass(frozen=True)

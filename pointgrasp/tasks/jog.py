@@ -4,8 +4,8 @@ What a user runs first to check the wiring: it connects (the board resets),
 moves one joint relative to where the firmware believes it is (degrees, or mm
 for a linear joint), sets the tool servo or the gripper to an absolute value,
 prints what it did, and disconnects. VICRA (``kind: scara``) goes through
-:class:`drivers.marlin.MarlinRobot`, the Dobot through
-:class:`drivers.dobot.DobotRobot`.
+:class:`drivers.robots.marlin.MarlinRobot`, the Dobot through
+:class:`drivers.robots.dobot.DobotRobot`.
 
 Wire it into the CLI with ``add_jog_parser(subparsers)``; the parser's handler
 is :func:`cmd_jog`.
@@ -96,10 +96,10 @@ def add_jog_parser(subparsers) -> argparse.ArgumentParser:
 
 def _robot_class(kind: str):
     if kind == "scara":
-        from drivers.marlin import DEFAULT_BAUDRATE, MarlinRobot
+        from drivers.robots.marlin import DEFAULT_BAUDRATE, MarlinRobot
 
         return MarlinRobot, DEFAULT_BAUDRATE
-    from drivers.dobot import DEFAULT_BAUDRATE, DobotRobot
+    from drivers.robots.dobot import DEFAULT_BAUDRATE, DobotRobot
 
     return DobotRobot, DEFAULT_BAUDRATE
 
@@ -114,7 +114,7 @@ def cmd_jog(args) -> int:
     drivers.errors.DriverError
         When the rig file is bad, the move is refused (limits) or the link fails.
     """
-    from drivers.rig import load_rig
+    from drivers.rigs.spec import load_rig
     from pointgrasp.errors import UsageError
 
     rig = load_rig(args.rig)

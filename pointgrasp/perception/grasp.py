@@ -16,10 +16,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pointgrasp.geometry import cross3, unit
-from pointgrasp.objects import SegmentedObject
-from pointgrasp.patches import Patches
-from pointgrasp.plane import Plane
+from pointgrasp.perception.geometry import cross3, unit
+from pointgrasp.perception.objects import SegmentedObject
+from pointgrasp.perception.patches import Patches
+from pointgrasp.perception.plane import Plane
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ from drivers.documents import DocumentError, parse_json, read_document
 from drivers.errors import DriverError
 from drivers.files import TEMPORARY_PREFIX, temporary_target, write_atomically
 from pointgrasp.errors import PointgraspError
-from pointgrasp.scene import PerceptionParams
+from pointgrasp.perception.scene import PerceptionParams
 
 
 class BatchError(PointgraspError):
@@ -142,8 +142,8 @@ def process_frame(task: FrameTask, out: str, params: PerceptionParams, seed: int
 
 def _process(task: FrameTask, out: str, params: PerceptionParams, seed: int,
              overlay: bool) -> None:
-    from pointgrasp.scene import perceive
-    from pointgrasp.viz import draw_overlay
+    from pointgrasp.perception.overlay import draw_overlay
+    from pointgrasp.perception.scene import perceive
 
     camera = _CAMERAS.get(task.dataset)
     if camera is None:

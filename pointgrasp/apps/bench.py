@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from drivers.dataset import DatasetCamera
 from drivers.frames import RGBDFrame
-from pointgrasp.scene import PerceptionParams, perceive
+from pointgrasp.perception.scene import PerceptionParams, perceive
 
 
 def plain_open3d_pipeline(frame: RGBDFrame, z_range=(0.3, 2.0)) -> int:
@@ -102,7 +102,7 @@ def run_batch_benchmark(datasets: list[Path], passes: int = 5,
     ``fps(2) / (2 fps(1))``."""
     import tempfile
 
-    from pointgrasp.batch import measure_throughput
+    from pointgrasp.apps.batch import measure_throughput
 
     rates = {}
     for workers in (1, 2):
@@ -162,7 +162,7 @@ def run_marker_benchmark(frames: int = 40, seed: int = 0, repeat: int = 5) -> di
 
     from drivers.sim import SimRig, load_rig
     from drivers.sim.record import random_pose
-    from pointgrasp.marker import MarkerDetector
+    from pointgrasp.markers.detection import MarkerDetector
 
     rig = load_rig("vicra")
     sim = SimRig(rig, seed=seed)

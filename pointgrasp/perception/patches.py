@@ -20,8 +20,8 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from pointgrasp.cloud import OrganizedCloud
-from pointgrasp.plane import Plane
+from pointgrasp.perception.cloud import OrganizedCloud
+from pointgrasp.perception.plane import Plane
 
 
 def scale_to_stride(value: int, stride: int, power: int = 1, least: int = 1) -> int:

@@ -55,7 +55,7 @@ def _positive_float(text: str) -> float:
 def _perception_params(args):
     from dataclasses import replace
 
-    from pointgrasp.scene import PerceptionParams
+    from pointgrasp.perception.scene import PerceptionParams
 
     params = PerceptionParams(stride=args.stride, z_range=(args.z_min, args.z_max))
     params = replace(params, grasp=replace(params.grasp, max_width=args.gripper_width))
@@ -79,8 +79,8 @@ def _format_scene(scene) -> str:
 
 def cmd_perceive(args) -> int:
     from drivers.dataset import DatasetCamera
-    from pointgrasp.scene import perceive
-    from pointgrasp.viz import write_overlay
+    from pointgrasp.perception.overlay import write_overlay
+    from pointgrasp.perception.scene import perceive
 
     params = _perception_params(args)
     camera = DatasetCamera(args.dataset)
@@ -110,8 +110,9 @@ def cmd_perceive(args) -> int:
 
 def cmd_marker(args) -> int:
     from drivers.dataset import DatasetCamera
-    from pointgrasp.marker import MarkerDetector
-    from pointgrasp.viz import draw_markers, write_image
+    from pointgrasp.markers.detection import MarkerDetector
+    from pointgrasp.markers.overlay import draw_markers
+    from pointgrasp.perception.overlay import write_image
 
     detector = MarkerDetector(args.dictionary, args.size, refine=args.refine)
     camera = DatasetCamera(args.dataset)
@@ -204,7 +205,7 @@ def cmd_record(args) -> int:
 
 
 def _record_sim(args, out: Path) -> int:
-    from drivers.rig import load_rig
+    from drivers.rigs.spec import load_rig
     from drivers.sim.record import record_sim
 
     rig = load_rig(args.rig)
@@ -222,10 +223,10 @@ def _record_sim(args, out: Path) -> int:
 
 def cmd_calibrate(args) -> int:
     from calibration.store import write_calibration
-    from pointgrasp.calibrate import calibrate_rig, check_stored
-    from pointgrasp.marker import MarkerDetector
-    from pointgrasp.rigs import open_rig
-    from pointgrasp.run import json_ready
+    from pointgrasp.markers.detection import MarkerDetector
+    from pointgrasp.tasks.calibrate import calibrate_rig, check_stored
+    from pointgrasp.tasks.rigs import open_rig
+    from pointgrasp.tasks.run import json_ready
 
     with open_rig(args.rig, args.seed, args.profile, port=args.port, camera=args.camera,
                   baudrate=args.baudrate) as rig:
@@ -263,8 +264,8 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from pointgrasp.rigs import open_rig
-    from pointgrasp.run import GraspRun
+    from pointgrasp.tasks.rigs import open_rig
+    from pointgrasp.tasks.run import GraspRun
 
     out = Path(args.out or time.strftime("runs/%Y%m%d-%H%M%S"))
     files = OwnedFolder(out)
@@ -322,8 +323,8 @@ def _print_picks(report: dict) -> None:
 
 
 def cmd_experiment(args) -> int:
-    from pointgrasp import experiments
-    from pointgrasp.run import json_ready
+    from pointgrasp.apps import experiments
+    from pointgrasp.tasks.run import json_ready
 
     trials = args.trials or {"calibration": 20, "servo": 75, "grasp": 60, "dobot": 30}[
         args.name]
@@ -428,7 +429,7 @@ def _print_calibration(report: dict) -> None:
 
 
 def cmd_bench(args) -> int:
-    from pointgrasp.bench import (
+    from pointgrasp.apps.bench import (
         format_report,
         run_batch_benchmark,
         run_benchmark,
@@ -455,7 +456,7 @@ EXIT_SOME_FAILED = 1
 
 
 def cmd_batch(args) -> int:
-    from pointgrasp.batch import run_batch
+    from pointgrasp.apps.batch import run_batch
 
     report = run_batch([Path(d) for d in args.datasets], Path(args.out), args.workers,
                        args.executor, args.address, _perception_params(args), args.seed,
@@ -599,7 +600,7 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--json", action="store_true")
     record.set_defaults(handler=cmd_record)
 
-    from pointgrasp.jog import add_jog_parser
+    from pointgrasp.tasks.jog import add_jog_parser
 
     add_jog_parser(commands)
 
@@ -703,7 +704,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if not getattr(args, "drives_robot", False):
             return args.handler(args)
-        from pointgrasp.signals import stop_on_signals
+        from pointgrasp.tasks.signals import stop_on_signals
 
         with stop_on_signals():
             return args.handler(args)

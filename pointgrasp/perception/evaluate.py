@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pointgrasp.scene import Scene
+from pointgrasp.perception.scene import Scene
 
 
 @dataclass(frozen=True)

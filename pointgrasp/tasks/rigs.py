@@ -5,8 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from drivers.frames import Camera
-from drivers.rig import RigSpec, load_rig
-from drivers.robot import Robot
+from drivers.rigs.spec import RigSpec, load_rig
+from drivers.robots.base import Robot
 from pointgrasp.errors import UsageError
 
 
@@ -59,9 +59,9 @@ def open_rig(name: str, seed: int = 0, profile: str = "realistic", port: str | N
     from drivers.cameras import open_camera
 
     if spec.kind == "scara":
-        from drivers.marlin import MarlinRobot as robot_class
+        from drivers.robots.marlin import MarlinRobot as robot_class
     else:
-        from drivers.dobot import DobotRobot as robot_class
+        from drivers.robots.dobot import DobotRobot as robot_class
     options = {} if baudrate is None else {"baudrate": baudrate}
     robot = robot_class(spec, port, **options)
     try:

@@ -18,13 +18,14 @@ import numpy as np
 
 from calibration.correction import AxisLinear, PlanarAffine
 from calibration.scara import AxisCalibration
+from drivers.errors import OutOfReachError
 from drivers.frames import Camera
-from drivers.rig import RigSpec
-from drivers.robot import JointLimitError, Robot
+from drivers.rigs.kinematics import dobot_ik, elbow_from_radius
+from drivers.rigs.spec import RigSpec
+from drivers.robots.base import JointLimitError, Robot
 from pointgrasp.errors import ParameterError, PointgraspError
-from pointgrasp.kinematics import dobot_ik, elbow_from_radius
-from pointgrasp.marker import MarkerDetector
-from pointgrasp.tracker import MarkerTracker
+from pointgrasp.markers.detection import MarkerDetector
+from pointgrasp.markers.tracker import MarkerTracker
 
 
 class ServoError(PointgraspError):
@@ -224,7 +225,7 @@ def servo_scara(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
             break
         try:
             step = scara_step(calibration, marker, target, a1, a2, elbow_sign)
-        except ParameterError as exc:                # out of the arm's reach
+        except (ParameterError, OutOfReachError) as exc:                # out of the arm's reach
             robot.stop()
             raise ServoError(f"{exc}: the robot was stopped") from None
         delta = {"shoulder": step.delta_shoulder, "elbow": step.delta_elbow, "z": step.delta_z}
@@ -290,7 +291,7 @@ def _dobot_joints(rig: RigSpec, tool: np.ndarray, guess: dict[str, float], what:
     (or, with ``check_limits``, beyond a joint's limits)."""
     try:
         q = dobot_ik(rig, tool, guess=guess)
-    except ParameterError as exc:
+    except (ParameterError, OutOfReachError) as exc:
         raise ServoError(f"{what} is out of reach: {exc}") from None
     for name, value in q.items() if check_limits else ():
         lo, hi = rig.joint(name).limits

@@ -1,7 +1,7 @@
 """What the serial robot drivers share: typed errors, joint bookkeeping, the port.
 
-:class:`~drivers.marlin.MarlinRobot` (VICRA on RAMPS 1.4 / Marlin) and
-:class:`~drivers.dobot.DobotRobot` (Dobot Arm V1.0 / open-dobot) both keep a
+:class:`~drivers.robots.marlin.MarlinRobot` (VICRA on RAMPS 1.4 / Marlin) and
+:class:`~drivers.robots.dobot.DobotRobot` (Dobot Arm V1.0 / open-dobot) both keep a
 *logical* joint position on the host, counted from the pose the arm is in when
 the driver connects (the rig's ``start`` unless told otherwise), exactly as the
 firmware counts it. Steppers lose steps, so the logical position is only what
@@ -24,12 +24,12 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 from drivers.errors import DriverError
-from drivers.robot import JointLimitError
+from drivers.robots.base import JointLimitError
 
 if TYPE_CHECKING:
     import serial
 
-    from drivers.rig import JointSpec, RigSpec
+    from drivers.rigs.spec import JointSpec, RigSpec
 
 __all__ = [
     "FirmwareError", "FirmwareHaltedError", "FirmwareLimitError", "RobotError",

@@ -16,8 +16,12 @@ import numpy as np
 
 from calibration.cartesian import three_point
 from calibration.scara import CalibrationError
+from drivers.errors import OutOfReachError
+from drivers.rigs.kinematics import scara_ik
 from drivers.sim import SimRig, TargetMarker, load_rig
-from pointgrasp.calibrate import (
+from pointgrasp.errors import ParameterError, PerceptionError
+from pointgrasp.markers.detection import MarkerDetector
+from pointgrasp.tasks.calibrate import (
     BendCorrectedCamera,
     calibrate_least_squares,
     calibrate_two_step,
@@ -26,9 +30,6 @@ from pointgrasp.calibrate import (
     measure_marker,
     rezero_height,
 )
-from pointgrasp.errors import ParameterError, PerceptionError
-from pointgrasp.kinematics import scara_ik
-from pointgrasp.marker import MarkerDetector
 
 MARKER_HEIGHT_ABOVE_TARGET = 0.2     # m, as in paper 002's servoing experiments
 OPENCV_HAND_EYE = {"opencv_tsai": cv2.CALIB_HAND_EYE_TSAI, "opencv_park": cv2.CALIB_HAND_EYE_PARK,
@@ -145,7 +146,7 @@ def calibration_experiment(trials: int = 10, seed: int = 0, rig_name: str = "vic
             try:
                 T = three_point_scara(sim, detector, camera=camera)
                 axes["three_point"] = (T[:3, 2], T[:3, 3])
-            except (CalibrationError, ParameterError, PerceptionError):
+            except (CalibrationError, OutOfReachError, ParameterError, PerceptionError):
                 axes["three_point"] = failed
             for name, T in opencv_baselines(sim, poses, positions).items():
                 axes[name] = (T[:3, 2], T[:3, 3])     # the robot origin lies on the axis
@@ -235,8 +236,8 @@ def servo_experiment(trials: int = 75, seed: int = 0, calibrations: int = 5,
     not brought down). The error is the paper's: where the tool axis meets the table
     (the laser point), against the target's centre, from the simulator's truth.
     """
-    from pointgrasp.run import fold_away
-    from pointgrasp.servo import BacklashCompensator, ServoError, servo_scara
+    from pointgrasp.control.servo import BacklashCompensator, ServoError, servo_scara
+    from pointgrasp.tasks.run import fold_away
 
     rng = np.random.default_rng(seed)
     rig = load_rig("vicra")
@@ -329,8 +330,8 @@ def grasp_experiment(trials: int = 60, seed: int = 0, per_set: int = 5,
     marker is free for the next. A trial succeeds when the simulator's truth has the
     object standing upright on the table within 20 mm of the marker's centre.
     """
-    from pointgrasp.rigs import OpenRig
-    from pointgrasp.run import GraspRun
+    from pointgrasp.tasks.rigs import OpenRig
+    from pointgrasp.tasks.run import GraspRun
 
     rng = np.random.default_rng(seed)
     rig = load_rig("vicra")
@@ -564,7 +565,7 @@ def _rigid_error(T: np.ndarray, T_true: np.ndarray) -> dict:
 def _park(sim: SimRig, target_xy: np.ndarray) -> None:
     """Swing the Dobot to the far side of the workspace from a target it may hide
     (by IK from the firmware's joint belief)."""
-    from pointgrasp.kinematics import dobot_ik
+    from drivers.rigs.kinematics import dobot_ik
 
     rig, robot = sim.rig, sim.robot
     side = -math.copysign(1.0, math.atan2(target_xy[1], target_xy[0]) or 1.0)
@@ -586,7 +587,7 @@ def _dobot_calibrate(sim: SimRig, detector: MarkerDetector):
     """Least-squares calibration (with a depth scale) over :func:`capture_cartesian`'s
     points; returns the fit, the capture and ``T_cam_robot`` with the scale folded in."""
     from calibration.cartesian import fit_least_squares
-    from pointgrasp.calibrate import capture_cartesian
+    from pointgrasp.tasks.calibrate import capture_cartesian
 
     rig = sim.rig
     capture = capture_cartesian(sim.robot, sim.camera, detector, rig)
@@ -624,8 +625,8 @@ def _dobot_tables(sim: SimRig, detector: MarkerDetector, T_ls: np.ndarray,
     """Tables I and II on the grid (see :func:`dobot_experiment`); returns the report and
     eq 8's correction of the vision positions fitted on every grid point (None if none)."""
     from calibration.correction import fit_axis_linear
-    from pointgrasp.kinematics import dobot_ik
-    from pointgrasp.servo import vision_tool_position
+    from drivers.rigs.kinematics import dobot_ik
+    from pointgrasp.control.servo import vision_tool_position
 
     rig, robot = sim.rig, sim.robot
     points, cells = dobot_grid(rig, grid)
@@ -700,7 +701,7 @@ def dobot_experiment(seed: int = 0, grid: int = 10, servo_targets: int = 30,
     """
     import time
 
-    from drivers.rig import TARGET_MARKER_SIZE
+    from drivers.rigs.spec import TARGET_MARKER_SIZE
 
     started = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -755,7 +756,7 @@ def _dobot_servo(sim: SimRig, detector: MarkerDetector, T_ls: np.ndarray, correc
                  failures: list[dict], progress: Callable[[int], None] | None):
     """Table III (see :func:`dobot_experiment`); returns the report and the rig in use
     (a new one after a restart; the caller closes it)."""
-    from pointgrasp.servo import ServoError, servo_dobot
+    from pointgrasp.control.servo import ServoError, servo_dobot
 
     rig = sim.rig
     target_id = sim.targets[0].id

@@ -13,8 +13,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pointgrasp.patches import Patches, grow_labels, scale_to_stride, shifted
-from pointgrasp.plane import Plane
+from pointgrasp.perception.patches import Patches, grow_labels, scale_to_stride, shifted
+from pointgrasp.perception.plane import Plane
 
 
 @dataclass(frozen=True)
@@ -169,7 +169,7 @@ class SegmentedObject:
     Attributes
     ----------
     patch_ids : list of int
-        Its planar patches (indices into :class:`~pointgrasp.patches.Patches`).
+        Its planar patches (indices into :class:`~pointgrasp.perception.patches.Patches`).
     pixels : ndarray, shape (N, 2), int
         Grid (row, column) of each point in the organised cloud.
     points : ndarray, shape (N, 3), float32

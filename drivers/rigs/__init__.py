@@ -1,0 +1,1 @@
+"""Rig descriptions (the YAML files in this folder, package data) and each arm's kinematics."""

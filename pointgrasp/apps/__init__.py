@@ -1,0 +1,1 @@
+"""Applications over many frames or trials: batch processing, the benchmark, the experiments."""
