@@ -236,7 +236,9 @@ def servo_experiment(trials: int = 75, seed: int = 0, calibrations: int = 5,
     not brought down). The error is the paper's: where the tool axis meets the table
     (the laser point), against the target's centre, from the simulator's truth.
     """
-    from pointgrasp.control.servo import BacklashCompensator, ServoError, servo_scara
+    from pointgrasp.control.backlash import BacklashCompensator
+    from pointgrasp.control.scara import servo_scara
+    from pointgrasp.control.servo import ServoError
     from pointgrasp.tasks.run import fold_away
 
     rng = np.random.default_rng(seed)
@@ -626,7 +628,7 @@ def _dobot_tables(sim: SimRig, detector: MarkerDetector, T_ls: np.ndarray,
     eq 8's correction of the vision positions fitted on every grid point (None if none)."""
     from calibration.correction import fit_axis_linear
     from drivers.rigs.kinematics import dobot_ik
-    from pointgrasp.control.servo import vision_tool_position
+    from pointgrasp.control.dobot import vision_tool_position
 
     rig, robot = sim.rig, sim.robot
     points, cells = dobot_grid(rig, grid)
@@ -756,7 +758,8 @@ def _dobot_servo(sim: SimRig, detector: MarkerDetector, T_ls: np.ndarray, correc
                  failures: list[dict], progress: Callable[[int], None] | None):
     """Table III (see :func:`dobot_experiment`); returns the report and the rig in use
     (a new one after a restart; the caller closes it)."""
-    from pointgrasp.control.servo import ServoError, servo_dobot
+    from pointgrasp.control.dobot import servo_dobot
+    from pointgrasp.control.servo import ServoError
 
     rig = sim.rig
     target_id = sim.targets[0].id

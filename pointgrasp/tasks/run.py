@@ -32,7 +32,9 @@ from drivers.frames import RGBDFrame
 from drivers.rigs.kinematics import scara_tool_angle
 from drivers.rigs.spec import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
 from drivers.robots.base import JointLimitError
-from pointgrasp.control.servo import BacklashCompensator, ServoError, servo_scara
+from pointgrasp.control.backlash import BacklashCompensator
+from pointgrasp.control.scara import servo_scara
+from pointgrasp.control.servo import ServoError
 from pointgrasp.errors import ParameterError, PerceptionError, PointgraspError
 from pointgrasp.markers.detection import MarkerDetector, MarkerFrame
 from pointgrasp.markers.overlay import draw_markers

@@ -12,7 +12,8 @@ from calibration.correction import AxisLinear
 from drivers.rigs.kinematics import dobot_ik
 from drivers.sim import SimRig, load_rig
 from pointgrasp.apps.experiments import dobot_experiment, dobot_grid
-from pointgrasp.control.servo import ServoError, servo_dobot, vision_tool_position
+from pointgrasp.control.dobot import servo_dobot, vision_tool_position
+from pointgrasp.control.servo import ServoError
 from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.tasks.calibrate import measure_marker
 

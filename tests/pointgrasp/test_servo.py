@@ -10,7 +10,9 @@ import pytest
 from calibration.scara import AxisCalibration
 from drivers.errors import OutOfReachError
 from drivers.sim import SimRig, TargetMarker, load_rig
-from pointgrasp.control.servo import BacklashCompensator, ServoError, scara_step, servo_scara
+from pointgrasp.control.backlash import BacklashCompensator
+from pointgrasp.control.scara import scara_step, servo_scara
+from pointgrasp.control.servo import ServoError
 from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.tasks.calibrate import calibrate_least_squares, capture_scara
 

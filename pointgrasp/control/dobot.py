@@ -1,0 +1,191 @@
+"""IK visual servoing of the Dobot (paper 001, III.C): IK from the firmware's belief, then
+``IK(target) - IK(marker)`` as a relative joint move, repeated until vision agrees."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from calibration.correction import AxisLinear, PlanarAffine
+from drivers.errors import OutOfReachError
+from drivers.frames import Camera
+from drivers.rigs.kinematics import dobot_ik
+from drivers.rigs.spec import RigSpec
+from drivers.robots.base import JointLimitError, Robot
+from pointgrasp.control.backlash import BacklashCompensator
+from pointgrasp.control.servo import ServoError, ServoResult, measure_tracked
+from pointgrasp.errors import ParameterError
+from pointgrasp.markers.detection import MarkerDetector
+from pointgrasp.markers.tracker import MarkerTracker
+
+DOBOT_MAX_STEP = math.radians(10.0)     # largest joint change of one corrective move (rad)
+
+
+def vision_tool_position(marker_cam: np.ndarray, T_cam_robot: np.ndarray, rig: RigSpec,
+                         correction: AxisLinear | PlanarAffine | None = None) -> np.ndarray:
+    """Where vision puts the Dobot's tool tip: the marker centre in the robot frame, less
+    the marker's offset above the tip, then the optional correction (eq 8).
+
+    Parameters
+    ----------
+    marker_cam : ndarray, shape (3,)
+        Marker centre, camera frame (m).
+    T_cam_robot : ndarray, shape (4, 4)
+        The calibration: maps robot-frame points into the camera frame. Rigid, or a
+        similarity when a depth scale ``s`` was fitted (``diag(s, s, s, 1) @ T``).
+    rig : RigSpec
+        Gives ``marker.height_above_tool_tip`` (m; the tool stays vertical, so the
+        offset is along the robot's z whatever the joints).
+    correction : AxisLinear or PlanarAffine, optional
+        Maps tool positions vision gives (robot frame, m) to true ones. An
+        ``AxisLinear`` with D gains corrects the first D columns (x, y[, z]).
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        Tool tip, robot frame (m).
+    """
+    T_robot_cam = np.linalg.inv(np.asarray(T_cam_robot, float))
+    tool = T_robot_cam[:3, :3] @ np.asarray(marker_cam, float) + T_robot_cam[:3, 3]
+    tool[2] -= rig.marker.height_above_tool_tip
+    if isinstance(correction, AxisLinear):
+        k = len(correction.gain)
+        tool[:k] = correction.apply(tool[:k])
+    elif correction is not None:
+        tool = correction.apply(tool[None, :])[0]
+    return tool
+
+
+def _dobot_joints(rig: RigSpec, tool: np.ndarray, guess: dict[str, float], what: str,
+                  check_limits: bool = True) -> dict[str, float]:
+    """IK (rad) of a tool position (robot frame, m), as a ServoError when out of reach
+    (or, with ``check_limits``, beyond a joint's limits)."""
+    try:
+        q = dobot_ik(rig, tool, guess=guess)
+    except (ParameterError, OutOfReachError) as exc:
+        raise ServoError(f"{what} is out of reach: {exc}") from None
+    for name, value in q.items() if check_limits else ():
+        lo, hi = rig.joint(name).limits
+        if not lo <= value <= hi:
+            raise ServoError(f"{what} is out of reach: {name} would be at "
+                             f"{math.degrees(value):.1f} deg, outside its limits "
+                             f"{math.degrees(lo):g}..{math.degrees(hi):g} deg")
+    return q
+
+
+def servo_dobot(robot: Robot, camera: Camera, detector: MarkerDetector, rig: RigSpec,
+                T_cam_robot: np.ndarray, target_cam: np.ndarray,
+                correction: AxisLinear | PlanarAffine | None = None, tolerance: float = 0.001,
+                max_iterations: int = 10, max_step: float = DOBOT_MAX_STEP, frames: int = 2,
+                retries: int = 4, speed: float = 0.5,
+                compensator: BacklashCompensator | None = None) -> ServoResult:
+    """Servo the Dobot's end-effector marker onto ``target_cam`` by inverse kinematics.
+
+    Paper 001, III.C and the procedure of its section IV: the target is mapped into the
+    robot frame with the calibration (and the optional correction, eq 8); the first move
+    sets the joints to the target's IK from where the firmware believes they are
+    (``robot.logical``, off by the unknown start and any lost steps). Then, until the
+    marker is within ``tolerance`` of the target: measure the marker, map it into the
+    robot frame, and move by ``dq = IK(target) - IK(marker)`` (steps 1-7), which closes
+    the loop on vision alone.
+
+    Parameters
+    ----------
+    robot : Robot
+        A Dobot (joints ``base``, ``rear_arm``, ``forearm``, rad) with a ``logical``
+        mapping, the firmware's joint belief (rad), used as the IK's first guess and for
+        the first move.
+    camera : Camera
+    detector : MarkerDetector
+        Measures ``rig.marker.id``.
+    rig : RigSpec
+        The Dobot's description (links, joint limits, marker offset).
+    T_cam_robot : ndarray, shape (4, 4)
+        The calibration: maps robot-frame points (m) into the camera frame (rigid, or a
+        similarity with a fitted depth scale folded in, as :func:`vision_tool_position`).
+    target_cam : ndarray, shape (3,)
+        Wanted marker centre, camera frame (m) (a point above a target, not the target).
+    correction : AxisLinear or PlanarAffine, optional
+        Maps tool positions vision gives to true ones (robot frame, m); see
+        :func:`vision_tool_position`. It changes the path, not where the loop ends (the
+        marker onto the target as the camera sees both).
+    tolerance : float
+        Distance (m, camera frame) between measured marker and target at which the loop
+        stops.
+    max_iterations : int
+        Most moves, the first (open-loop) one included.
+    max_step : float
+        Largest joint change (rad) of a corrective move; bigger ones are scaled down
+        (the first move goes all the way, as the paper's does).
+    frames : int
+        Frames folded into the marker's Kalman track at each measurement.
+    retries : int
+        Further frames read, one at a time, when none of the ``frames`` showed the marker
+        (ArUco misses a marker now and then); only then is it lost.
+    speed : float
+        Fraction of each joint's configured speed for the moves.
+    compensator : BacklashCompensator, optional
+        Backlash compensation (it remembers directions across runs).
+
+    Returns
+    -------
+    ServoResult
+        ``iterations``: moves made; ``errors``/``final_error``: measured distances (m)
+        after each move; ``converged`` False with a ``reason`` when the moves ran out.
+
+    Raises
+    ------
+    ServoError
+        The target (or the measured marker) is out of reach or a move would leave a
+        joint's limits: nothing is commanded then. The marker was not seen in any of
+        ``frames + retries`` frames, or the error grew three times in a row: the robot is stopped
+        (``robot.stop()``) first.
+    """
+    if (max_iterations < 1 or frames < 1 or retries < 0 or not max_step > 0
+            or not tolerance > 0):
+        raise ParameterError("max_iterations >= 1, frames >= 1, retries >= 0, max_step > 0 "
+                             "and tolerance > 0 are required")
+    target_cam = np.asarray(target_cam, float)
+    R_cam_robot = np.asarray(T_cam_robot, float)[:3, :3]
+    tracker = MarkerTracker()
+    result = ServoResult(False, 0, math.inf)
+    goal = _dobot_joints(rig, vision_tool_position(target_cam, T_cam_robot, rig, correction),
+                         robot.logical, "the target")
+
+    def measure() -> np.ndarray:
+        return measure_tracked(robot, camera, detector, rig.marker.id, tracker, frames,
+                               retries)
+
+    def move(delta: dict[str, float]) -> None:
+        before = dict(robot.logical)
+        try:                                    # a refused move moves nothing (Robot protocol)
+            if compensator is not None:
+                compensator.move(robot, delta, speed)
+            else:
+                robot.move_joints(delta, speed)
+        except JointLimitError as exc:
+            raise ServoError(f"the target is out of reach: {exc}") from None
+        after = dict(robot.logical)
+        shift = R_cam_robot @ (rig.marker_position(after) - rig.marker_position(before))
+        tracker.commanded_move(shift, sigma=max(0.005, 0.5 * float(np.linalg.norm(shift))))
+        result.iterations += 1
+
+    # Section IV: the first move by IK from where the firmware believes the joints are.
+    move({name: goal[name] - robot.logical[name] for name in goal})
+    while True:
+        marker = measure()
+        if result.add(float(np.linalg.norm(marker - target_cam)), tolerance, robot):
+            break
+        if result.iterations >= max_iterations:
+            result.reason = f"not within {tolerance * 1000:.1f} mm after {max_iterations} moves"
+            break
+        # III.C steps 2-6: both ends of the move through the calibration and IK.
+        now = _dobot_joints(rig, vision_tool_position(marker, T_cam_robot, rig, correction),
+                            robot.logical, "the marker's measured position", check_limits=False)
+        delta = {name: goal[name] - now[name] for name in goal}
+        largest = max(abs(v) for v in delta.values())
+        if largest > max_step:
+            delta = {name: v * max_step / largest for name, v in delta.items()}
+        move(delta)                               # step 7
+    return result
