@@ -238,7 +238,7 @@ def servo_experiment(trials: int = 75, seed: int = 0, calibrations: int = 5,
     """
     from pointgrasp.control.backlash import BacklashCompensator
     from pointgrasp.control.scara import servo_scara
-    from pointgrasp.control.servo import ServoError
+    from pointgrasp.control.servo import ServoError, ServoParams
     from pointgrasp.tasks.run import fold_away
 
     rng = np.random.default_rng(seed)
@@ -290,7 +290,8 @@ def servo_experiment(trials: int = 75, seed: int = 0, calibrations: int = 5,
                 target = seen + MARKER_HEIGHT_ABOVE_TARGET * calibration.z_axis
                 try:
                     result = servo_scara(sim.robot, camera, detector, rig, calibration,
-                                         target, tolerance=tolerance, compensator=compensator,
+                                         target, params=ServoParams(tolerance=tolerance),
+                                         compensator=compensator,
                                          elbow_sign=math.copysign(1.0,
                                                                   sim.robot.logical["elbow"]))
                 except (ServoError, PerceptionError) as exc:
@@ -759,7 +760,7 @@ def _dobot_servo(sim: SimRig, detector: MarkerDetector, T_ls: np.ndarray, correc
     """Table III (see :func:`dobot_experiment`); returns the report and the rig in use
     (a new one after a restart; the caller closes it)."""
     from pointgrasp.control.dobot import servo_dobot
-    from pointgrasp.control.servo import ServoError
+    from pointgrasp.control.servo import ServoError, ServoParams
 
     rig = sim.rig
     target_id = sim.targets[0].id
@@ -785,7 +786,8 @@ def _dobot_servo(sim: SimRig, detector: MarkerDetector, T_ls: np.ndarray, correc
             # The wanted marker centre: above the target along the calibrated z.
             wanted = seen + T_ls[:3, :3] @ offset
             result = servo_dobot(sim.robot, sim.camera, detector, rig, T_ls, wanted,
-                                 correction=correction, tolerance=tolerance)
+                                 correction=correction,
+                                 params=ServoParams(tolerance=tolerance))
             if not result.converged:
                 failures.append({"stage": "servo", "target_xy_m": xy.round(4).tolist(),
                                  "reason": result.reason})

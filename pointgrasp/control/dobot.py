@@ -14,7 +14,7 @@ from drivers.rigs.kinematics import dobot_ik
 from drivers.rigs.spec import RigSpec
 from drivers.robots.base import JointLimitError, Robot
 from pointgrasp.control.backlash import BacklashCompensator
-from pointgrasp.control.servo import ServoError, ServoResult, measure_tracked
+from pointgrasp.control.servo import ServoError, ServoParams, ServoResult, measure_tracked
 from pointgrasp.errors import ParameterError
 from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.markers.tracker import MarkerTracker
@@ -75,11 +75,10 @@ def _dobot_joints(rig: RigSpec, tool: np.ndarray, guess: dict[str, float], what:
 
 
 def servo_dobot(robot: Robot, camera: Camera, detector: MarkerDetector, rig: RigSpec,
-                T_cam_robot: np.ndarray, target_cam: np.ndarray,
-                correction: AxisLinear | PlanarAffine | None = None, tolerance: float = 0.001,
-                max_iterations: int = 10, max_step: float = DOBOT_MAX_STEP, frames: int = 2,
-                retries: int = 4, speed: float = 0.5,
-                compensator: BacklashCompensator | None = None) -> ServoResult:
+                T_cam_robot: np.ndarray, target_cam: np.ndarray, *,
+                correction: AxisLinear | PlanarAffine | None = None,
+                compensator: BacklashCompensator | None = None,
+                params: ServoParams = ServoParams()) -> ServoResult:
     """Servo the Dobot's end-effector marker onto ``target_cam`` by inverse kinematics.
 
     Paper 001, III.C and the procedure of its section IV: the target is mapped into the
@@ -110,23 +109,14 @@ def servo_dobot(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
         Maps tool positions vision gives to true ones (robot frame, m); see
         :func:`vision_tool_position`. It changes the path, not where the loop ends (the
         marker onto the target as the camera sees both).
-    tolerance : float
-        Distance (m, camera frame) between measured marker and target at which the loop
-        stops.
-    max_iterations : int
-        Most moves, the first (open-loop) one included.
-    max_step : float
-        Largest joint change (rad) of a corrective move; bigger ones are scaled down
-        (the first move goes all the way, as the paper's does).
-    frames : int
-        Frames folded into the marker's Kalman track at each measurement.
-    retries : int
-        Further frames read, one at a time, when none of the ``frames`` showed the marker
-        (ArUco misses a marker now and then); only then is it lost.
-    speed : float
-        Fraction of each joint's configured speed for the moves.
     compensator : BacklashCompensator, optional
         Backlash compensation (it remembers directions across runs).
+    params : ServoParams
+        ``tolerance`` (m, camera frame, between measured marker and target),
+        ``max_iterations`` (the first, open-loop, move included), ``max_step`` (rad, of a
+        corrective move, default 10 deg; the first move goes all the way, as the paper's
+        does), ``frames`` and ``retries`` (ArUco misses a marker now and then; only after
+        the retries is it lost), ``speed``.
 
     Returns
     -------
@@ -142,6 +132,9 @@ def servo_dobot(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
         ``frames + retries`` frames, or the error grew three times in a row: the robot is stopped
         (``robot.stop()``) first.
     """
+    tolerance, max_iterations = params.tolerance, params.max_iterations
+    frames, retries, speed = params.frames, params.retries, params.speed
+    max_step = DOBOT_MAX_STEP if params.max_step is None else params.max_step
     if (max_iterations < 1 or frames < 1 or retries < 0 or not max_step > 0
             or not tolerance > 0):
         raise ParameterError("max_iterations >= 1, frames >= 1, retries >= 0, max_step > 0 "

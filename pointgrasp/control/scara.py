@@ -24,7 +24,7 @@ from drivers.rigs.kinematics import elbow_from_radius
 from drivers.rigs.spec import RigSpec
 from drivers.robots.base import JointLimitError, Robot
 from pointgrasp.control.backlash import BacklashCompensator
-from pointgrasp.control.servo import ServoError, ServoResult, measure_tracked
+from pointgrasp.control.servo import ServoError, ServoParams, ServoResult, measure_tracked
 from pointgrasp.errors import ParameterError
 from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.markers.tracker import MarkerTracker
@@ -84,25 +84,19 @@ def scara_step(calibration: AxisCalibration, marker: np.ndarray, target: np.ndar
 
 
 def servo_scara(robot: Robot, camera: Camera, detector: MarkerDetector, rig: RigSpec,
-                calibration: AxisCalibration, target: np.ndarray, tolerance: float = 0.001,
-                max_iterations: int = 10, max_step: float = 1.0, elbow_sign: float = 1.0,
-                compensator: BacklashCompensator | None = None, frames: int = 2,
-                ) -> ServoResult:
+                calibration: AxisCalibration, target: np.ndarray, *, elbow_sign: float = 1.0,
+                compensator: BacklashCompensator | None = None,
+                params: ServoParams = ServoParams()) -> ServoResult:
     """Servo the end-effector marker onto ``target`` (camera frame, m).
 
     Parameters
     ----------
-    tolerance : float
-        Distance (m) between marker and target at which the loop stops.
-    max_iterations : int
-    max_step : float
-        Largest joint change per iteration (rad, or m for z); bigger steps are scaled.
     elbow_sign : float
         The elbow's side (+1/-1).
     compensator : BacklashCompensator, optional
         Backlash compensation, shared across runs (it remembers directions).
-    frames : int
-        Frames averaged by the tracker at each measurement.
+    params : ServoParams
+        Tolerance, iterations, the largest step (default 1 rad), frames, retries, speed.
 
     Raises
     ------
@@ -110,12 +104,15 @@ def servo_scara(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
         The marker was lost, the target is out of reach, or the error grew three times
         in a row; the robot is stopped first.
     """
+    tolerance, max_iterations = params.tolerance, params.max_iterations
+    max_step = 1.0 if params.max_step is None else params.max_step
     tracker = MarkerTracker()
     result = ServoResult(False, 0, math.inf)
     a1, a2 = rig.links["a1"], rig.links["a2"]
 
     def measure() -> np.ndarray:
-        return measure_tracked(robot, camera, detector, rig.marker.id, tracker, frames)
+        return measure_tracked(robot, camera, detector, rig.marker.id, tracker, params.frames,
+                               params.retries)
 
     marker = measure()
     for iteration in range(max_iterations + 1):
@@ -135,9 +132,9 @@ def servo_scara(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
             delta = {k: v * max_step / largest for k, v in delta.items()}
         try:
             if compensator is not None:
-                compensator.move(robot, delta)
+                compensator.move(robot, delta, params.speed)
             else:
-                robot.move_joints(delta)
+                robot.move_joints(delta, params.speed)
         except JointLimitError as exc:              # refused, nothing moved
             raise ServoError(f"the target is out of reach: {exc}") from None
         tracker.commanded_move(None, sigma=max(0.005, 0.5 * result.final_error))

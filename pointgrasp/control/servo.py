@@ -14,6 +14,35 @@ from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.markers.tracker import MarkerTracker
 
 
+@dataclass(frozen=True)
+class ServoParams:
+    """How a servo loop runs.
+
+    Attributes
+    ----------
+    tolerance : float
+        Distance (m) between marker and target at which the loop stops.
+    max_iterations : int
+        Corrective moves at most.
+    max_step : float or None
+        Largest joint change per iteration (rad, or m for z); bigger steps are scaled.
+        None: the loop's own default (1 rad for the SCARA, 10 deg for the Dobot).
+    frames : int
+        Frames folded into the tracker at each measurement.
+    retries : int
+        Further frames read, one at a time, when none of the ``frames`` showed the marker.
+    speed : float
+        Fraction of each joint's configured speed for the moves.
+    """
+
+    tolerance: float = 0.001
+    max_iterations: int = 10
+    max_step: float | None = None
+    frames: int = 2
+    retries: int = 4
+    speed: float = 0.5
+
+
 class ServoError(PointgraspError):
     """The servo loop stopped the robot: the target is unreachable, the marker was lost,
     or the error grew instead of shrinking."""

@@ -34,7 +34,7 @@ from drivers.rigs.spec import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
 from drivers.robots.base import JointLimitError
 from pointgrasp.control.backlash import BacklashCompensator
 from pointgrasp.control.scara import servo_scara
-from pointgrasp.control.servo import ServoError
+from pointgrasp.control.servo import ServoError, ServoParams
 from pointgrasp.errors import ParameterError, PerceptionError, PointgraspError
 from pointgrasp.markers.detection import MarkerDetector, MarkerFrame
 from pointgrasp.markers.overlay import draw_markers
@@ -367,9 +367,10 @@ class GraspRun:
     def _servo(self, target: np.ndarray):
         elbow_sign = self._elbow_sign()
         return servo_scara(self.rig.robot, self.camera, self.detector, self.spec,
-                           self.calibration, target, tolerance=self.params.tolerance,
-                           max_iterations=self.params.max_iterations,
-                           compensator=self.compensator, elbow_sign=elbow_sign)
+                           self.calibration, target, compensator=self.compensator,
+                           elbow_sign=elbow_sign,
+                           params=ServoParams(tolerance=self.params.tolerance,
+                                              max_iterations=self.params.max_iterations))
 
     def _elbow_sign(self) -> float:
         logical = getattr(self.rig.robot, "logical", None)

@@ -13,7 +13,7 @@ from drivers.rigs.kinematics import dobot_ik
 from drivers.sim import SimRig, load_rig
 from pointgrasp.apps.experiments import dobot_experiment, dobot_grid
 from pointgrasp.control.dobot import servo_dobot, vision_tool_position
-from pointgrasp.control.servo import ServoError
+from pointgrasp.control.servo import ServoError, ServoParams
 from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.tasks.calibrate import measure_marker
 
@@ -67,7 +67,7 @@ def test_servo_with_the_true_calibration_on_the_ideal_rig(make_sim):
     T = sim.T_cam_robot
     tip = np.array([0.22, 0.05, 0.03])
     result = servo_dobot(sim.robot, sim.camera, _detector(), RIG, T, _marker_cam(T, tip),
-                         tolerance=0.001)
+                         params=ServoParams(tolerance=0.001))
     assert result.converged and result.final_error <= 0.001
     assert result.iterations <= 2
     assert np.linalg.norm(sim.tool_tip_robot() - tip) < 0.001
@@ -86,7 +86,7 @@ def test_servo_converges_despite_the_unknown_start_and_lost_steps(make_sim):
     sim.robot.move_joints({"base": math.radians(-5), "rear_arm": math.radians(-4)})
     assert sum(abs(v) for v in sim.lost_steps().values()) > 100
     result = servo_dobot(sim.robot, sim.camera, detector, RIG, sim.T_cam_robot, seen,
-                         tolerance=0.001)
+                         params=ServoParams(tolerance=0.001))
     assert result.converged and result.final_error <= 0.001
     assert result.errors[0] > 0.003 and result.iterations >= 2   # the open-loop move missed
     assert np.linalg.norm(sim.marker_center_robot() - true_then) < 0.0015

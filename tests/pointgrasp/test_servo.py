@@ -12,7 +12,7 @@ from drivers.errors import OutOfReachError
 from drivers.sim import SimRig, TargetMarker, load_rig
 from pointgrasp.control.backlash import BacklashCompensator
 from pointgrasp.control.scara import scara_step, servo_scara
-from pointgrasp.control.servo import ServoError
+from pointgrasp.control.servo import ServoError, ServoParams
 from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.tasks.calibrate import calibrate_least_squares, capture_scara
 
@@ -46,7 +46,7 @@ def test_servoing_onto_a_table_marker_on_the_realistic_rig():
     compensator.take_up(sim.robot, {"shoulder": math.radians(2), "elbow": math.radians(2),
                                     "z": 0.005})
     result = servo_scara(sim.robot, sim.camera, detector, rig, calibration, target,
-                         tolerance=0.001, compensator=compensator)
+                         params=ServoParams(tolerance=0.001), compensator=compensator)
     assert result.converged and result.iterations <= 8
     # Scored as the paper does: where the tool axis meets the table, against the target.
     T = sim.T_cam_robot
