@@ -20,6 +20,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest
 
 bench: $(STAMP) $(SAMPLE)/truth.json
@@ -33,6 +34,7 @@ bench: $(STAMP) $(SAMPLE)/truth.json
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 
 $(SAMPLE)/truth.json: $(STAMP)
 	$(BIN)/pointgrasp synth $(SAMPLE) --frames 4 --objects 5 --seed 0

@@ -153,7 +153,7 @@ def bring_into_view(robot: Robot, camera: Camera, detector: MarkerDetector, mark
 
 
 def capture_scara(robot: Robot, camera: Camera, detector: MarkerDetector, marker_id: int,
-                  rotation_deg: float = -6.0, rotations: int = 4,
+                  *, rotation_deg: float = -6.0, rotations: int = 4,
                   elbow_offsets_deg: tuple[float, ...] = (0.0, -25.0),
                   track_steps: int = 4, track_step: float = -0.02,
                   poses: list | None = None) -> ScaraCapture:

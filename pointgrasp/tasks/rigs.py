@@ -39,7 +39,7 @@ class OpenRig:
             self.close()
 
 
-def open_rig(name: str, seed: int = 0, profile: str = "realistic", port: str | None = None,
+def open_rig(name: str, seed: int = 0, profile: str = "realistic", *, port: str | None = None,
              camera: str | None = None, baudrate: int | None = None,
              camera_options: dict | None = None, objects: int = 0, targets: int = 0
              ) -> OpenRig:
