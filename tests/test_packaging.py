@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -22,9 +23,17 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory) -> Path:
     """The folder a wheel of this tree was installed into (``pip install --target``)."""
+    # A copy of the sources: setuptools builds in the source folder, and the checkout is
+    # left as it was (other tests may be reading it).
+    source = tmp_path_factory.mktemp("source")
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(REPO / name, source / name)
+    for package in ("pointgrasp", "drivers", "calibration"):
+        shutil.copytree(REPO / package, source / package,
+                        ignore=shutil.ignore_patterns("__pycache__"))
     build = tmp_path_factory.mktemp("wheel")
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps",
-                    "--no-build-isolation", "--wheel-dir", str(build), str(REPO)],
+                    "--no-build-isolation", "--wheel-dir", str(build), str(source)],
                    check=True, capture_output=True, timeout=300)
     (wheel,) = build.glob("pointgrasp-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
