@@ -2,33 +2,10 @@
 
 :class:`DobotRobot` is the :class:`~drivers.robots.base.Robot` over open-dobot's binary
 protocol at 115200 baud, as :class:`drivers.sim.firmware.FakeOpenDobot`
-implements it (written from the firmware):
+implements it (written from the firmware). The frames and slices are those of
+:mod:`drivers.robots.dobot_protocol`; how a request is sent, resent and answered
+is told in :mod:`drivers.robots.dobot_link`.
 
-- A request is a command byte, a big-endian payload, and the CRC-16/CCITT
-  (poly 0x1021, init 0xFFFF, no reflection) of both, high byte first. A reply
-  is its payload and a CRC that goes on from the request's CRC over the
-  reply's bytes; a reply without payload is the request's CRC echoed.
-- The board drops a frame with a bad CRC silently. So *no reply at all* most
-  likely means the request was not taken: the driver sends 20 bytes of
-  ``0xFF`` (they finish any partial frame the board holds, which then fails
-  its CRC, and are dropped after it), clears its input and sends the request
-  again, up to ``retries`` times. A reply that comes but is short or fails its
-  CRC is different: for a command that queues something (``CMD_STEPS``) nobody
-  knows whether the board took it, so that is a fault; queries and switches,
-  which can be repeated safely, are simply sent again. A reply is only taken
-  when its CRC chains from its own request's, so a late reply to a different
-  request is never taken for this one's.
-- Deadlines: every read and every drain has a total deadline. Before a request
-  the driver drops what came unasked; a board that is still sending after
-  :data:`DRAIN_LIMIT_S` babbles, which is a fault. With the default
-  ``timeout_s`` (:data:`DEFAULT_TIMEOUT_S`) and ``retries``, a board that
-  babbles or stays silent once connected is a fault within 1 s. A host that is
-  not scheduled for a while (a loaded machine) never makes a healthy board
-  look silent or babbling: a read always looks once more after its deadline,
-  and a drain needs bytes in two reads after its limit. Connecting is
-  separate: the board resets as its port opens, and the driver asks
-  ``CMD_READY`` for up to ``boot_timeout_s`` (5 s by default) before it gives
-  up.
 - ``move_joints`` turns a relative joint move into motor steps (rounded
   targets, so rounding never accumulates), and the steps into 20 ms slices
   (``CMD_STEPS``), each joint at most ``speed x max_speed`` per slice, spread
@@ -72,306 +49,55 @@ the vendor firmware (9600 baud, 42-byte float frames) is not implemented.
 
 from __future__ import annotations
 
-import enum
 import logging
 import math
-import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
-from drivers.errors import DriverError
+from drivers.robots.dobot_link import READ_POLL_S, WRITE_TIMEOUT_S, DobotLink
+from drivers.robots.dobot_protocol import (
+    BOARD_FPGA,
+    BOARD_QUEUE_SLOTS,
+    GRIPPER_RANGE,
+    MAX_EXACT_SLICE_STEPS,
+    READY_MAGIC,
+    RESYNC,
+    SLICE_S,
+    DobotCommand,
+    DobotReplyError,
+    check_reply,
+    encode_frame,
+    encode_steps_payload,
+    gripper_value,
+    plan_slices,
+    tool_value,
+)
 from drivers.robots.serial_link import (
     FirmwareError,
     RobotError,
-    RobotLinkError,
     RobotProtocolError,
-    RobotStoppedError,
     RobotTimeoutError,
-    SerialArm,
-    send_whole,
+    check_durations,
 )
 
 if TYPE_CHECKING:
     from drivers.rigs.spec import RigSpec
 
-__all__ = [
-    "DobotCommand", "DobotReplyError", "DobotRobot", "DobotStats", "check_reply",
-    "crc16_ccitt", "decode_steps_payload", "encode_frame", "encode_steps_payload",
-    "gripper_value", "period_wire", "plan_slices", "read_exactly", "slice_steps_of_wire",
-    "tool_value",
-]
+__all__ = ["DEFAULT_BAUDRATE", "DEFAULT_RETRIES", "DEFAULT_TIMEOUT_S", "DobotRobot"]
 
 _log = logging.getLogger(__name__)
 
 DEFAULT_BAUDRATE = 115200
 DEFAULT_TIMEOUT_S = 0.2           # one reply: 4 tries x 0.2 s, a silent board faults in < 1 s
 DEFAULT_RETRIES = 3               # resends of a request without a valid reply
-SLICE_S = 0.020                   # one CMD_STEPS slice: the FPGA's 50 Hz window (s)
-FPGA_STEP_COEFF = 500000          # FPGA period = coeff // steps per slice
-MAX_EXACT_SLICE_STEPS = 730       # every count up to this survives coeff // (coeff // n)
-STOP_PERIOD = 0x0242F000          # the open-dobot driver's "no steps" value (sent big-endian)
-READY_MAGIC = 0x40                # CMD_READY's answer
-BOARD_FPGA = 0                    # CMD_BOARD_VERSION of the FPGA board
-GRIPPER_RANGE = (208, 480)        # open-dobot servoGrab: closed .. open
-TOOL_MAX = 1024                   # open-dobot servoRot: 0 .. 1024 for 0 .. 180 deg
-TOOL_MAX_DEG = 180.0
-RESYNC = b"\xff" * 20             # finishes any partial frame; then dropped byte by byte
-STOP_SETTLE_SLICES = 5           # after a stop, counters unchanged this many slices: settled
-BOARD_QUEUE_SLOTS = 199           # CMD_QUEUE_SIZE 200, a ring buffer with one slot free
-COUNTER_SIGNS = (1, 1, -1)        # a set direction bit means +steps for base, rear; - forearm
-_READ_POLL_S = 0.01               # pyserial read timeout: how often deadlines are checked
-_DRAIN_CHUNK = 4096               # a drain's read: more than a healthy board ever owes
-_WRITE_TIMEOUT_S = 0.2            # a write the port does not take by then: the link failed
-RESYNC_QUIET_S = 2 * _READ_POLL_S  # after a resync, this much silence: the board is done
 BOOT_QUIET_S = 0.05               # after the boot, this much silence: old READYs all answered
-DRAIN_LIMIT_S = 0.2               # a board still sending unasked after this babbles: a fault
 STOP_BUDGET_S = 0.8               # stop(): confirming the stop and reading the counters
+STOP_SETTLE_SLICES = 5            # after a stop, counters unchanged this many slices: settled
 AMBIGUOUS_CHECK_SLICES = 3        # after a resent slice: counters must hold this many slices
 
 
-class DobotCommand(enum.IntEnum):
-    """Command bytes of the open-dobot firmware (``dobot.h``)."""
-
-    READY = 0
-    STEPS = 1
-    EXEC_QUEUE = 2
-    GET_ACCELS = 3
-    SWITCH_TO_ACCEL_REPORT_MODE = 4
-    CALIBRATE_JOINT = 5
-    EMERGENCY_STOP = 6
-    SET_COUNTERS = 7
-    GET_COUNTERS = 8
-    LASER_ON = 9
-    PUMP_ON = 10
-    VALVE_ON = 11
-    BOARD_VERSION = 12
-
-
-# ----------------------------------------------------------------------------- framing
-
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else crc << 1
-            crc &= 0xFFFF
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
-def crc16_ccitt(data: bytes, crc: int = 0xFFFF) -> int:
-    """CRC-16/CCITT (poly 0x1021, no reflection, no final xor), table-driven.
-
-    Parameters
-    ----------
-    data : bytes
-    crc : int
-        Seed: 0xFFFF for a request, the request's CRC for its reply.
-    """
-    for byte in data:
-        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[((crc >> 8) ^ byte) & 0xFF]
-    return crc
-
-
-def encode_frame(command: int, payload: bytes = b"") -> tuple[bytes, int]:
-    """A request frame and its CRC: ``command``, ``payload``, CRC high byte first."""
-    body = bytes([command]) + payload
-    crc = crc16_ccitt(body)
-    return body + crc.to_bytes(2, "big"), crc
-
-
-class DobotReplyError(DriverError, ValueError):
-    """A reply (or a payload) is short, long or fails its CRC."""
-
-
-def check_reply(request_crc: int, raw: bytes, payload_size: int) -> bytes:
-    """The payload of a reply, after checking its length and its chained CRC.
-
-    Parameters
-    ----------
-    request_crc : int
-        The CRC of the request it answers (the reply's CRC goes on from it).
-    raw : bytes
-        What came back: payload and two CRC bytes.
-    payload_size : int
-        Bytes of payload the command answers with.
-
-    Raises
-    ------
-    DobotReplyError
-        The only error any ``raw`` can raise.
-    """
-    if len(raw) != payload_size + 2:
-        raise DobotReplyError(f"{len(raw)} bytes instead of {payload_size + 2}")
-    payload = raw[:-2]
-    expected = crc16_ccitt(payload, request_crc)
-    got = int.from_bytes(raw[-2:], "big")
-    if got != expected:
-        raise DobotReplyError(f"CRC {got:04x} instead of {expected:04x}")
-    return payload
-
-
-def read_exactly(read: Callable[[int], bytes], size: int, deadline: float,
-                 clock: Callable[[], float] = time.monotonic,
-                 abort: Callable[[], bool] | None = None) -> bytes:
-    """Gather ``size`` bytes from ``read`` (pyserial's, with its short timeout) by ``deadline``.
-
-    Parameters
-    ----------
-    read : callable
-        ``read(n)`` returns at most ``n`` bytes, possibly none (a timeout).
-    size : int
-        Bytes wanted; never more are asked for, so a later reply stays unread.
-    deadline : float
-        ``clock()`` time after which whatever came is returned (s); a read begun
-        after it is the last, so at least one read is always made.
-    clock : callable
-        The time (s).
-    abort : callable, optional
-        Checked before each read: True returns whatever came at once.
-
-    Returns
-    -------
-    bytes
-        ``size`` bytes, or fewer when the deadline passed (or ``abort``) first.
-    """
-    data = bytearray()
-    while len(data) < size and not (abort is not None and abort()):
-        # Past the deadline, one last read: a host that was not scheduled until then
-        # still takes what the board sent meanwhile instead of calling it silent.
-        expired = clock() >= deadline
-        data += read(size - len(data))
-        if expired:
-            break
-    return bytes(data)
-
-
-# ----------------------------------------------------------------------------- slices
-
-def period_wire(steps: int) -> bytes:
-    """A joint's 4 bytes in ``CMD_STEPS`` for ``steps`` (>= 0) in one slice.
-
-    The FPGA period ``500000 // steps`` with its byte order reversed, sent high
-    byte first (the open-dobot driver's ``stepsToCmdVal``): the period
-    little-endian. No steps is the driver's stop value.
-    """
-    if steps < 0:
-        raise ValueError(f"steps must be >= 0, got {steps}")
-    if steps == 0:
-        return STOP_PERIOD.to_bytes(4, "big")
-    return (FPGA_STEP_COEFF // steps).to_bytes(4, "little")
-
-
-def slice_steps_of_wire(wire: bytes) -> int:
-    """Steps the board makes in a slice for a joint's 4 wire bytes (``actualSteps``)."""
-    period = int.from_bytes(wire, "little")
-    return FPGA_STEP_COEFF // period if period else 0
-
-
-def gripper_value(width: float, max_width: float) -> int:
-    """The gripper servo's set-point for ``width`` (m): 208 closed .. 480 open, linear."""
-    lo, hi = GRIPPER_RANGE
-    return round(lo + (hi - lo) * min(max(width / max_width, 0.0), 1.0))
-
-
-def tool_value(angle: float) -> int:
-    """The tool servo's set-point for ``angle`` (rad): 0..1024 for 0..180 deg."""
-    return round(TOOL_MAX * min(max(math.degrees(angle) / TOOL_MAX_DEG, 0.0), 1.0))
-
-
-def encode_steps_payload(steps: Sequence[int], gripper: int, tool: int) -> bytes:
-    """The 17-byte payload of ``CMD_STEPS`` for one slice.
-
-    Parameters
-    ----------
-    steps : sequence of 3 int
-        Signed motor steps of base, rear arm and forearm in this slice, each at most
-        :data:`MAX_EXACT_SLICE_STEPS` in magnitude.
-    gripper, tool : int
-        Servo set-points (:func:`gripper_value`, :func:`tool_value`).
-    """
-    control, wire = 0, b""
-    for i, (count, sign) in enumerate(zip(steps, COUNTER_SIGNS, strict=True)):
-        if abs(count) > MAX_EXACT_SLICE_STEPS:
-            raise ValueError(f"{abs(count)} steps in one slice: at most "
-                             f"{MAX_EXACT_SLICE_STEPS} are exact")
-        wire += period_wire(abs(count))
-        if count * sign > 0:
-            control |= 1 << i
-    return wire + bytes([control]) + gripper.to_bytes(2, "little") + tool.to_bytes(2, "little")
-
-
-def decode_steps_payload(payload: bytes) -> tuple[tuple[int, int, int], int, int]:
-    """Signed steps, gripper and tool of a ``CMD_STEPS`` payload, as the board reads them.
-
-    Raises
-    ------
-    DobotReplyError
-        When ``payload`` is not 17 bytes.
-    """
-    if len(payload) != 17:
-        raise DobotReplyError(f"a CMD_STEPS payload is 17 bytes, not {len(payload)}")
-    control = payload[12]
-    steps = tuple(sign * (1 if (control >> i) & 1 else -1)
-                  * slice_steps_of_wire(payload[4 * i:4 * i + 4])
-                  for i, sign in enumerate(COUNTER_SIGNS))
-    return (steps, int.from_bytes(payload[13:15], "little"),
-            int.from_bytes(payload[15:17], "little"))
-
-
-def plan_slices(steps: Sequence[int], max_per_slice: Sequence[int]) -> list[tuple[int, ...]]:
-    """Split a move into 20 ms slices, no joint above its steps per slice.
-
-    Parameters
-    ----------
-    steps : sequence of int
-        Signed motor steps per joint for the whole move.
-    max_per_slice : sequence of int
-        The most steps each joint may make in one slice (>= 1).
-
-    Returns
-    -------
-    list of tuple of int
-        As few slices as the fastest-limited joint allows; each joint's steps are
-        spread evenly over them (they differ by at most one between slices) and sum
-        exactly to ``steps``. Empty when nothing moves.
-    """
-    if any(cap < 1 for cap in max_per_slice):
-        raise ValueError(f"max_per_slice must be >= 1, got {list(max_per_slice)}")
-    count = max((-(-abs(s) // cap) for s, cap in zip(steps, max_per_slice, strict=True)),
-                default=0)
-    return [tuple((s * (k + 1)) // count - (s * k) // count for s in steps)
-            for k in range(count)]
-
-
-@dataclass
-class DobotStats:
-    """Counters of the link since connection."""
-
-    requests: int = 0             # frames written, resends included
-    resends: int = 0              # requests sent again after no or a bad reply
-    queue_full: int = 0           # CMD_STEPS (or switches) refused with 0: sent again later
-    slices: int = 0               # CMD_STEPS slices queued
-    ambiguous: int = 0            # CMD_STEPS resent after no reply: maybe queued twice
-
-
-_REPLY_SIZE = {
-    DobotCommand.READY: 1, DobotCommand.STEPS: 1, DobotCommand.GET_ACCELS: 12,
-    DobotCommand.EMERGENCY_STOP: 0, DobotCommand.SET_COUNTERS: 0,
-    DobotCommand.GET_COUNTERS: 12, DobotCommand.LASER_ON: 1, DobotCommand.PUMP_ON: 1,
-    DobotCommand.VALVE_ON: 1, DobotCommand.BOARD_VERSION: 1,
-}
-
-
-# ----------------------------------------------------------------------------- the driver
-
-class DobotRobot(SerialArm):
+class DobotRobot(DobotLink):
     """The Dobot Arm V1.0 on the open-dobot firmware (see the module docstring).
 
     Parameters
@@ -408,27 +134,19 @@ class DobotRobot(SerialArm):
                  servo_wait_s: float = 0.5, position: Mapping[str, float] | None = None):
         if len(rig.joints) != 3:
             raise ValueError(f"open-dobot drives 3 joints, rig {rig.name} has {len(rig.joints)}")
-        for value, name in ((timeout_s, "timeout_s"), (boot_timeout_s, "boot_timeout_s"),
-                            (servo_wait_s, "servo_wait_s")):
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be a non-negative number, got {value}")
-        super().__init__(rig, port, position)
+        check_durations(timeout_s=timeout_s, boot_timeout_s=boot_timeout_s,
+                        servo_wait_s=servo_wait_s)
+        super().__init__(rig, port, position, timeout_s=timeout_s, retries=retries)
         self.baudrate = int(baudrate)
-        self.timeout_s = float(timeout_s)
         self.boot_timeout_s = float(boot_timeout_s)
-        self.retries = int(retries)
         self.servo_wait_s = float(servo_wait_s)
-        self.stats = DobotStats()
         self.board_version: int | None = None
         self._spu = tuple(j.steps_per_unit for j in rig.joints)
         self._gripper = GRIPPER_RANGE[1]                 # open
         self._tool = 0
         self._counters = self._steps_of(self.logical)
-        self._io = threading.RLock()            # one exchange (request and reply) at a time
-        self._tx = threading.RLock()            # one write at a time: frames never interleave
-        self._stops = 0
         self._in_flight: tuple[tuple[int, ...], tuple[int, ...]] | None = None
-        self._open(_READ_POLL_S)
+        self._open(READ_POLL_S)
 
     # --- the Robot protocol ---------------------------------------------------------------
     def move_joints(self, delta: Mapping[str, float], speed: float = 0.5) -> None:
@@ -443,9 +161,7 @@ class DobotRobot(SerialArm):
         RobotError
             On a fault (the arm is stopped first).
         """
-        self._check_usable()
-        self._check_speed(speed)
-        self._check_names(delta, "move_joints")
+        self._check_move(delta, speed)
         generation = self._stops
         target = dict(self.logical)
         for name, change in delta.items():
@@ -534,13 +250,6 @@ class DobotRobot(SerialArm):
         finally:
             self._io.release()
 
-    def close(self) -> None:
-        """Close the port (idempotent). Moves already finished; nothing is sent."""
-        if self._closed:
-            return
-        self._closed = True
-        self._close_port()
-
     # --- beyond the protocol --------------------------------------------------------------
     def set_position(self, q: Mapping[str, float]) -> None:
         """Re-zero: declare that joints are at ``q`` (rad); sets the board's counters."""
@@ -586,16 +295,7 @@ class DobotRobot(SerialArm):
 
     # --- connection -----------------------------------------------------------------------
     def _connect(self) -> None:
-        # Writes never block (write_timeout 0): send_whole waits for the port itself.
-        # pyserial's own write timeout also fires after every byte went, when the host
-        # was not scheduled for that long, which would fault a healthy link. flush
-        # (tcdrain) has no timeout, so it is never called.
-        try:
-            self._write_fd: int | None = self._serial.fileno()
-            self._serial.write_timeout = 0
-        except (AttributeError, OSError, ValueError):    # no fileno (not POSIX)
-            self._write_fd = None
-            self._serial.write_timeout = _WRITE_TIMEOUT_S
+        self._use_nonblocking_writes(WRITE_TIMEOUT_S)
         # The board resets as the port opens: ask until it answers, within boot_timeout_s.
         deadline = time.monotonic() + self.boot_timeout_s
         frame, crc = encode_frame(DobotCommand.READY)
@@ -629,58 +329,6 @@ class DobotRobot(SerialArm):
                       "CMD_SET_COUNTERS " + " ".join(map(str, counters)), repeatable=True)
 
     # --- requests -------------------------------------------------------------------------
-    def _request(self, command: DobotCommand, payload: bytes, text: str, *,
-                 repeatable: bool, generation: int | None = None,
-                 deadline: float | None = None) -> bytes:
-        """Send one frame, return the reply's payload; resend on silence.
-
-        ``repeatable`` commands (queries, switches, stops) are also sent again after
-        a garbled reply; for the others a garbled reply is a fault. With
-        ``generation``, a :meth:`stop` since then raises before anything is sent, and
-        cuts the wait for a reply short. With ``deadline`` (monotonic s), no try
-        goes on past it.
-        """
-        with self._io:
-            if generation is not None:
-                self._check_stop(generation)
-            return self._exchange(command, payload, text, repeatable, generation, deadline)
-
-    def _exchange(self, command: DobotCommand, payload: bytes, text: str, repeatable: bool,
-                  generation: int | None = None, deadline: float | None = None) -> bytes:
-        frame, crc = encode_frame(command, payload)
-        size = _REPLY_SIZE[command]
-        stopped = None if generation is None else (lambda: self._stops != generation)
-        tries = 0
-        for attempt in range(self.retries + 1):
-            if attempt:
-                if generation is not None:
-                    self._check_stop(generation)
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
-                self.stats.resends += 1
-                if command == DobotCommand.STEPS:
-                    self.stats.ambiguous += 1      # no reply: taken, or not, or twice?
-                self._resync(deadline)
-            self._drain(0.0)
-            self._write(frame, text)
-            tries += 1
-            read_deadline = time.monotonic() + self.timeout_s
-            if deadline is not None:
-                read_deadline = min(read_deadline, deadline)
-            raw = self._read_exact(size + 2, read_deadline, stopped)
-            if generation is not None and len(raw) < size + 2:
-                self._check_stop(generation)       # the wait was cut short by stop()
-            try:
-                return check_reply(crc, raw, size)
-            except DobotReplyError as error:
-                if raw and not repeatable:
-                    raise self._fail(self._error(
-                        RobotProtocolError, f"garbled reply {raw.hex()} ({error}): whether "
-                        "the board took the command is unknown")) from None
-                _log.debug("%s: %s: %s (try %d)", self.port, text, error, attempt + 1)
-        raise self._fail(self._error(RobotTimeoutError, f"no valid reply in {tries} tries "
-                                     f"of {self.timeout_s:g} s"))
-
     def _queue_slice(self, piece: Sequence[int], generation: int) -> None:
         """Queue one slice; while the queue is full, send it again a slice time later.
 
@@ -802,99 +450,12 @@ class DobotRobot(SerialArm):
         self.logical = {name: count / spu for name, count, spu
                         in zip(self.joint_names, now, self._spu, strict=True)}
 
-    def _check_stop(self, generation: int) -> None:
-        if self._stops != generation:
-            raise self._error(RobotStoppedError, "the move was cut short by stop(); the "
-                              "position is where the board's counters got to")
-
     def _steps_of(self, q: Mapping[str, float]) -> tuple[int, int, int]:
         return tuple(round(q[name] * spu) for name, spu in zip(self.joint_names, self._spu,
                                                                 strict=True))
-
-    # --- bytes ----------------------------------------------------------------------------
-    def _write(self, data: bytes, text: str | None = None) -> None:
-        """Write ``data`` whole (never interleaved with another thread's frame)."""
-        if text is not None:
-            self.last_command = text
-        self.stats.requests += 1
-        with self._tx:
-            try:
-                send_whole(self._serial, self._write_fd, data,
-                           time.monotonic() + _WRITE_TIMEOUT_S)
-            except _link_errors() as error:
-                raise self._fail(self._error(RobotLinkError, f"the serial link failed: "
-                                             f"{error}")) from None
-
-    def _read_exact(self, size: int, deadline: float,
-                    abort: Callable[[], bool] | None = None) -> bytes:
-        """Up to ``size`` bytes, whatever came by ``deadline`` (or until ``abort()``)."""
-        try:
-            return read_exactly(self._serial.read, size, deadline, abort=abort)
-        except _link_errors() as error:
-            raise self._fail(self._error(RobotLinkError, f"the serial link failed: "
-                                         f"{error}")) from None
-
-    def _drain(self, quiet_s: float, deadline: float | None = None) -> None:
-        """Drop what the board sent unasked, reading until ``quiet_s`` of silence.
-
-        A board still sending after :data:`DRAIN_LIMIT_S` (or ``deadline``) babbles,
-        which is a fault: bytes in two reads begun after the limit. One such read is
-        not enough: a host that was not scheduled for a while reads everything that
-        came meanwhile (a late reply, say) at once, past the limit, and a healthy
-        board then falls silent. So the drain ends at most ``quiet_s`` and two reads
-        after the limit, whatever comes.
-        """
-        try:
-            self._serial.reset_input_buffer()
-            if quiet_s <= 0:
-                return
-            began = now = time.monotonic()
-            limit = now + DRAIN_LIMIT_S if deadline is None else min(now + DRAIN_LIMIT_S,
-                                                                     deadline)
-            quiet_until, dropped, late_reads = now + quiet_s, 0, 0
-            while now < quiet_until:
-                late = now >= limit
-                chunk = self._serial.read(_DRAIN_CHUNK)
-                now = time.monotonic()
-                if not chunk:
-                    continue
-                dropped += len(chunk)
-                quiet_until = now + quiet_s        # silence starts again after each byte
-                late_reads += late
-                if late_reads >= 2:
-                    raise self._fail(self._error(
-                        RobotProtocolError, f"the board keeps sending unasked ({dropped} "
-                        f"bytes in {now - began:.2f} s): the line babbles"))
-        except _link_errors() as error:
-            raise self._fail(self._error(RobotLinkError, f"the serial link failed: {error}")
-                             ) from None
-
-    def _resync(self, deadline: float | None = None) -> None:
-        """20 x 0xFF: finish whatever partial frame the board holds; drop the rest."""
-        self._write(RESYNC)
-        self._drain(RESYNC_QUIET_S, deadline)
-
-    def _emergency_stop_on_fault(self) -> None:
-        if self._closed:
-            return
-        frame, _ = encode_frame(DobotCommand.EMERGENCY_STOP)
-        with self._tx:
-            send_whole(self._serial, self._write_fd, RESYNC + frame,
-                       time.monotonic() + _WRITE_TIMEOUT_S)
 
 
 def _on_the_way(counters: Sequence[int], start: Sequence[int], end: Sequence[int]) -> bool:
     """Whether every counter lies between its ``start`` and ``end`` (both included)."""
     return all(min(s, e) <= c <= max(s, e) for c, s, e in zip(counters, start, end, strict=True))
 
-
-def _link_errors() -> tuple[type[BaseException], ...]:
-    """What pyserial and the tty layer raise when the port fails or vanishes."""
-    import serial
-
-    errors: tuple[type[BaseException], ...] = (serial.SerialException, OSError)
-    try:
-        import termios
-    except ImportError:                          # not POSIX
-        return errors
-    return (*errors, termios.error)

@@ -123,6 +123,19 @@ def outside(value: float, lo: float, hi: float) -> bool:
     return not lo - tolerance <= value <= hi + tolerance
 
 
+def check_durations(**durations: float) -> None:
+    """Refuse a duration (s) that is not a finite number >= 0; the keyword names it.
+
+    Raises
+    ------
+    ValueError
+        For the first such duration, in the order given.
+    """
+    for name, value in durations.items():
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a non-negative number, got {value}")
+
+
 def display_unit(joint: JointSpec) -> tuple[float, str]:
     """Scale from SI to what people read, and its unit: (180/pi, "deg") or (1000, "mm")."""
     return (math.degrees(1.0), "deg") if joint.unit == "rad" else (1000.0, "mm")
@@ -214,6 +227,7 @@ class SerialArm:
         self.last_command: str | None = None
         self._fault: RobotError | None = None
         self._closed = False
+        self._write_fd: int | None = None       # select()ed for room before each write
 
     # --- context manager ------------------------------------------------------------------
     def __enter__(self):
@@ -238,14 +252,34 @@ class SerialArm:
             self._close_port()
             raise
 
+    def _use_nonblocking_writes(self, fallback_timeout_s: float) -> None:
+        """Writes never block (write_timeout 0): :func:`send_whole` waits for room itself,
+        until a deadline.
+
+        pyserial's own write timeout also fires after every byte went, when the host was
+        not scheduled for that long, which would fault a healthy link; flush()
+        (tcdrain) has no timeout at all. So neither is used, except on a port without a
+        file descriptor (not POSIX), which keeps pyserial's ``fallback_timeout_s`` (s).
+        """
+        try:
+            self._write_fd = self._serial.fileno()
+            self._serial.write_timeout = 0
+        except (AttributeError, OSError, ValueError):    # no fileno (not POSIX)
+            self._write_fd = None
+            self._serial.write_timeout = fallback_timeout_s
+
     def _close_port(self) -> None:
         try:
             self._serial.close()
         except Exception:
             _log.warning("%s: closing the port failed", self.port, exc_info=True)
 
-    def close(self) -> None:  # pragma: no cover - overridden
+    def close(self) -> None:
+        """Close the port (idempotent). Moves already finished; nothing is sent."""
+        if self._closed:
+            return
         self._closed = True
+        self._close_port()
 
     @property
     def faulted(self) -> RobotError | None:
@@ -273,6 +307,12 @@ class SerialArm:
         for name, value in joints.items():
             if not math.isfinite(value):
                 raise ValueError(f"{what}: {name} must be a finite number, got {value}")
+
+    def _check_move(self, delta: Mapping[str, float], speed: float) -> None:
+        """What every ``move_joints`` checks first: a usable driver, the speed, the names."""
+        self._check_usable()
+        self._check_speed(speed)
+        self._check_names(delta, "move_joints")
 
     @staticmethod
     def _check_speed(speed: float) -> None:

@@ -21,19 +21,15 @@ from hypothesis import strategies as st
 
 from drivers.errors import DriverError
 from drivers.robots.base import JointLimitError, Robot
-from drivers.robots.dobot import (
-    DEFAULT_RETRIES,
-    DEFAULT_TIMEOUT_S,
-    DRAIN_LIMIT_S,
+from drivers.robots.dobot import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, STOP_BUDGET_S, DobotRobot
+from drivers.robots.dobot_link import DRAIN_LIMIT_S, RESYNC_QUIET_S, read_exactly
+from drivers.robots.dobot_protocol import (
     GRIPPER_RANGE,
     MAX_EXACT_SLICE_STEPS,
     RESYNC,
-    RESYNC_QUIET_S,
     SLICE_S,
-    STOP_BUDGET_S,
     DobotCommand,
     DobotReplyError,
-    DobotRobot,
     check_reply,
     crc16_ccitt,
     decode_steps_payload,
@@ -42,7 +38,6 @@ from drivers.robots.dobot import (
     gripper_value,
     period_wire,
     plan_slices,
-    read_exactly,
     slice_steps_of_wire,
     tool_value,
 )

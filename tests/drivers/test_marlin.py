@@ -24,14 +24,11 @@ from hypothesis import strategies as st
 
 from drivers.errors import DriverError
 from drivers.robots.base import JointLimitError, Robot
-from drivers.robots.marlin import (
+from drivers.robots.marlin import MarlinRobot
+from drivers.robots.marlin_link import READ_POLL_S, STOP_ANSWER_S, STOP_BOUND_S, WRITE_TIMEOUT_S
+from drivers.robots.marlin_protocol import (
     MAX_REPLY_LINE,
-    READ_POLL_S,
-    STOP_ANSWER_S,
-    STOP_BOUND_S,
-    WRITE_TIMEOUT_S,
     MarlinReplyParser,
-    MarlinRobot,
     ReplyKind,
     classify_reply,
     format_number,

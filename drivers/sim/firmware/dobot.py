@@ -1,0 +1,459 @@
+"""The fake open-dobot firmware (FPGA board, firmware 1.2) on a pseudo-terminal.
+
+The frames are in :mod:`drivers.sim.firmware.dobot_frames`; what the board does
+with them:
+
+- Parsing is byte by byte, as in the firmware: a first byte above 12 is dropped
+  at once. Otherwise bytes are gathered until the command's length is reached.
+  There is no timeout. A bad CRC drops the whole frame silently: no reply, so
+  the host times out and resends. To resynchronise after line noise, a host
+  sends 20 bytes of ``0xFF``: they complete any partial frame (at most 19 bytes
+  short), which then fails its CRC, and every ``0xFF`` after it is dropped as an
+  invalid command byte.
+- ``CMD_STEPS`` queues one 20 ms slice, and the arm is turned by the slice's
+  signed steps, as the counters count them. Gripper (208 closed .. 480 open,
+  width linear) and tool (0..1024 for 0..180 deg) are set when their slice
+  runs, and only when they change.
+- The queue is the firmware's ring buffer of ``CMD_QUEUE_SIZE`` 200 with one
+  slot free: 199 entries. A slice leaves it when it starts to run. A full queue
+  answers 0, the host resends later. Laser, pump and valve switches go through
+  the same queue and take effect when they reach its head (:attr:`laser_on`
+  and so on).
+- ``CMD_EMERGENCY_STOP`` clears the queue. The slice already running finishes,
+  the arm comes to rest, and the board keeps accepting commands (the firmware
+  has no latched stop).
+- ``CMD_GET_COUNTERS`` gives the steps done since power-up (or since
+  ``CMD_SET_COUNTERS``), which start at each joint's ``start`` in steps.
+- If the arm is halted (:meth:`SimArm.halt`, by another client), every slice
+  fails: the queue empties and the counters stop. The firmware cannot tell, so
+  it keeps answering as before.
+- The simulated arm has no accelerometers and no limit switches. Accelerometer
+  reads give six zeros. ``CMD_CALIBRATE_JOINT`` clears the queue and is
+  acknowledged as the firmware does, but no homing motion follows. A joint
+  field of 3 is refused silently, as in the firmware.
+- The RAMPS port of open-dobot (``CMD_BOARD_VERSION`` = 1, period coefficient
+  20000) is not emulated.
+- Faults on request (:meth:`FakeOpenDobot.inject`): garbage before a reply, a
+  babbling or silent line, a lost reply, a reply to an earlier request, a slice
+  acknowledged and dropped, a reset; :attr:`FakeOpenDobot.received` records the
+  frames the board took.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from drivers.sim.arm import SimHaltedError
+from drivers.sim.firmware import dobot_frames as frames
+from drivers.sim.firmware.dobot_frames import OpenDobotCommand
+from drivers.sim.firmware.pty_server import JOIN_S, Board, Pacer, PtyFirmware
+
+if TYPE_CHECKING:
+    from drivers.sim.arm import SimArm
+
+_log = logging.getLogger(__name__)
+
+DOBOT_QUEUE_SIZE = 200          # open-dobot CMD_QUEUE_SIZE (ring buffer, holds 199)
+SLICE_S = 0.020                 # one open-dobot slice: the FPGA's 50 Hz window (s)
+DOBOT_GRIPPER_RANGE = (208, 480)  # open-dobot servoGrab: closed .. open
+DOBOT_TOOL_MAX = 1024           # open-dobot servoRot: 0 .. 1024 for 0 .. 180 deg
+_GARBAGE_BYTES = 5              # line noise a "garbage" fault puts before an answer
+
+
+@dataclass(frozen=True)
+class _Slice:
+    """One queued 20 ms slice: signed steps per joint and the servo set-points."""
+
+    steps: tuple[int, int, int]
+    gripper: int
+    tool: int
+
+
+@dataclass(frozen=True)
+class _Switch:
+    """A queued laser, pump or valve command."""
+
+    name: str
+    on: bool
+
+
+class _DobotBoard(Board):
+    """One boot of the fake open-dobot firmware: frame parser, queue, slice executor."""
+
+    def __init__(self, firmware: FakeOpenDobot):
+        self._fw = firmware
+        self._arm = firmware.arm
+        self._joints = tuple(firmware.arm.joints)
+        self._stop = threading.Event()
+        self._cv = threading.Condition()
+        self._queue: deque[_Slice | _Switch] = deque()
+        self._pacer = Pacer(firmware.time_scale, self._stop)
+        self._rx = bytearray()
+        self._start_counters = [
+            round(firmware.arm.joint(j).start * firmware.arm.joint(j).steps_per_unit)
+            for j in self._joints]
+        self._counters = list(self._start_counters)
+        self._applied_gripper: int | None = None
+        self._applied_tool: int | None = None
+        self.switches = {"laser": False, "pump": False, "valve": False}
+        # Fault injection (FakeOpenDobot.inject): what a reset wipes, and the last answer.
+        self._epoch = 0                          # resets so far: a slice of an older one is cut
+        self._rx_epoch = 0
+        self._deaf_until = 0.0                   # monotonic time a reset's boot ends
+        self._command: int | None = None         # the command being answered (serial thread)
+        self._last_answer: bytes | None = None
+        self._handlers: dict[int, Callable[[bytes, int], None]] = {
+            OpenDobotCommand.READY: self._ready,
+            OpenDobotCommand.STEPS: self._steps,
+            OpenDobotCommand.GET_ACCELS: self._get_accels,
+            OpenDobotCommand.SWITCH_TO_ACCEL_REPORT_MODE: self._get_accels,
+            OpenDobotCommand.CALIBRATE_JOINT: self._calibrate_joint,
+            OpenDobotCommand.EMERGENCY_STOP: self._emergency_stop,
+            OpenDobotCommand.SET_COUNTERS: self._set_counters,
+            OpenDobotCommand.GET_COUNTERS: self._get_counters,
+            OpenDobotCommand.LASER_ON: self._switch("laser"),
+            OpenDobotCommand.PUMP_ON: self._switch("pump"),
+            OpenDobotCommand.VALVE_ON: self._switch("valve"),
+            OpenDobotCommand.BOARD_VERSION: self._board_version,
+        }
+        self._thread = threading.Thread(target=self._run_queue, name="dobot-queue", daemon=True)
+
+    # --- board ----------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread.start()
+
+    def shutdown(self) -> None:
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        if self._thread.is_alive():
+            self._thread.join(JOIN_S)
+
+    def reset(self, boot_s: float) -> None:
+        """Reset as at power-up, without the host reopening the port (a brown-out).
+
+        The queue, the switches and the servo set-points are forgotten, the counters
+        go back to the start pose, a slice waiting out its window is cut, and bytes
+        that arrive in the next ``boot_s`` are lost.
+        """
+        with self._cv:
+            self._epoch += 1
+            self._queue.clear()
+            self._counters = list(self._start_counters)
+            self._applied_gripper = self._applied_tool = None
+            self.switches = dict.fromkeys(self.switches, False)
+            self._last_answer = None
+            self._deaf_until = time.monotonic() + boot_s
+
+    def feed(self, data: bytes) -> None:
+        if self._rx_epoch != self._epoch:            # a reset lost the partial frame
+            self._rx.clear()
+            self._rx_epoch = self._epoch
+        if time.monotonic() < self._deaf_until:
+            return                                   # booting after a reset: bytes are lost
+        for byte in data:
+            self._rx.append(byte)
+            command = self._rx[0]
+            if command not in frames.FRAME_LENGTH:
+                self._rx.clear()                     # not a command byte: dropped at once
+                continue
+            if len(self._rx) < frames.FRAME_LENGTH[command]:
+                continue
+            frame = bytes(self._rx)
+            self._rx.clear()
+            if command == OpenDobotCommand.EXEC_QUEUE:
+                continue                             # no CRC check, no reply, nothing to do
+            request_crc = frames.checked_crc(frame)
+            if request_crc is None:
+                continue                             # bad CRC: silently dropped
+            self._fw._record(OpenDobotCommand(command))
+            self._command = command
+            self._handlers[command](frame[:-2], request_crc)
+
+    # --- replies --------------------------------------------------------------------------
+    def _reply(self, payload: bytes, request_crc: int) -> None:
+        """Payload and the CRC continued from the request's over it."""
+        self._answer(frames.reply(payload, request_crc))
+
+    def _answer(self, data: bytes) -> None:
+        """Send the answer to the current request, spoilt as the injected faults say."""
+        faults, command = self._fw._faults, self._command
+        previous, self._last_answer = self._last_answer, data
+        if faults.holds("silent") or faults.take("lose_reply", command=command):
+            return
+        if faults.take("stale_reply", command=command):
+            if previous is None:
+                return
+            data = previous                          # the answer to an earlier request
+        if faults.take("garbage", command=command) or faults.holds("babble"):
+            data = faults.noise(_GARBAGE_BYTES) + data
+        self._fw._send(data)
+
+    def _enqueue(self, entry: _Slice | _Switch) -> bool:
+        with self._cv:
+            if len(self._queue) >= DOBOT_QUEUE_SIZE - 1:
+                return False
+            self._queue.append(entry)
+            self._cv.notify_all()
+            return True
+
+    # --- commands (serial thread) ---------------------------------------------------------
+    def _ready(self, body: bytes, request_crc: int) -> None:
+        self._reply(bytes([frames.READY_MAGIC]), request_crc)
+
+    def _steps(self, body: bytes, request_crc: int) -> None:
+        steps, gripper, tool = frames.decode_steps(body)
+        if self._fw._faults.take("drop_slice", command=OpenDobotCommand.STEPS):
+            accepted = True                          # acknowledged, never queued
+        else:
+            accepted = self._enqueue(_Slice(steps, gripper, tool))
+        self._reply(bytes([1 if accepted else 0]), request_crc)
+
+    def _get_accels(self, body: bytes, request_crc: int) -> None:
+        self._reply(bytes(12), request_crc)          # no accelerometers in the simulation
+
+    def _calibrate_joint(self, body: bytes, request_crc: int) -> None:
+        if body[10] & 0x03 == 3:
+            return                                   # illegal joint: refused silently
+        with self._cv:
+            self._queue.clear()
+        self._answer(frames.ack(request_crc))
+
+    def _emergency_stop(self, body: bytes, request_crc: int) -> None:
+        with self._cv:
+            self._queue.clear()
+        self._answer(frames.ack(request_crc))
+
+    def _set_counters(self, body: bytes, request_crc: int) -> None:
+        with self._cv:
+            self._counters = frames.decode_counters(body)
+        self._answer(frames.ack(request_crc))
+
+    def _get_counters(self, body: bytes, request_crc: int) -> None:
+        with self._cv:
+            counters = list(self._counters)
+        self._reply(frames.encode_counters(counters), request_crc)
+
+    def _switch(self, name: str) -> Callable[[bytes, int], None]:
+        def queue_switch(body: bytes, request_crc: int) -> None:
+            accepted = self._enqueue(_Switch(name, bool(body[1])))
+            self._reply(bytes([1 if accepted else 0]), request_crc)
+        return queue_switch
+
+    def _board_version(self, body: bytes, request_crc: int) -> None:
+        self._reply(bytes([frames.BOARD_FPGA]), request_crc)
+
+    # --- queue thread ---------------------------------------------------------------------
+    def _run_queue(self) -> None:
+        while True:
+            with self._cv:
+                while not (self._stop.is_set() or self._queue):
+                    self._cv.wait(0.5)
+                if self._stop.is_set():
+                    return
+                # One 50 Hz window: a slice, or switches, and the switches right after it.
+                epoch = self._epoch
+                entry = self._queue.popleft()
+                switches = [entry] if isinstance(entry, _Switch) else []
+                while self._queue and isinstance(self._queue[0], _Switch):
+                    switches.append(self._queue.popleft())
+                for switch in switches:
+                    self.switches[switch.name] = switch.on
+            if not self._pacer.wait(SLICE_S):
+                return
+            if isinstance(entry, _Slice) and epoch == self._epoch:   # not cut by a reset
+                self._run_slice(entry)
+
+    def _run_slice(self, piece: _Slice) -> None:
+        arm = self._arm
+        try:
+            if piece.gripper != self._applied_gripper:
+                lo, hi = DOBOT_GRIPPER_RANGE
+                share = (min(max(piece.gripper, lo), hi) - lo) / (hi - lo)
+                arm.set_gripper(arm.rig.gripper_max_width * share)
+                self._applied_gripper = piece.gripper
+            if piece.tool != self._applied_tool:
+                lo, hi = arm.rig.tool_limits
+                angle = math.pi * min(piece.tool, DOBOT_TOOL_MAX) / DOBOT_TOOL_MAX
+                arm.set_tool(min(max(angle, lo), hi))
+                self._applied_tool = piece.tool
+            with self._cv:
+                last = not any(isinstance(e, _Slice) for e in self._queue)
+            # Slices stream one motion: no ramps inside it, and a rest only at its end.
+            arm.move_steps(dict(zip(self._joints, piece.steps, strict=True)), SLICE_S, ramp=0.0,
+                           settle=last)
+        except SimHaltedError:
+            with self._cv:
+                self._queue.clear()                  # the firmware cannot tell; moves are lost
+            return
+        except Exception:
+            _log.exception("fake open-dobot failed on %s", piece)
+            return
+        with self._cv:
+            self._counters = [c + s for c, s in zip(self._counters, piece.steps, strict=True)]
+            ended = not last and not any(isinstance(e, _Slice) for e in self._queue)
+        if ended:
+            # The stream ended under this slice (an emergency stop cleared the queue): the
+            # arm comes to rest instead of staying in mid-motion.
+            try:
+                arm.move_steps(dict.fromkeys(self._joints, 0), 0.0, ramp=0.0, settle=True)
+            except SimHaltedError:
+                pass
+
+
+class FakeOpenDobot(PtyFirmware):
+    """The open-dobot firmware (FPGA board) on a pseudo-terminal, driving ``arm``.
+
+    See the module docstring for what it does, :mod:`~drivers.sim.firmware.dobot_frames`
+    for the frames.
+
+    Parameters
+    ----------
+    arm : SimArm
+        Three joints: base, rear arm, forearm in ``arm.joints`` order.
+    time_scale : float
+        Wall-clock seconds per simulated second: 1 runs a slice per 20 ms as the
+        board does, 0 as fast as the physics runs.
+    boot_delay_s : float
+        Wall-clock time from a host opening the port to the board answering.
+    reset_on_connect : bool
+        Reboot on every connection (the Arduino's auto-reset), or only on the first.
+    seed : int
+        Seed of the garbage and babble bytes.
+
+    Notes
+    -----
+    Faults on request, for testing a host against a misbehaving board:
+    :meth:`inject` ``(fault, count=1, command=None)``. One-shot faults spoil the
+    next ``count`` answers (to ``command`` only, when given); the board runs
+    every request as usual unless the fault says otherwise:
+
+    ``"garbage"``      5 bytes of line noise come before the answer.
+    ``"lose_reply"``   the answer is not sent.
+    ``"stale_reply"``  the board's previous answer (to an earlier request) is sent
+                       instead of this one (nothing, before its first answer).
+    ``"drop_slice"``   a ``CMD_STEPS`` is acknowledged as queued (1) and dropped.
+
+    Lasting faults, until :meth:`clear_faults`:
+
+    ``"babble"``       bytes without end, about as fast as 115200 baud carries
+                       them, and noise before every answer.
+    ``"silent"``       nothing is sent (a dead transmit line); requests still run.
+
+    And at once: ``"reset"`` resets the board as at power-up without the host
+    reopening the port (:meth:`_DobotBoard.reset`: queue, switches and servos
+    forgotten, counters back at the start pose, ``boot_delay_s`` deaf).
+
+    :attr:`received` lists the commands of every frame the board took (CRC
+    valid), over all boots; :attr:`emergency_stops` counts the
+    ``CMD_EMERGENCY_STOP`` among them.
+    """
+
+    FAULTS = ("garbage", "lose_reply", "stale_reply", "drop_slice", "babble", "silent", "reset")
+    _BABBLE_CHUNK = 64                  # bytes per burst: ...
+    _BABBLE_PERIOD_S = 0.005            # ... every 5 ms, 12.8 kB/s, about 115200 baud
+
+    def __init__(self, arm: SimArm, *, time_scale: float = 1.0, boot_delay_s: float = 0.2,
+                 reset_on_connect: bool = True, seed: int = 0):
+        if len(arm.joints) != 3:
+            raise ValueError(f"FakeOpenDobot drives 3 joints, the arm has {len(arm.joints)}")
+        self._received: list[OpenDobotCommand] = []
+        self._babble_stop = threading.Event()
+        self._babble_thread: threading.Thread | None = None
+        super().__init__(arm, time_scale=time_scale, boot_delay_s=boot_delay_s,
+                         reset_on_connect=reset_on_connect, name="open-dobot", seed=seed)
+
+    def _make_board(self) -> Board:
+        return _DobotBoard(self)
+
+    # --- fault injection ------------------------------------------------------------------
+    def inject(self, fault: str, count: int = 1, command: int | None = None) -> None:
+        """Make the board misbehave (see the class notes for the faults).
+
+        Parameters
+        ----------
+        fault : str
+            One of :attr:`FAULTS`.
+        count : int
+            How many answers a one-shot fault spoils (>= 1); ignored otherwise.
+        command : int, optional
+            Spoil only answers to this command (an :class:`OpenDobotCommand`).
+        """
+        if fault not in self.FAULTS:
+            raise ValueError(f"unknown fault {fault!r}; one of {', '.join(self.FAULTS)}")
+        if count < 1:
+            raise ValueError(f"count must be >= 1, got {count}")
+        if fault == "reset":
+            board = self._board
+            if isinstance(board, _DobotBoard):
+                board.reset(self.boot_delay_s)
+            return
+        if fault in ("babble", "silent"):
+            self._faults.hold(fault)
+        else:
+            self._faults.arm(fault, count, None if command is None else int(command))
+        if fault == "babble" and self._babble_thread is None:
+            self._babble_stop.clear()
+            self._babble_thread = threading.Thread(target=self._babble, daemon=True,
+                                                   name="open-dobot-babble")
+            self._babble_thread.start()
+
+    def clear_faults(self) -> None:
+        """Forget every injected fault that has not happened yet; stop babbling."""
+        self._faults.clear()
+        self._babble_stop.set()
+        thread, self._babble_thread = self._babble_thread, None
+        if thread is not None:
+            thread.join(JOIN_S)
+
+    @property
+    def received(self) -> list[OpenDobotCommand]:
+        """Commands of the frames the board took (CRC valid), in order, over all boots."""
+        return list(self._received)
+
+    @property
+    def emergency_stops(self) -> int:
+        """How many ``CMD_EMERGENCY_STOP`` frames the board took."""
+        return self._received.count(OpenDobotCommand.EMERGENCY_STOP)
+
+    def close(self) -> None:
+        """Stop babbling, then the threads, and close the pseudo-terminal; idempotent."""
+        self.clear_faults()
+        super().close()
+
+    # --- for the board --------------------------------------------------------------------
+    def _record(self, command: OpenDobotCommand) -> None:
+        self._received.append(command)
+
+    def _babble(self) -> None:
+        while not self._closed.is_set():
+            if self._output.qsize() < 4:           # at the line's pace, not faster than read
+                self._send(self._faults.noise(self._BABBLE_CHUNK))
+            if self._babble_stop.wait(self._BABBLE_PERIOD_S):
+                return
+
+    def _switch_state(self, name: str) -> bool:
+        board = self._board
+        return bool(board is not None and board.switches[name])
+
+    @property
+    def laser_on(self) -> bool:
+        """Whether the laser is on (a queued CMD_LASER_ON has run)."""
+        return self._switch_state("laser")
+
+    @property
+    def pump_on(self) -> bool:
+        """Whether the pump is on."""
+        return self._switch_state("pump")
+
+    @property
+    def valve_on(self) -> bool:
+        """Whether the valve is open."""
+        return self._switch_state("valve")

@@ -1,0 +1,560 @@
+"""The fake Marlin: Marlin 2.1 on a RAMPS 1.4, configured in joint space, no kinematics.
+
+X, Y and Z are the arm's joints in order, in degrees or millimetres
+(:mod:`drivers.sim.firmware.marlin_axes` has the table).
+
+- Position: Marlin's float logical position, starting at each joint's
+  ``start``. A move's steps are the rounded absolute step target minus the
+  planned step position, so rounding never accumulates.
+- Feed rate: ``F`` in units/min, modal, default 1500 (Marlin's 25 units/s). A
+  block lasts the Euclidean length of the move in mixed units (deg and mm, as
+  Marlin computes it) over the feed rate, stretched so no axis exceeds its
+  maximum feed rate: ``M203`` (units/s), by default 3 x the joint's pull-out
+  ``max_speed``. Faster than pull-out is allowed on purpose: too-fast moves lose
+  steps inside the simulation, as they do on a real board. No acceleration
+  planning here: the simulated stepper ramps each block itself.
+- Planner: ``BLOCK_BUFFER_SIZE`` 16, a ring buffer that keeps one slot free,
+  so 15 blocks, the one running included. ``G0``/``G1`` answer ``ok`` once
+  queued. With the buffer full, the ``ok`` waits until a slot frees: that is
+  Marlin's back-pressure.
+- Soft endstops on the logical position: a move naming an axis whose target
+  leaves ``joint.limits`` is refused with ``Error:Move out of range: X 130.00``
+  and ``ok``. Nothing moves and the position stays. Marlin would clip; this rig
+  wants refusal. ``G92`` moves the logical position, and the limits go with it.
+- Host protocol (:mod:`drivers.sim.firmware.gcode`): optional
+  ``N<n> ... *<checksum>`` (XOR of every byte before ``*``), ``M110 N<n>``,
+  ``Error:...`` + ``Resend: <n>`` + ``ok`` for a bad checksum, a line out of
+  sequence, a numbered line without checksum, or a checksum without a line
+  number. Comments after ``;`` are dropped before the checksum is checked, as
+  in Marlin. A line longer than ``MAX_CMD_SIZE`` (96) is cut to 95 characters.
+  Bytes are read as Latin-1, so no input can fail to decode. Unknown commands
+  answer ``echo:Unknown command: "<cmd>"`` and ``ok``.
+- Keepalive: while a command waits (full buffer, ``M400``, ``G4``, ``G92``,
+  ``M84``), ``echo:busy: processing`` is printed every ``M113`` seconds, 2 by
+  default, in wall-clock time.
+- Emergency parser: ``M112`` acts the moment its line arrives, even while
+  another command waits. It halts the arm and prints
+  ``Error:Printer halted. kill() called!``. From then on every line is answered
+  with that error and no ``ok`` (a killed Marlin never sends ``ok`` again).
+
+Commands: ``G0``/``G1`` X Y Z F, ``G4`` P(ms)/S(s) (waits for the planner,
+then dwells; the arm holds still while simulated time passes), ``G90``/``G91``,
+``G92`` (waits for the planner, then sets the logical position and the step
+counts, no motion), ``M17`` (accepted), ``M18``/``M84`` (wait for the planner
+and accepted: a simulated motor keeps its holding torque, so disabling loses
+no position), ``M84 S<s>`` (inactivity timeout, accepted), ``M110``, ``M112``,
+``M113 S<s>``, ``M114`` (``X:.. Y:.. Z:.. E:0.00 Count X:.. Y:.. Z:..``; the
+position is the planned one and the counts are the steps done), ``M115``,
+``M203`` (set or report), ``M280 P0 S<deg>`` (tool servo, 0..180 deg,
+:meth:`SimArm.set_tool`), ``M280 P1 S<deg>`` (gripper servo: S0 closed, S180
+fully open, width linear), ``M400``. Servo angles are whole degrees, as
+Marlin's ``value_int`` reads them. ``M280`` acts at once and does not wait for
+queued moves (send ``M400`` first). ``G28`` is not configured: the rig has no
+endstops.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+from drivers.sim.arm import SimHaltedError
+from drivers.sim.firmware import gcode
+from drivers.sim.firmware.marlin_axes import (
+    DEFAULT_FEEDRATE,
+    Block,
+    banner,
+    block_duration,
+    feedrate_report,
+    marlin_axes,
+)
+from drivers.sim.firmware.pty_server import JOIN_S, Board, Pacer, PtyFirmware
+
+if TYPE_CHECKING:
+    from drivers.sim.arm import SimArm
+
+_log = logging.getLogger(__name__)
+
+BLOCK_BUFFER_SIZE = 16          # Marlin's planner ring buffer (holds 15 blocks)
+SERVO_MAX_DEG = 180             # a hobby servo's travel (deg)
+KILLED_MESSAGE = "Error:Printer halted. kill() called!"
+MARLIN_FAULTS = ("stray_ok", "lost_ok", "dropped_move", "restart", "garbage", "silent")
+_LINE_FAULTS = tuple(f for f in MARLIN_FAULTS if f != "restart")   # strike as a move runs
+_BUFSIZE = 4                    # Marlin's command queue (ADVANCED_OK's B)
+_GARBAGE_BYTES = 24             # length of a "garbage" fault's line of noise
+
+_Handler = Callable[[str, gcode.Params], None]
+
+
+class _MarlinBoard(Board):
+    """One boot of the fake Marlin: serial protocol, G-code, planner.
+
+    Three threads: the serial thread calls :meth:`feed` (line assembly and the
+    emergency parser), the command thread runs lines in order and may wait, the
+    planner thread runs blocks on the arm.
+    """
+
+    def __init__(self, firmware: FakeMarlin, keepalive_s: float):
+        self._fw = firmware
+        self._arm = firmware.arm
+        self._axes = firmware.axes
+        self._stop = threading.Event()        # this boot is over
+        self._abort = threading.Event()       # stop or kill: cut planner waits short
+        self._cv = threading.Condition()
+        self._blocks: deque[Block] = deque()  # the running block stays until done
+        self._killed = bool(self._arm.halted)
+        if self._killed:
+            self._abort.set()
+        self._lines: queue.Queue[str] = queue.Queue()
+        self._pacer = Pacer(firmware.time_scale, self._abort)
+        self._reader = gcode.LineReader()      # serial thread
+        # protocol and motion state (command thread; counts shared under _cv)
+        self._last_line = 0
+        self._keepalive_s = keepalive_s
+        self._absolute = True
+        self._feedrate = DEFAULT_FEEDRATE
+        self._max_feedrate = [a.max_feedrate for a in self._axes]
+        self._position = [a.start for a in self._axes]     # logical (what M114 reports)
+        self._planned_steps = [round(a.start * a.steps_per_unit) for a in self._axes]
+        # Native position: boots on the step grid, as Marlin's does (0 there); G92 only
+        # shifts the logical position against it (workspace offset), as Marlin's does.
+        self._native = [s / a.steps_per_unit
+                        for s, a in zip(self._planned_steps, self._axes, strict=True)]
+        self._counts = list(self._planned_steps)        # steps done by the arm
+        self._running: Block | None = None             # the block the planner waits out
+        self._quick_stopped = False                     # M410 cut the running block
+        self._servo_deg = [0, SERVO_MAX_DEG]  # tool, gripper: as last commanded
+        self._handlers: dict[str | None, _Handler] = {
+            "G0": self._g1_move, "G1": self._g1_move, "G4": self._g4_dwell,
+            "G90": self._g90_absolute, "G91": self._g91_relative, "G92": self._g92_set_position,
+            "M17": self._accept, "M18": self._m84_disable, "M84": self._m84_disable,
+            "M110": self._m110_line_number, "M112": self._m112_kill, "M113": self._m113_keepalive,
+            "M114": self._m114_position, "M115": self._m115_info, "M203": self._m203_feedrate,
+            "M280": self._m280_servo, "M400": self._m400_finish_moves,
+            "M410": self._m410_quick_stop,
+        }
+        self._threads = [
+            threading.Thread(target=self._run_commands, name="marlin-commands", daemon=True),
+            threading.Thread(target=self._run_planner, name="marlin-planner", daemon=True),
+        ]
+
+    # --- board ----------------------------------------------------------------------------
+    def start(self) -> None:
+        for line in banner(self._fw.version, self._axes, self._max_feedrate):
+            self._say(line)
+        for thread in self._threads:
+            thread.start()
+
+    def shutdown(self) -> None:
+        self._stop.set()
+        self._abort.set()
+        with self._cv:
+            self._cv.notify_all()
+        for thread in self._threads:
+            if thread.is_alive():
+                thread.join(JOIN_S)
+
+    def feed(self, data: bytes) -> None:
+        for line in self._reader.lines(data):
+            self._fw.received.append(line)
+            if gcode.is_emergency_stop(line):
+                self._kill()
+                continue
+            if gcode.is_move(line) and self._fw._faults.take("restart"):
+                self._fw._reboot()               # this board is gone; the rest is lost
+                return
+            if gcode.is_quick_stop(line):
+                self._quick_stop()               # at once; the line is still run for its ok
+            self._lines.put(line)
+
+    # --- output ---------------------------------------------------------------------------
+    def _say(self, line: str) -> None:
+        self._fw._send(line.encode("latin-1", "replace") + b"\n")
+
+    def _ok(self, line: str | None = None) -> None:
+        """``ok`` for ``line``: with ADVANCED_OK, ``ok N<n> P<planner> B<buffer>``.
+
+        ``N`` (the line's own number, as sent) only for a numbered line; P the planner
+        blocks free, B the command queue slots free. The ok after a resend request is
+        always a bare ``ok``, as Marlin's is.
+        """
+        if not (self._fw.advanced_ok and line is not None):
+            self._say("ok")
+            return
+        number = gcode.line_number_as_sent(line)
+        with self._cv:
+            planner_free = BLOCK_BUFFER_SIZE - 1 - len(self._blocks)
+        buffer_free = max(_BUFSIZE - 1 - self._lines.qsize(), 0)
+        prefix = "ok" if number is None else f"ok N{number}"
+        self._say(f"{prefix} P{planner_free} B{buffer_free}")
+
+    def _line_error(self, message: str) -> None:
+        """Marlin's gcode_line_error: the error, a resend request, and ``ok``."""
+        self._say(f"Error:{message}{self._last_line}")
+        self._say(f"Resend: {self._last_line + 1}")
+        self._ok()
+
+    # --- kill -----------------------------------------------------------------------------
+    def _kill(self, halt_arm: bool = True) -> None:
+        """M112 or a halted arm: stop everything; every line answers the kill error after."""
+        with self._cv:
+            self._killed = True
+            self._blocks.clear()
+            self._abort.set()
+            self._cv.notify_all()
+        if halt_arm:
+            try:
+                self._arm.halt()
+            except Exception:
+                _log.exception("arm.halt() failed")
+        self._say(KILLED_MESSAGE)
+
+    def _quick_stop(self) -> None:
+        """M410: drop every planned block, the running one too; the position becomes
+        what the steppers did (Marlin's quickstop_stepper)."""
+        with self._cv:
+            self._blocks.clear()
+            if self._running is not None:         # the planner syncs once that block ends
+                self._quick_stopped = True
+                self._abort.set()                 # cut the running block's wait short
+            else:
+                self._sync_to_steppers()
+            self._cv.notify_all()
+
+    def _sync_to_steppers(self) -> None:
+        """Planned steps and native position become the steps done (under ``_cv``)."""
+        self._planned_steps = list(self._counts)
+        for i, axis in enumerate(self._axes):
+            native = self._counts[i] / axis.steps_per_unit
+            self._position[i] += native - self._native[i]
+            self._native[i] = native
+
+    # --- waiting --------------------------------------------------------------------------
+    def _wait(self, done: Callable[[], bool]) -> bool:
+        """Wait until ``done()`` (checked under the lock), printing Marlin's keepalive.
+
+        Returns False when the board was killed or shut down meanwhile.
+        """
+        interval = self._keepalive_s
+        next_busy = time.monotonic() + interval if interval > 0 else math.inf
+        while True:
+            with self._cv:
+                while not (done() or self._killed or self._stop.is_set()):
+                    timeout = min(next_busy - time.monotonic(), 0.5)
+                    if timeout <= 0:
+                        break
+                    self._cv.wait(timeout)
+                if self._killed or self._stop.is_set():
+                    return False
+                if done():
+                    return True
+            self._say("echo:busy: processing")
+            next_busy += interval
+
+    def _planner_empty(self) -> bool:
+        return not self._blocks and self._running is None
+
+    def _queue_block(self, block: Block) -> bool:
+        """Add a block once the buffer has room (Marlin holds BLOCK_BUFFER_SIZE - 1)."""
+        if not self._wait(lambda: len(self._blocks) < BLOCK_BUFFER_SIZE - 1):
+            return False
+        with self._cv:
+            self._blocks.append(block)
+            self._cv.notify_all()
+        return True
+
+    # --- command thread -------------------------------------------------------------------
+    def _run_commands(self) -> None:
+        while not self._stop.is_set():
+            try:
+                line = self._lines.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                self._process_line(line)
+            except Exception:                     # a bug must not kill the board
+                _log.exception("fake Marlin failed on %r", line)
+                self._ok()
+
+    def _process_line(self, line: str) -> None:
+        if self._killed:
+            self._say(KILLED_MESSAGE)
+            return
+        try:
+            command, self._last_line = gcode.strip_line_number(line, self._last_line)
+        except gcode.LineError as error:
+            self._line_error(str(error))
+            return
+        code, params = gcode.parse_command(command)
+        handler = self._handlers.get(code)
+        if handler is None:
+            self._say(f'echo:Unknown command: "{gcode.printable(command)}"')
+            self._ok(line)
+            return
+        fault = self._fw._faults.take(*_LINE_FAULTS) if code in ("G0", "G1") else None
+        self._strike_before_ok(fault)
+        if fault != "dropped_move":               # dropped: acknowledged, never planned
+            handler(command, params)
+        if not (self._killed or self._stop.is_set()) and fault != "lost_ok":
+            self._ok(line)
+
+    def _strike_before_ok(self, fault: str | None) -> None:
+        """What an injected fault does before the move runs (:meth:`FakeMarlin.inject`)."""
+        if fault == "silent":
+            self._fw._silent = True               # from here on nothing reaches the host
+        elif fault == "stray_ok":                 # a reply to an earlier line, or noise
+            self._say(f"ok N{self._last_line - 1} P{BLOCK_BUFFER_SIZE - 1} B{_BUFSIZE - 1}"
+                      if self._fw.advanced_ok else "ok")
+        elif fault == "garbage":
+            noise = self._fw._faults.noise(_GARBAGE_BYTES)
+            self._fw._send(bytes(b | 0x80 for b in noise) + b"\n")   # no line ends inside
+
+    # --- G-code handlers (command thread) -------------------------------------------------
+    def _accept(self, command: str, params: gcode.Params) -> None:
+        """M17: motors on. They always are in the simulation."""
+
+    def _g1_move(self, command: str, params: gcode.Params) -> None:
+        feedrate = params.get("F")
+        if feedrate is not None and feedrate > 0:
+            self._feedrate = feedrate / 60.0
+        target = list(self._position)
+        for i, axis in enumerate(self._axes):
+            value = params.get(axis.letter)
+            if value is None:
+                continue
+            target[i] = value if self._absolute else self._position[i] + value
+            tolerance = 1e-9 * max(1.0, abs(axis.lo), abs(axis.hi))
+            if not axis.lo - tolerance <= target[i] <= axis.hi + tolerance:
+                self._say(f"Error:Move out of range: {axis.letter} {target[i]:.2f}")
+                return
+        # Steps are planned in native space: the logical target less the G92 shift.
+        # Relative words add to it as they add to the logical position, bit for bit.
+        native = list(self._native)
+        for i, axis in enumerate(self._axes):
+            value = params.get(axis.letter)
+            if value is not None:
+                native[i] += (value - self._position[i]) if self._absolute else value
+        target_steps = [round(n * a.steps_per_unit)
+                        for n, a in zip(native, self._axes, strict=True)]
+        steps = tuple(t - p for t, p in zip(target_steps, self._planned_steps, strict=True))
+        self._position = target
+        self._native = native
+        self._planned_steps = target_steps
+        if any(steps):
+            duration = block_duration(self._axes, steps, self._feedrate, self._max_feedrate)
+            self._queue_block(Block(steps, duration))
+
+    def _g4_dwell(self, command: str, params: gcode.Params) -> None:
+        seconds = 0.0
+        if params.get("P") is not None:
+            seconds = params["P"] / 1000.0
+        if params.get("S") is not None:
+            seconds = params["S"]
+        if seconds > 0 and self._queue_block(Block((0,) * len(self._axes), seconds)):
+            self._wait(self._planner_empty)
+
+    def _g90_absolute(self, command: str, params: gcode.Params) -> None:
+        self._absolute = True
+
+    def _g91_relative(self, command: str, params: gcode.Params) -> None:
+        self._absolute = False
+
+    def _g92_set_position(self, command: str, params: gcode.Params) -> None:
+        if not self._wait(self._planner_empty):
+            return
+        with self._cv:                 # a workspace offset: native position and Count stay
+            for i, axis in enumerate(self._axes):
+                value = params.get(axis.letter)
+                if value is not None:
+                    self._position[i] = value
+
+    def _m84_disable(self, command: str, params: gcode.Params) -> None:
+        """M18/M84: disable motors (a no-op here) once moves are done; S sets the timeout."""
+        if "S" in params or any(a.letter in params for a in self._axes):
+            return
+        self._wait(self._planner_empty)
+
+    def _m110_line_number(self, command: str, params: gcode.Params) -> None:
+        if params.get("N") is not None:
+            self._last_line = int(params["N"])
+
+    def _m112_kill(self, command: str, params: gcode.Params) -> None:
+        self._kill()
+
+    def _m113_keepalive(self, command: str, params: gcode.Params) -> None:
+        if params.get("S") is None:
+            self._say(f"echo:M113 S{self._keepalive_s:g}")
+        else:
+            self._keepalive_s = float(min(max(int(params["S"]), 0), 60))
+
+    def _m114_position(self, command: str, params: gcode.Params) -> None:
+        # Marlin 2.1 reports the planner's step position (what is planned, in machine
+        # steps): after M400 that is what the steppers did.
+        with self._cv:
+            counts = list(self._planned_steps)
+        position = " ".join(f"{a.letter}:{p + 0.0:.2f}"
+                            for a, p in zip(self._axes, self._position, strict=True))
+        count = " ".join(f"{a.letter}:{c}" for a, c in zip(self._axes, counts, strict=True))
+        self._say(f"{position} E:0.00 Count {count}")
+
+    def _m115_info(self, command: str, params: gcode.Params) -> None:
+        rig = self._arm.rig
+        self._say(f"FIRMWARE_NAME:{self._fw.version} SOURCE_CODE_URL:github.com/MarlinFirmware/"
+                  f"Marlin PROTOCOL_VERSION:1.0 MACHINE_TYPE:{rig.name} EXTRUDER_COUNT:0")
+        self._say("Cap:EMERGENCY_PARSER:1")
+        self._say("Cap:SOFTWARE_POWER:0")
+
+    def _m203_feedrate(self, command: str, params: gcode.Params) -> None:
+        changed = False
+        for i, axis in enumerate(self._axes):
+            value = params.get(axis.letter)
+            if value is not None and value > 0:
+                self._max_feedrate[i] = value
+                changed = True
+        if not changed:
+            for line in feedrate_report(self._axes, self._max_feedrate):
+                self._say(line)
+
+    def _m280_servo(self, command: str, params: gcode.Params) -> None:
+        index = params.get("P")
+        if index is None:
+            return
+        index = int(index)
+        if index not in (0, 1):
+            self._say(f"echo: Servo {index} out of range")
+            return
+        if params.get("S") is None:
+            self._say(f"echo: Servo {index}: {self._servo_deg[index]}")
+            return
+        angle_deg = min(max(int(params["S"]), 0), SERVO_MAX_DEG)
+        self._servo_deg[index] = angle_deg
+        rig = self._arm.rig
+        try:
+            if index == 0:
+                lo, hi = rig.tool_limits
+                self._arm.set_tool(min(max(math.radians(angle_deg), lo), hi))
+            else:
+                self._arm.set_gripper(rig.gripper_max_width * angle_deg / SERVO_MAX_DEG)
+        except SimHaltedError:
+            self._kill(halt_arm=False)
+
+    def _m400_finish_moves(self, command: str, params: gcode.Params) -> None:
+        self._wait(self._planner_empty)
+
+    def _m410_quick_stop(self, command: str, params: gcode.Params) -> None:
+        self._quick_stop()           # the emergency parser did it already; again is harmless
+
+    # --- planner thread -------------------------------------------------------------------
+    def _run_planner(self) -> None:
+        joints = [a.joint for a in self._axes]
+        while True:
+            with self._cv:
+                while not (self._stop.is_set() or (self._blocks and not self._killed)):
+                    self._cv.wait(0.5)
+                if self._stop.is_set():
+                    return
+                block = self._blocks[0]
+                last = len(self._blocks) == 1      # the arm comes to rest after the last block
+                self._running = block
+            ran = self._pacer.wait(block.duration_s) and not self._quick_stopped
+            if ran:
+                self._run_block(joints, block, last)
+            with self._cv:
+                self._running = None
+                if self._quick_stopped:            # M410: the block is gone, the board goes on
+                    self._quick_stopped = False
+                    self._sync_to_steppers()
+                    if not (self._killed or self._stop.is_set()):
+                        self._abort.clear()
+                        self._pacer = Pacer(self._fw.time_scale, self._abort)
+                self._cv.notify_all()
+
+    def _run_block(self, joints: list[str], block: Block, last: bool) -> None:
+        """One block on the arm, then the step counts."""
+        try:
+            self._arm.move_steps(dict(zip(joints, block.steps, strict=True)), block.duration_s,
+                                 settle=last)
+        except SimHaltedError:
+            if not self._killed:
+                self._kill(halt_arm=False)
+            return
+        except Exception:
+            _log.exception("arm.move_steps failed on %s", block)
+        with self._cv:
+            self._counts = [c + s for c, s in zip(self._counts, block.steps, strict=True)]
+            if self._blocks and self._blocks[0] is block:
+                self._blocks.popleft()
+            self._cv.notify_all()
+
+
+class FakeMarlin(PtyFirmware):
+    """A Marlin 2.x board in joint space on a pseudo-terminal, driving ``arm``.
+
+    See the module docstring for the configuration and the commands.
+
+    Parameters
+    ----------
+    arm : SimArm
+        Up to three stepper joints, X, Y, Z in ``arm.joints`` order.
+    time_scale : float
+        Wall-clock seconds per simulated second of motion (1 = real time, 0 = as
+        fast as the physics runs).
+    boot_delay_s : float
+        Wall-clock time from a host opening the port to the ``start`` banner.
+    reset_on_connect : bool
+        Reboot on every connection (auto-reset through DTR), or only on the first.
+    keepalive_s : float
+        Interval of ``echo:busy: processing`` while a command waits (M113), s.
+
+    Examples
+    --------
+    >>> with FakeMarlin(sim.arm, time_scale=0) as fw:              # doctest: +SKIP
+    ...     port = serial.Serial(fw.port, 115200, timeout=1)
+    """
+
+    version = "Marlin 2.1.2.1 (pointgrasp simulated RAMPS 1.4)"
+
+    def __init__(self, arm: SimArm, *, time_scale: float = 1.0, boot_delay_s: float = 0.2,
+                 reset_on_connect: bool = True, keepalive_s: float = 2.0,
+                 advanced_ok: bool = False, seed: int = 0):
+        self.axes = marlin_axes(arm)
+        self.keepalive_s = float(keepalive_s)
+        self.advanced_ok = bool(advanced_ok)
+        self.received: list[str] = []          # every line the board got, M112/M410 too
+        self._silent = False
+        super().__init__(arm, time_scale=time_scale, boot_delay_s=boot_delay_s,
+                         reset_on_connect=reset_on_connect, name="marlin", seed=seed)
+
+    def inject(self, fault: str) -> None:
+        """Arm a one-shot fault; it strikes at the next ``G0``/``G1`` line the board gets.
+
+        Parameters
+        ----------
+        fault : str
+            ``"stray_ok"``: an extra ``ok`` before the move's own (a reply to the line
+            before it, ``ok N<n-1> P.. B..``, with ADVANCED_OK); ``"lost_ok"``: the move
+            runs but its ``ok`` never comes; ``"dropped_move"``: ``ok`` but the move is
+            never planned; ``"restart"``: the board reboots (banner, lost position) instead
+            of taking the line; ``"garbage"``: a line of seeded noise bytes before the
+            ``ok``; ``"silent"``: the board sends nothing from then on.
+        """
+        if fault not in MARLIN_FAULTS:
+            raise ValueError(f"unknown fault {fault!r}: one of {', '.join(MARLIN_FAULTS)}")
+        self._faults.arm(fault)
+
+    def _send(self, data: bytes) -> None:
+        if not self._silent:
+            super()._send(data)
+
+    def _reboot(self) -> None:
+        """A restart while a host is connected (a brown-out, a watchdog): boot again."""
+        self._boot(force=True)
+
+    def _make_board(self) -> Board:
+        return _MarlinBoard(self, self.keepalive_s)
