@@ -50,11 +50,6 @@ def _transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
-def rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def three_point(marker_cam: np.ndarray, tool_robot_0: np.ndarray,
                 t_marker_tool: np.ndarray) -> np.ndarray:
     """Paper 001's 3-point calibration (eqs 1-7).
@@ -151,12 +146,10 @@ class CartesianFit:
 
 def marker_in_robot(tool_robot: np.ndarray, yaw: np.ndarray, t_marker_tool: np.ndarray
                     ) -> np.ndarray:
-    """Marker centres (N, 3) in the robot frame from tool positions (N, 3) and yaws (N,)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    offset = np.column_stack([c * t_marker_tool[0] - s * t_marker_tool[1],
-                              s * t_marker_tool[0] + c * t_marker_tool[1],
-                              np.full(len(yaw), t_marker_tool[2])])
-    return tool_robot + offset
+    """Marker centres (N, 3) in the robot frame from tool positions (N, 3), yaws (N,) about
+    the robot's z (rad) and the marker's offset (3,) in the tool frame (m)."""
+    yaw = np.asarray(yaw, float).reshape(-1, 1)
+    return tool_robot + Rotation.from_euler("z", yaw).apply(t_marker_tool)
 
 
 def fit_least_squares(marker_cam: np.ndarray, tool_robot: np.ndarray, yaw: np.ndarray,

@@ -20,6 +20,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 MIN_ROTATION_RAD = math.radians(2.0)     # eq 9 amplifies marker noise by 1 / (2 sin(dq / 2))
 MIN_CHORD_M = 0.005                      # a few times an RGB-D marker's noise at 1 m
@@ -123,10 +124,9 @@ class AxisCalibration:
 
 
 def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation matrix (3, 3) by ``angle`` (rad) about the unit vector ``axis`` (Rodrigues)."""
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+    """Rotation matrix (3, 3) by ``angle`` (rad) about the direction ``axis`` (3,)."""
+    axis = np.asarray(axis, float)
+    return Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix()
 
 
 def _unit_up(direction: np.ndarray, up_hint: np.ndarray | None) -> np.ndarray:
@@ -188,8 +188,11 @@ def two_step(plane_normal: np.ndarray, marker_before: np.ndarray, marker_after: 
                                   f"turned and the marker was tracked")
     R = rotation_about(z, delta_q2)
     # (I - R) t = m1 - R m0 is singular along z: the least-norm solution is one point on
-    # the axis (the one closest to the camera centre); the along-axis part is free.
-    t, *_ = np.linalg.lstsq(np.eye(3) - R, m1 - R @ m0, rcond=None)
+    # the axis (the one closest to the camera centre); the along-axis part is free. Its
+    # singular value there is rounding (1e-18..1e-16, the others are both 2 sin(dq/2)):
+    # rcond drops it always, not only when rounding falls below lstsq's default cutoff
+    # (else the marker noise along z, divided by it, returns as mm across the axis).
+    t, *_ = np.linalg.lstsq(np.eye(3) - R, m1 - R @ m0, rcond=1e-9)
     t = t - (t @ z) * z
     predicted = R @ (m0 - t) + t
     return AxisCalibration(z, t, "two_step", residual_rms=float(np.linalg.norm(predicted - m1)),
@@ -300,6 +303,20 @@ def fit_axis(arcs: list[np.ndarray], track: np.ndarray | None = None,
         Direction as ``direction`` says (``arcs+track``: total least squares over the
         arcs' planes and the track's line); the point from the circle centres.
     """
+    arcs, track = _check_measurements(arcs, track)
+    direction_from = _direction_source(direction, arcs, track, plane_normal)
+    z, point, rms = _fit(arcs, track, plane_normal, direction_from)
+    axis_sigma, point_sigma = _bootstrap(arcs, track, plane_normal, direction_from, z, point,
+                                         bootstrap, np.random.default_rng(rng))
+    return AxisCalibration(z, point, "least_squares", axis_sigma, point_sigma, rms,
+                           details={"direction_from": direction_from, "arcs": len(arcs),
+                                    "points": sum(len(a) for a in arcs)})
+
+
+def _check_measurements(arcs: list[np.ndarray], track: np.ndarray | None
+                        ) -> tuple[list[np.ndarray], np.ndarray | None]:
+    """The arcs and the track as float arrays, refused when too few, too short, or not
+    standing out of their noise (see :func:`fit_axis`)."""
     if not arcs:
         raise DegenerateDataError("no shoulder rotations measured (0 arcs, fewer than the 1 "
                                   "needed): rotate the shoulder at least 3 times by a few "
@@ -328,6 +345,12 @@ def fit_axis(arcs: list[np.ndarray], track: np.ndarray | None = None,
         check_stands_out(track, 0, noise, "vertical track", "the marker's RMS travel "
                          "(are its positions at one height?)", "move the vertical joint "
                          "further")
+    return arcs, track
+
+
+def _direction_source(direction: str, arcs: list[np.ndarray], track: np.ndarray | None,
+                      plane_normal: np.ndarray | None) -> str:
+    """What gives the axis direction (see ``direction`` of :func:`fit_axis`)."""
     total = sum(len(a) for a in arcs)
     if direction != "auto":
         if direction not in ("arcs", "arcs+track", "track", "plane"):
@@ -343,27 +366,30 @@ def fit_axis(arcs: list[np.ndarray], track: np.ndarray | None = None,
         raise DegenerateDataError(f"cannot tell the axis direction from {total} marker "
                                   f"positions (4 needed) without a vertical track or the "
                                   f"plane normal")
-    z, point, rms = _fit(arcs, track, plane_normal, direction_from)
-    axis_sigma = point_sigma = float("nan")
-    if bootstrap:
-        rng = np.random.default_rng(rng)
-        zs, points = [], []
-        for _ in range(bootstrap):
-            resampled = [arc[rng.integers(0, len(arc), len(arc))] for arc in arcs]
-            resampled_track = (None if track is None
-                               else track[rng.integers(0, len(track), len(track))])
-            try:
-                z_b, p_b, _ = _fit(resampled, resampled_track, plane_normal, direction_from)
-            except (np.linalg.LinAlgError, FloatingPointError):
-                continue
-            if np.linalg.matrix_rank(np.concatenate(resampled) - point) < 2:
-                continue
-            zs.append(z_b)
-            points.append(p_b - ((p_b - point) @ z) * z)     # compare across the axis only
-        if len(zs) >= 8:
-            angles = np.degrees(np.arccos(np.clip(np.array(zs) @ z, -1, 1)))
-            axis_sigma = float(np.sqrt(np.mean(angles ** 2)))
-            point_sigma = float(np.sqrt(np.mean(np.sum((np.array(points) - point) ** 2, 1))))
-    return AxisCalibration(z, point, "least_squares", axis_sigma, point_sigma, rms,
-                           details={"direction_from": direction_from, "arcs": len(arcs),
-                                    "points": total})
+    return direction_from
+
+
+def _bootstrap(arcs: list[np.ndarray], track: np.ndarray | None,
+               plane_normal: np.ndarray | None, direction_from: str, z: np.ndarray,
+               point: np.ndarray, count: int, rng: np.random.Generator) -> tuple[float, float]:
+    """RMS angle (deg) of the direction and RMS distance (m) of the point across the axis
+    over ``count`` resamplings of the points; NaN for either when fewer than 8 resamplings
+    give a fit (or ``count`` is 0)."""
+    zs, points = [], []
+    for _ in range(count):
+        resampled = [arc[rng.integers(0, len(arc), len(arc))] for arc in arcs]
+        resampled_track = None if track is None else track[rng.integers(0, len(track),
+                                                                        len(track))]
+        try:
+            z_b, p_b, _ = _fit(resampled, resampled_track, plane_normal, direction_from)
+        except (np.linalg.LinAlgError, FloatingPointError):
+            continue
+        if np.linalg.matrix_rank(np.concatenate(resampled) - point) < 2:
+            continue
+        zs.append(z_b)
+        points.append(p_b - ((p_b - point) @ z) * z)     # compare across the axis only
+    if len(zs) < 8:
+        return float("nan"), float("nan")
+    angles = np.degrees(np.arccos(np.clip(np.array(zs) @ z, -1, 1)))
+    return (float(np.sqrt(np.mean(angles ** 2))),
+            float(np.sqrt(np.mean(np.sum((np.array(points) - point) ** 2, 1)))))

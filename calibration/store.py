@@ -3,6 +3,12 @@ belongs to, and a quality report; versioned JSON, written atomically.
 
 A file of another rig or camera, or of a newer format, is refused with a message
 that says to recalibrate (or upgrade), never silently used.
+
+This module holds, for its one file, the rules that ``drivers/documents.py`` holds for
+the drivers' files (the layers keep ``calibration`` from importing ``drivers``): the
+same limits on the parsed tree (:func:`parse_document`: nesting, integer size, valid
+Unicode; NaN allowed, as it stands for unknown values), then a check of the few
+fields it reads, each refusal one line of :class:`CalibrationFileError`.
 """
 
 from __future__ import annotations
@@ -37,8 +43,8 @@ def _plain(value):
     return value
 
 
-# The same limits as drivers/documents.py, which reads the drivers' files; the layers keep
-# calibration/ from importing it. A calibration file nests 5 levels deep.
+# The limits of drivers/documents.py (see the module's docstring). A calibration file
+# nests 5 levels deep.
 MAX_DEPTH = 64
 MAX_INTEGER_BITS = 64
 _MAX_INTEGER_TEXT = 40          # int() of thousands of digits raises ValueError

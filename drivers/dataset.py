@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.documents import DocumentError, read_document
+from drivers.documents import DocumentError, Fields, read_document
 from drivers.errors import DatasetError, FrameError
 from drivers.files import OwnedFolder
 from drivers.frames import Intrinsics, RGBDFrame
@@ -55,6 +55,9 @@ class CameraInfo:
                 "cx": k.cx, "cy": k.cy, "depth_scale": self.depth_scale}
 
 
+CAMERA_JSON_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
+
+
 def read_camera_json(path: Path) -> CameraInfo:
     """Parse a ``camera.json``; raise :class:`DatasetError` naming what is wrong."""
     try:
@@ -63,31 +66,19 @@ def read_camera_json(path: Path) -> CameraInfo:
         raise DatasetError(f"{path}: camera.json is missing") from None
     except DocumentError as exc:
         raise DatasetError(f"{path}: camera.json: {exc}") from None
-    if not isinstance(doc, dict):
-        raise DatasetError(f"{path}: camera.json must hold a JSON object")
-    missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
-               if k not in doc]
-    if missing:
-        raise DatasetError(f"{path}: camera.json lacks {', '.join(missing)}")
-    try:
-        if any(isinstance(doc[k], bool) or not isinstance(doc[k], (int, float))
-               for k in ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")):
-            raise ValueError("width, height, fx, fy, cx, cy and depth_scale must be numbers")
-        values = {k: float(doc[k]) for k in ("fx", "fy", "cx", "cy", "depth_scale")}
-        width, height = doc["width"], doc["height"]
-        if not (math.isfinite(width) and math.isfinite(height)) or \
-                int(width) != width or int(height) != height:
-            raise ValueError("width and height must be integers")
-        if not (0 < width <= MAX_IMAGE_SIDE and 0 < height <= MAX_IMAGE_SIDE):
-            raise ValueError(f"width and height must be 1..{MAX_IMAGE_SIDE} px, got "
-                             f"{width:g} x {height:g}")
-        scale = values.pop("depth_scale")
-        if not math.isfinite(scale) or scale <= 0:
-            raise ValueError(f"depth_scale must be a positive number, got {scale}")
-        intrinsics = Intrinsics(width=int(width), height=int(height), **values)
-    except (TypeError, ValueError) as exc:
-        raise DatasetError(f"{path}: camera.json: {exc}") from None
-    return CameraInfo(intrinsics, scale)
+    fields = Fields(doc, DatasetError, str(path), "camera.json")
+    fields.require(CAMERA_JSON_KEYS)
+    return CameraInfo(read_intrinsics(fields), fields.positive("depth_scale"))
+
+
+def read_intrinsics(fields: Fields, prefix: str = "") -> Intrinsics:
+    """The intrinsics ``fx fy cx cy`` (px) and ``width height`` (px, integers; ``640.0``
+    is taken for 640) of a document's object ``prefix`` (a dotted path ending in ``.``,
+    or ``""`` for the top level), refused with ``fields``' error."""
+    size = {key: fields.integer(prefix + key, low=1, high=MAX_IMAGE_SIDE, integral_floats=True)
+            for key in ("width", "height")}
+    return Intrinsics(fx=fields.positive(prefix + "fx"), fy=fields.positive(prefix + "fy"),
+                      cx=fields.number(prefix + "cx"), cy=fields.number(prefix + "cy"), **size)
 
 
 def display_name(name: str) -> str:

@@ -22,8 +22,6 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
 from drivers.cameras.base import (
     CameraBase,
     CameraError,
@@ -39,10 +37,9 @@ from drivers.cameras.base import (
 from drivers.cameras.openni2 import OpenNICamera, SoftwareRegistration, rgbd_from_openni
 from drivers.cameras.orbbec import OrbbecCamera, rgbd_from_orbbec
 from drivers.cameras.realsense import RealSenseCamera, rgbd_from_realsense
-from drivers.dataset import DatasetCamera
-from drivers.documents import DocumentError, read_document
-from drivers.errors import DriverError
-from drivers.frames import Camera, Intrinsics, RGBDFrame
+from drivers.dataset import DatasetCamera, read_intrinsics
+from drivers.documents import DocumentError, Fields, read_document
+from drivers.frames import Camera, RGBDFrame
 
 __all__ = [
     "CAMERA_OPENERS", "CameraBase", "CameraError", "CameraTimeout", "DatasetReplayCamera",
@@ -107,26 +104,12 @@ def read_registration_file(path: str | os.PathLike) -> dict:
         raise CameraError(f"{path}: no such calibration file") from None
     except DocumentError as exc:
         raise CameraError(f"{path}: not a JSON calibration file ({exc})") from None
-    if not isinstance(doc, dict):
-        raise CameraError(f"{path}: a calibration file holds a JSON object")
-    unknown = set(doc) - {"color", "depth", "T_color_depth"}
-    if unknown:
-        raise CameraError(f"{path}: unknown keys {', '.join(sorted(unknown))} (known: color, "
-                          "depth, T_color_depth)")
-    options: dict = {}
-    try:
-        for key, option in (("color", "color_intrinsics"), ("depth", "depth_intrinsics")):
-            if key in doc:
-                k = doc[key]
-                options[option] = Intrinsics(float(k["fx"]), float(k["fy"]), float(k["cx"]),
-                                             float(k["cy"]), int(k["width"]), int(k["height"]))
-        if "T_color_depth" in doc:
-            T = np.asarray(doc["T_color_depth"], dtype=float)
-            if T.shape != (4, 4):
-                raise ValueError(f"T_color_depth must be 4x4, got shape {T.shape}")
-            options["T_color_depth"] = T
-    except (KeyError, TypeError, ValueError, DriverError) as exc:
-        raise CameraError(f"{path}: {exc!s}") from None
+    fields = Fields(doc, CameraError, str(path), "a calibration file")
+    fields.only(("color", "depth", "T_color_depth"))
+    options: dict = {f"{key}_intrinsics": read_intrinsics(fields, f"{key}.")
+                     for key in ("color", "depth") if fields.has(key)}
+    if fields.has("T_color_depth"):
+        options["T_color_depth"] = fields.matrix("T_color_depth", 4, 4)
     return options
 
 

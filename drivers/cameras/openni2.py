@@ -269,7 +269,7 @@ class OpenNICamera(CameraBase):
     """
 
     def __init__(self, openni_lib: str | os.PathLike | None = None, uri: str | None = None,
-                 width: int = 640, height: int = 480, fps: int = 30,
+                 *, width: int = 640, height: int = 480, fps: int = 30,
                  registration: str = "auto", color_intrinsics: Intrinsics | None = None,
                  depth_intrinsics: Intrinsics | None = None,
                  T_color_depth: np.ndarray | None = None,
@@ -507,7 +507,8 @@ class OpenNICamera(CameraBase):
 
         Each started stream is first seen to deliver a frame (its driver thread runs),
         then all are stopped, and their threads get ``STOP_GRACE_S`` to leave before the
-        streams are destroyed (see the module docstring).
+        streams are destroyed (see the module docstring). The order is what keeps a
+        driver that does not join its threads from freeing a stream a thread still uses.
         """
         _open_cameras.discard(self)
         streams, self._streams = self._streams, []
@@ -517,31 +518,35 @@ class OpenNICamera(CameraBase):
         started = [s for s in streams if id(s) in self._started]
         self._started = set()
         if not self._is_recording:
-            for stream in started:
-                if id(stream) not in self._delivered:
-                    try:
-                        self._openni2.wait_for_any_stream([stream], FIRST_FRAME_WAIT_S)
-                    except self._error:
-                        pass
+            self._await_first_frames(started)
         if device is not None and streams:
-            try:        # OpenNI2 keeps a synced pair's state past close, spoiling a reopen
-                device.set_depth_color_sync_enabled(False)
-            except self._error:
-                pass
+            # OpenNI2 keeps a synced pair's state past close, spoiling a reopen.
+            self._quietly(device.set_depth_color_sync_enabled, False)
+        self._stop(started)
+        for stream in streams:
+            self._quietly(stream.close)
+        if device is not None:
+            self._quietly(device.close)
+
+    def _await_first_frames(self, started: list) -> None:
+        """Wait (at most ``FIRST_FRAME_WAIT_S`` each) for a first frame of each started
+        stream that has not delivered one: then its driver thread runs and sees the stop."""
         for stream in started:
-            try:
-                stream.stop()
-            except self._error:
-                pass
+            if id(stream) not in self._delivered:
+                self._quietly(self._openni2.wait_for_any_stream, [stream], FIRST_FRAME_WAIT_S)
+
+    def _stop(self, started: list) -> None:
+        """Stop the started streams, then give their driver threads ``STOP_GRACE_S`` to
+        leave before anything is destroyed."""
+        for stream in started:
+            self._quietly(stream.stop)
         if started:
             time.sleep(STOP_GRACE_S)
-        for stream in streams:
-            try:
-                stream.close()
-            except self._error:
-                pass
-        if device is not None:
-            try:
-                device.close()
-            except self._error:
-                pass
+
+    def _quietly(self, call, *args) -> None:
+        """``call(*args)``, ignoring OpenNI2's errors: closing goes on whatever one step
+        reports, since every later step frees something of its own."""
+        try:
+            call(*args)
+        except self._error:
+            pass

@@ -9,7 +9,6 @@ impossible.
 from __future__ import annotations
 
 import math
-import reprlib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -17,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.documents import DocumentError, read_document
+from drivers.documents import DocumentError, Fields, read_document, shown
 from drivers.errors import DriverError
 
 # The rig files ship inside this package (importlib.resources finds them in a wheel too).
@@ -207,7 +206,7 @@ def load_rig(name_or_path: str | Path) -> RigSpec:
 
 def parse_rig(raw: object, source: str = "rig") -> RigSpec:
     """Validate a rig description already parsed from YAML (see :func:`load_rig`)."""
-    r = _Reader(raw, source)
+    r = Fields(raw, RigError, source, "a rig file", "a YAML mapping")
     kind = r.choice("kind", KINDS)
     links = {name: r.positive(f"links_mm.{name}") / 1000.0 for name in LINKS[kind]}
     joints = tuple(_joint(r, name) for name in JOINTS[kind])
@@ -215,43 +214,9 @@ def parse_rig(raw: object, source: str = "rig") -> RigSpec:
               "m": r.number("initial_position_spread.mm", low=0.0) / 1000.0}
     tool_limits = tuple(math.radians(v) for v in r.interval("tool.limits_deg"))
     if tool_limits[0] < -1e-9 or tool_limits[1] > math.pi + 1e-9:
-        raise RigError(f"{source}: tool.limits_deg: the tool servo turns within 0..180 deg")
-    dictionary = r.text("marker.dictionary")
-    if not dictionary.startswith("DICT_") or not hasattr(cv2.aruco, dictionary):
-        raise RigError(f"{source}: marker.dictionary: unknown ArUco dictionary "
-                       f"{_shown(dictionary)}")
-    marker_count = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)) \
-        .bytesList.shape[0]
-    marker_id = r.integer("marker.id", low=0)
-    if marker_id + TARGET_MARKERS_MAX >= marker_count:
-        raise RigError(f"{source}: marker.id: {dictionary} has ids 0..{marker_count - 1}, and "
-                       f"the {TARGET_MARKERS_MAX} after the arm's are used on the table: use an "
-                       f"id below {marker_count - TARGET_MARKERS_MAX}")
-    marker = MarkerSpec(id=marker_id, dictionary=dictionary,
-                        size=r.positive("marker.size_mm") / 1000.0,
-                        height_above_tool_tip=r.number("marker.height_above_tool_tip_mm") / 1000.0)
-    resolution = r.get("camera.resolution")
-    if (not isinstance(resolution, list) or len(resolution) != 2
-            or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0
-                       for v in resolution)):
-        raise RigError(f"{source}: camera.resolution: must be [width, height] in pixels, "
-                       f"got {_shown(resolution)}")
-    camera_range = tuple(v / 1000.0 for v in r.interval("camera.range_mm", low=0.0))
-    position = r.get("camera.position_mm")
-    if (not isinstance(position, list) or len(position) != 3
-            or not all(_is_number(v) for v in position)):
-        raise RigError(f"{source}: camera.position_mm: must be [x, y, z] in mm, got "
-                       f"{_shown(position)}")
-    model = r.get("camera.model", "RGB-D camera")
-    if not isinstance(model, str | int | float) or isinstance(model, bool):
-        raise RigError(f"{source}: camera.model: must be a name, got {_shown(model)}")
-    camera = CameraSpec(
-        model=str(model), width=resolution[0],
-        height=resolution[1],
-        horizontal_fov=math.radians(r.number("camera.horizontal_fov_deg", low=1.0, high=179.0)),
-        range=camera_range, position=tuple(v / 1000.0 for v in position),
-        pan=math.radians(r.number("camera.pan_deg")),
-        tilt=math.radians(r.number("camera.tilt_deg", low=-89.0, high=89.0)))
+        r.fail("tool.limits_deg", "the tool servo turns within 0..180 deg")
+    marker, camera = _marker(r), _camera(r)
+    scara = kind == "scara"
     rig = RigSpec(
         name=r.text("name"), kind=kind, links=links, joints=joints, initial_spread=spread,
         tool_limits=tool_limits,
@@ -261,34 +226,21 @@ def parse_rig(raw: object, source: str = "rig") -> RigSpec:
         marker=marker, camera=camera,
         workspace_radius=tuple(v / 1000.0 for v in r.interval("workspace.radius_mm", low=0.0)),
         workspace_angle=tuple(math.radians(v) for v in r.interval("workspace.angle_deg")),
-        column_height=r.positive("column_height_mm") / 1000.0 if kind == "scara" else 0.0,
-        tool_length=r.positive("tool_length_mm") / 1000.0 if kind == "scara" else 0.0)
-    _check_workspace(rig, source)
-    _check_marker_visible(rig, source)
+        column_height=r.positive("column_height_mm") / 1000.0 if scara else 0.0,
+        tool_length=r.positive("tool_length_mm") / 1000.0 if scara else 0.0)
+    _check_workspace(rig, r)
+    _check_marker_visible(rig, r)
     return rig
 
 
-def _check_workspace(rig: RigSpec, source: str) -> None:
-    """The workspace must lie within the arm's reach and one turn of the base."""
-    L = rig.links
-    reach = (L["a1"] + L["a2"] if rig.kind == "scara"
-             else L["rear_arm"] + L["forearm"] + L["tool_reach"])
-    if rig.workspace_radius[1] > reach:
-        raise RigError(f"{source}: workspace.radius_mm: {rig.workspace_radius[1] * 1000:g} mm "
-                       f"is beyond the arm's reach of {reach * 1000:g} mm")
-    if rig.workspace_angle[0] < -math.pi or rig.workspace_angle[1] > math.pi:
-        raise RigError(f"{source}: workspace.angle_deg: must lie within -180..180 deg")
-
-
-def _joint(r: _Reader, name: str) -> JointSpec:
+def _joint(r: Fields, name: str) -> JointSpec:
     key = f"joints.{name}"
     unit = r.choice(f"{key}.unit", (JOINT_UNITS[name],))
     scale = math.radians(1.0) if unit == "deg" else 1e-3
     limits = tuple(v * scale for v in r.interval(f"{key}.limits"))
     start = r.number(f"{key}.start") * scale
     if not limits[0] <= start <= limits[1]:
-        raise RigError(f"{r.source}: {key}.start: {start / scale:g} {unit} lies outside the "
-                       f"joint's limits")
+        r.fail(f"{key}.start", f"{start / scale:g} {unit} lies outside the joint's limits")
     holding_key = "holding_torque_nm" if unit == "deg" else "holding_force_n"
     return JointSpec(
         name=name, unit="rad" if unit == "deg" else "m", limits=limits, start=start,
@@ -299,102 +251,62 @@ def _joint(r: _Reader, name: str) -> JointSpec:
         holding=r.positive(f"{key}.{holding_key}"))
 
 
-def _check_marker_visible(rig: RigSpec, source: str) -> None:
+def _marker(r: Fields) -> MarkerSpec:
+    dictionary = r.text("marker.dictionary")
+    if not dictionary.startswith("DICT_") or not hasattr(cv2.aruco, dictionary):
+        r.fail("marker.dictionary", f"unknown ArUco dictionary {shown(dictionary)}")
+    marker_count = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)) \
+        .bytesList.shape[0]
+    marker_id = r.integer("marker.id", low=0)
+    if marker_id + TARGET_MARKERS_MAX >= marker_count:
+        r.fail("marker.id", f"{dictionary} has ids 0..{marker_count - 1}, and the "
+                            f"{TARGET_MARKERS_MAX} after the arm's are used on the table: use "
+                            f"an id below {marker_count - TARGET_MARKERS_MAX}")
+    return MarkerSpec(id=marker_id, dictionary=dictionary,
+                      size=r.positive("marker.size_mm") / 1000.0,
+                      height_above_tool_tip=r.number("marker.height_above_tool_tip_mm") / 1000.0)
+
+
+def _camera(r: Fields) -> CameraSpec:
+    width, height = r.numbers("camera.resolution", 2, "[width, height] in pixels",
+                              positive_integers=True)
+    camera_range = tuple(v / 1000.0 for v in r.interval("camera.range_mm", low=0.0))
+    position = r.numbers("camera.position_mm", 3, "[x, y, z] in mm")
+    model = r.get("camera.model", "RGB-D camera")
+    if not isinstance(model, str | int | float) or isinstance(model, bool):
+        r.fail("camera.model", f"must be a name, got {shown(model)}")
+    return CameraSpec(
+        model=str(model), width=width, height=height,
+        horizontal_fov=math.radians(r.number("camera.horizontal_fov_deg", low=1.0, high=179.0)),
+        range=camera_range, position=tuple(v / 1000.0 for v in position),
+        pan=math.radians(r.number("camera.pan_deg")),
+        tilt=math.radians(r.number("camera.tilt_deg", low=-89.0, high=89.0)))
+
+
+def _check_workspace(rig: RigSpec, r: Fields) -> None:
+    """The workspace must lie within the arm's reach and one turn of the base."""
+    L = rig.links
+    reach = (L["a1"] + L["a2"] if rig.kind == "scara"
+             else L["rear_arm"] + L["forearm"] + L["tool_reach"])
+    if rig.workspace_radius[1] > reach:
+        r.fail("workspace.radius_mm", f"{rig.workspace_radius[1] * 1000:g} mm is beyond the "
+                                      f"arm's reach of {reach * 1000:g} mm")
+    if rig.workspace_angle[0] < -math.pi or rig.workspace_angle[1] > math.pi:
+        r.fail("workspace.angle_deg", "must lie within -180..180 deg")
+
+
+def _check_marker_visible(rig: RigSpec, r: Fields) -> None:
     """The end-effector marker must lie in the camera's view and depth range at the start pose."""
     cam = rig.camera
     T_cam_robot = np.linalg.inv(cam.T_robot_cam())
     marker = T_cam_robot[:3, :3] @ rig.marker_position(rig.start) + T_cam_robot[:3, 3]
+    key = "camera.position_mm/pan_deg/tilt_deg"
     if not cam.range[0] <= marker[2] <= cam.range[1]:
-        raise RigError(f"{source}: camera.position_mm/pan_deg/tilt_deg: the marker at the "
-                       f"start pose is "
-                       f"{marker[2]:.2f} m deep, outside the camera range "
-                       f"{cam.range[0]:g}-{cam.range[1]:g} m")
+        r.fail(key, f"the marker at the start pose is {marker[2]:.2f} m deep, outside the "
+                    f"camera range {cam.range[0]:g}-{cam.range[1]:g} m")
     f = cam.focal_px
     u = f * marker[0] / marker[2] + (cam.width - 1) / 2.0
     v = f * marker[1] / marker[2] + (cam.height - 1) / 2.0
     if not (0 <= u < cam.width and 0 <= v < cam.height):
-        raise RigError(f"{source}: camera.position_mm/pan_deg/tilt_deg: the marker at the "
-                       f"start pose is "
-                       f"outside the image (pixel {u:.0f}, {v:.0f})")
-
-
-_SHOWN = reprlib.Repr()
-_SHOWN.maxstring = _SHOWN.maxother = 40
-_SHOWN.maxlevel, _SHOWN.maxlist, _SHOWN.maxdict = 2, 4, 4
-
-
-def _shown(value: object) -> str:
-    """A short ``repr`` for messages: YAML aliases can make a value of a small file huge."""
-    text = _SHOWN.repr(value)
-    return text if len(text) <= 80 else text[:77] + "..."
-
-
-def _is_number(value: object) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-
-
-class _Reader:
-    """Looks up dotted keys in a parsed YAML mapping, raising RigError that names the field."""
-
-    _MISSING = object()
-
-    def __init__(self, raw: object, source: str):
-        if not isinstance(raw, dict):
-            raise RigError(f"{source}: a rig file must be a YAML mapping")
-        self.raw, self.source = raw, source
-
-    def get(self, key: str, default: object = _MISSING) -> object:
-        node: object = self.raw
-        for part in key.split("."):
-            if not isinstance(node, dict) or part not in node:
-                if default is not self._MISSING:
-                    return default
-                raise RigError(f"{self.source}: {key}: missing")
-            node = node[part]
-        return node
-
-    def number(self, key: str, low: float | None = None, high: float | None = None) -> float:
-        value = self.get(key)
-        if not _is_number(value):
-            raise RigError(f"{self.source}: {key}: must be a number, got {_shown(value)}")
-        if low is not None and value < low:
-            raise RigError(f"{self.source}: {key}: must be at least {low:g}, got {_shown(value)}")
-        if high is not None and value > high:
-            raise RigError(f"{self.source}: {key}: must be at most {high:g}, got {_shown(value)}")
-        return float(value)
-
-    def positive(self, key: str) -> float:
-        value = self.number(key)
-        if value <= 0:
-            raise RigError(f"{self.source}: {key}: must be positive, got {value:g}")
-        return value
-
-    def integer(self, key: str, low: int) -> int:
-        value = self.get(key)
-        if not isinstance(value, int) or isinstance(value, bool) or value < low:
-            raise RigError(f"{self.source}: {key}: must be an integer >= {low}, got "
-                           f"{_shown(value)}")
-        return value
-
-    def text(self, key: str) -> str:
-        value = self.get(key)
-        if not isinstance(value, str) or not value:
-            raise RigError(f"{self.source}: {key}: must be a non-empty string, got {_shown(value)}")
-        return value
-
-    def choice(self, key: str, options: tuple[str, ...]) -> str:
-        value = self.get(key)
-        if value not in options:
-            raise RigError(f"{self.source}: {key}: must be one of {', '.join(options)}, "
-                           f"got {_shown(value)}")
-        return value
-
-    def interval(self, key: str, low: float | None = None) -> tuple[float, float]:
-        value = self.get(key)
-        if (not isinstance(value, list) or len(value) != 2
-                or not all(_is_number(v) for v in value) or value[0] >= value[1]):
-            raise RigError(f"{self.source}: {key}: must be [low, high] with low < high, "
-                           f"got {_shown(value)}")
-        if low is not None and value[0] < low:
-            raise RigError(f"{self.source}: {key}: must not go below {low:g}, got {_shown(value)}")
-        return float(value[0]), float(value[1])
+        r.fail(key, f"the marker at the start pose is outside the image (pixel {u:.0f}, "
+                    f"{v:.0f})")

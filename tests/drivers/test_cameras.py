@@ -291,7 +291,7 @@ def test_registration_files(tmp_path):
     with pytest.raises(CameraError, match="unknown keys extrinsics"):
         read_registration_file(path)
     path.write_text(json.dumps({"depth": {"fx": 1.0}}))
-    with pytest.raises(CameraError, match="astra.json"):
+    with pytest.raises(CameraError, match="astra.json: depth.width: missing"):
         read_registration_file(path)
     with pytest.raises(CameraError, match="no such calibration file"):
         read_registration_file(tmp_path / "missing.json")

@@ -50,18 +50,46 @@ def write_camera(root, doc):
     ({k: v for k, v in CAMERA.items() if k != "fx"}, "lacks fx"),
     ({**CAMERA, "fx": "wide"}, "camera.json"),
     ({**CAMERA, "depth_scale": 0}, "depth_scale"),
-    ({**CAMERA, "width": 64.5}, "integers"),
-    ({**CAMERA, "fy": -1}, "positive"),
+    ({**CAMERA, "width": 64.5}, "width: must be an integer in 1..65535, got 64.5"),
+    ({**CAMERA, "fy": -1}, "fy: must be positive"),
     ({**CAMERA, "width": 1e999}, "inf .not finite. at width"),
     ({**CAMERA, "fx": float("nan")}, "nan .not finite. at fx"),
     ({**CAMERA, "width": 10 ** 30}, "64 bits"),
-    ({**CAMERA, "width": 10 ** 6}, "1..65535 px"),
-    ({**CAMERA, "depth_scale": True}, "numbers"),
+    ({**CAMERA, "width": 10 ** 6}, "width: must be an integer in 1..65535"),
+    ({**CAMERA, "depth_scale": True}, "depth_scale: must be a number, got True"),
 ])
 def test_malformed_camera_json(tmp_path, doc, message):
     write_camera(tmp_path, doc)
     with pytest.raises(DatasetError, match=message):
         read_camera_json(tmp_path / "camera.json")
+
+
+def test_camera_json_takes_a_whole_number_written_as_a_float(tmp_path):
+    write_camera(tmp_path, {**CAMERA, "width": 64.0})
+    assert read_camera_json(tmp_path / "camera.json").intrinsics == K
+
+
+def test_fields_name_the_dotted_path_and_raise_the_readers_error():
+    from drivers.documents import Fields
+
+    class Refused(ValueError):
+        pass
+
+    fields = Fields({"camera": {"range_mm": [2, 1], "fps": 30.0, "T": [[1, 0], [0]]}},
+                    Refused, "rig.yaml", "a rig file")
+    with pytest.raises(Refused, match=r"^rig.yaml: camera.range_mm: must be \[low, high\] "
+                                      r"with low < high, got \[2, 1\]$"):
+        fields.interval("camera.range_mm")
+    with pytest.raises(Refused, match=r"^rig.yaml: camera.depth: missing$"):
+        fields.number("camera.depth")
+    assert fields.integer("camera.fps", low=1, integral_floats=True) == 30
+    with pytest.raises(Refused, match=r"camera.fps: must be an integer >= 1, got 30.0$"):
+        fields.integer("camera.fps", low=1)
+    with pytest.raises(Refused, match=r"camera.T: must be a 2x2 matrix"):
+        fields.matrix("camera.T", 2, 2)
+    assert fields.has("camera.fps") and not fields.has("camera.fps.x")
+    with pytest.raises(Refused, match=r"^rig.yaml: a rig file must be a YAML mapping$"):
+        Fields([], Refused, "rig.yaml", "a rig file", "a YAML mapping")
 
 
 def test_missing_camera_json_and_folder(tmp_path):
