@@ -857,7 +857,11 @@ def test_openni_dummy_device_streams_through_software_registration(dummy_openni_
     results = run_openni_scenario("stream", dummy_openni_redist, tmp_path)
     assert results["camera"] == ["Table Tennis (Dummy)", "software", 1000.0]
     assert results["ids"] == ["000000", "000001", "000002"]
-    assert np.allclose(np.diff(results["timestamps"]), 0.033)
+    # Seconds from the device's microseconds, one Dummy frame every 33 ms. A reader slowed
+    # by a loaded machine misses a frame now and then (OpenNI2 keeps only the newest), so
+    # the steps are whole multiples of 33 ms, not always one.
+    steps = np.diff(results["timestamps"]) / 0.033
+    assert np.all(steps > 0.5) and np.allclose(steps, np.rint(steps), atol=0.05)
     assert results["shapes"] == [[[240, 320, 3], "|u1", "<f4"]] * 3
     assert results["millimetres"] and results["readings"] > 0
     assert results["left_columns"] == 0
