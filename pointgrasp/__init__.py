@@ -9,18 +9,29 @@ The perception API::
     scene = pointgrasp.perceive(camera.load(camera.ids[0]))
     for obj in scene.objects:
         print(obj.box.center, obj.grasp.width)
+
+The names below are imported on first use (PEP 562), so that importing a part of the
+package (the ``pointgrasp`` command, say) does not import perception, OpenCV and
+filterpy.
 """
 
-from pointgrasp.errors import NoDepthError, NoPlaneError, PerceptionError, PointgraspError
-from pointgrasp.markers.detection import MarkerDetector, MarkerFrame, MarkerMeasurement, MarkerNoise
-from pointgrasp.markers.tracker import MarkerTracker, TrackUpdate
-from pointgrasp.perception.grasp import Box, Grasp, GraspParams
-from pointgrasp.perception.objects import ObjectParams
-from pointgrasp.perception.patches import PatchParams
-from pointgrasp.perception.plane import Plane, segment_plane
-from pointgrasp.perception.scene import DetectedObject, PerceptionParams, Scene, perceive
+import importlib
 
 __version__ = "0.1.0"
+
+# Each public name and the module that defines it.
+_HOMES = {
+    "pointgrasp.errors": ("NoDepthError", "NoPlaneError", "PerceptionError", "PointgraspError"),
+    "pointgrasp.markers.detection": ("MarkerDetector", "MarkerFrame", "MarkerMeasurement",
+                                     "MarkerNoise"),
+    "pointgrasp.markers.tracker": ("MarkerTracker", "TrackUpdate"),
+    "pointgrasp.perception.grasp": ("Box", "Grasp", "GraspParams"),
+    "pointgrasp.perception.objects": ("ObjectParams",),
+    "pointgrasp.perception.patches": ("PatchParams",),
+    "pointgrasp.perception.plane": ("Plane", "segment_plane"),
+    "pointgrasp.perception.scene": ("DetectedObject", "PerceptionParams", "Scene", "perceive"),
+}
+_HOME = {name: module for module, names in _HOMES.items() for name in names}
 
 __all__ = [
     "Box", "DetectedObject", "Grasp", "GraspParams", "MarkerDetector", "MarkerFrame",
@@ -28,3 +39,16 @@ __all__ = [
     "ObjectParams", "PatchParams", "PerceptionError", "PerceptionParams", "Plane",
     "PointgraspError", "Scene", "TrackUpdate", "perceive", "segment_plane",
 ]
+
+
+def __getattr__(name: str):
+    """Import the module of the public ``name`` and keep the name here (PEP 562)."""
+    if name not in _HOME:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(_HOME[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -55,6 +55,44 @@ def test_help_and_usage_errors():
     assert_one_line_error(run("perceive", "x", "--z-min", "inf"))
 
 
+@pytest.mark.parametrize("argv", [["--help"], ["run", "--help"], ["jog", "--help"]])
+def test_help_imports_neither_open3d_nor_mujoco(argv):
+    """Help is fast: the heavy libraries are imported only when a command runs."""
+    script = ("import sys\n"
+              "from pointgrasp.cli import main\n"
+              "try:\n"
+              f"    main({argv!r})\n"
+              "except SystemExit as exc:\n"
+              "    assert exc.code == 0, exc.code\n"
+              "print(sorted(m for m in sys.modules if m.split('.')[0] in\n"
+              "             ('open3d', 'mujoco', 'cv2', 'filterpy', 'scipy')))\n")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines()[-1] == "[]"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["synth", "x", "--frames", "many"], "argument --frames: invalid _positive_int value: 'many'"),
+    (["synth", "x", "--frames", "0"], "argument --frames: must be at least 1, got 0"),
+    (["perceive", "x", "--seed", "-1"], "argument --seed: must not be negative, got -1"),
+    (["marker", "x", "--size", "inf"], "argument --size: must be a positive number, got inf"),
+    (["jog", "--rig", "vicra", "--port", "p", "--joint", "z", "--by", "nan"],
+     "argument --by: must be a finite number, got nan"),
+    (["jog", "--rig", "vicra", "--port", "p", "--joint", "z", "--by", "1", "--speed", "x"],
+     "argument --speed: not a number: 'x'"),
+    (["jog", "--rig", "vicra", "--port", "p", "--joint", "z", "--by", "1", "--baudrate",
+      "fast"], "argument --baudrate: not a whole number: 'fast'"),
+    (["jog", "--rig", "vicra", "--port", "p", "--joint", "z", "--by", "1", "--timeout", "0"],
+     "argument --timeout: must be positive, got 0"),
+])
+def test_a_bad_number_is_named_in_one_line(argv, message, capsys):
+    from pointgrasp.cli import main
+
+    assert main(argv) == 2
+    assert capsys.readouterr().err == f"pointgrasp: error: {message}\n"
+
+
 def test_unwritable_overlay_folder_fails_before_any_work(synthetic_dataset, tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("")

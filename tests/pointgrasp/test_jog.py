@@ -1,8 +1,8 @@
 """``pointgrasp jog`` against the fake firmwares on a pseudo-terminal.
 
 The parser is built here as the CLI builds it (``add_subparsers`` and
-:func:`add_jog_parser`), and the handler runs the real drivers against the
-simulated rigs (profile "ideal").
+:func:`pointgrasp.cli.jog.add_parser`), and the handler runs the real drivers against
+the simulated rigs (profile "ideal").
 """
 
 from __future__ import annotations
@@ -19,13 +19,13 @@ from drivers.robots.base import JointLimitError
 from drivers.robots.serial_link import RobotLinkError
 from drivers.sim import SimRig, load_rig
 from drivers.sim.firmware import FakeMarlin, FakeOpenDobot
-from pointgrasp.cli import UsageError
-from pointgrasp.tasks.jog import add_jog_parser, cmd_jog
+from pointgrasp.cli import jog
+from pointgrasp.errors import UsageError
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="pointgrasp")
-    add_jog_parser(parser.add_subparsers(dest="command", required=True))
+    jog.add_parser(parser.add_subparsers(dest="command", required=True))
     return parser.parse_args(["jog", *argv])
 
 
@@ -118,8 +118,8 @@ def test_jog_rejects_bad_arguments(argv):
     assert caught.value.code == 2
 
 
-def test_cmd_jog_is_the_handler():
-    assert parse(["--rig", "vicra", "--port", "p", "--joint", "z", "--by", "1"]).handler is cmd_jog
+def test_the_handler_is_the_jog_command():
+    assert parse(["--rig", "vicra", "--port", "p", "--joint", "z", "--by", "1"]).handler is jog.run
 
 
 def test_the_cli_runs_jog_and_turns_bad_input_into_one_line(capsys):

@@ -1,0 +1,88 @@
+"""``pointgrasp calibrate``: hand-eye calibration of a rig, kept while it still holds."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from pointgrasp.cli.options import EXIT_OK, add_json, add_profile, add_rig_options, add_seed
+from pointgrasp.errors import UsageError
+
+
+def add_parser(commands) -> argparse.ArgumentParser:
+    """Add ``calibrate`` to ``commands`` (from ``add_subparsers()``); its handler is
+    :func:`run`."""
+    parser = commands.add_parser(
+        "calibrate", help="hand-eye calibration of a SCARA rig (the shoulder axis)",
+        description="Move the arm, measure the marker and the supporting plane, fit the "
+                    "shoulder axis in the camera frame and write a calibration file. An "
+                    "existing file is kept while the supporting plane has not moved in the "
+                    "camera's view; when it has (the camera was moved), it recalibrates.")
+    add_rig_options(parser, "sim, sim:dobot, sim:FILE.yaml (simulated; default sim), or "
+                            "vicra, dobot, FILE.yaml (hardware: with --port and --camera)")
+    parser.add_argument("--method", choices=("least_squares", "two_step", "three_point"),
+                        default="least_squares",
+                        help="SCARA: least_squares or two_step; Dobot: least_squares or "
+                             "three_point (default least_squares)")
+    parser.add_argument("--out", default="out/calibration.json", metavar="FILE")
+    parser.add_argument("--force", action="store_true", help="recalibrate even if valid")
+    add_seed(parser, "simulated rig seed")
+    add_profile(parser)
+    add_json(parser)
+    parser.set_defaults(handler=run, drives_robot=True)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    """Keep ``--out`` while it holds (unless ``--force``), else calibrate and write it."""
+    from calibration.store import write_calibration
+    from pointgrasp.markers.detection import MarkerDetector
+    from pointgrasp.tasks.calibrate import calibrate_rig
+    from pointgrasp.tasks.rigs import open_rig
+    from pointgrasp.tasks.run import json_ready
+
+    with open_rig(args.rig, args.seed, args.profile, port=args.port, camera=args.camera,
+                  baudrate=args.baudrate) as rig:
+        spec = rig.spec
+        methods = (("least_squares", "two_step") if spec.kind == "scara"
+                   else ("least_squares", "three_point"))
+        if args.method not in methods:
+            raise UsageError(f"--method {args.method}: the {spec.name} rig's methods are "
+                             f"{', '.join(methods)}")
+        out = Path(args.out)
+        reason = _why_recalibrate(args, out, rig)
+        if reason is None:
+            return EXIT_OK
+        detector = MarkerDetector(spec.marker.dictionary, spec.marker.size)
+        record, summary = calibrate_rig(rig, detector, args.method, args.seed)
+        write_calibration(out, record)
+    summary = {"calibration": str(out), "status": "calibrated", "reason": reason, **summary}
+    if args.json:
+        print(json.dumps(json_ready(summary)))
+    else:
+        truth = ", ".join(f"{k.removeprefix('simulated_')} {v:.3f}" for k, v in summary.items()
+                          if k.startswith("simulated_"))
+        print(f"{out}: {summary['method']} calibration ({reason})"
+              + (f"; on the simulated rig it is {truth}" if truth else ""))
+    return EXIT_OK
+
+
+def _why_recalibrate(args: argparse.Namespace, out: Path, rig) -> str | None:
+    """Why ``out`` is to be (re)written, or None (said on stdout) when it still holds."""
+    from pointgrasp.tasks.calibrate import check_stored
+
+    if not out.exists():
+        return "no calibration yet"
+    if args.force:
+        return "forced"
+    # Another rig's file, a newer format or a damaged one is not overwritten unasked.
+    stored, reason = check_stored(out, rig)
+    if stored is not None:
+        print(json.dumps({"calibration": str(out), "status": "valid"}) if args.json
+              else f"{out}: still valid (the supporting plane has not moved); "
+                   f"--force recalibrates")
+        return None
+    print(f"pointgrasp: {reason}; recalibrating", file=sys.stderr)
+    return reason

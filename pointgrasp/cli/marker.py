@@ -1,0 +1,80 @@
+"""``pointgrasp marker``: ArUco markers measured with depth fusion in a dataset."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from pointgrasp.cli.options import EXIT_BAD_INPUT, EXIT_OK, add_json, positive_float
+from pointgrasp.cli.output import print_json, print_skipped, progress_bar
+
+
+def add_parser(commands) -> argparse.ArgumentParser:
+    """Add ``marker`` to ``commands`` (from ``add_subparsers()``); its handler is :func:`run`."""
+    parser = commands.add_parser(
+        "marker", help="measure ArUco markers with depth fusion in a dataset",
+        description="ArUco pose (IPPE_SQUARE, two-fold ambiguity resolved by depth), depth "
+                    "around the centre, and their fusion (paper 002, eqs 1-2). Positions "
+                    "in the camera frame, metres.")
+    parser.add_argument("dataset", help="dataset folder")
+    parser.add_argument("--dictionary", default="DICT_4X4_50",
+                        help="OpenCV ArUco dictionary (default DICT_4X4_50)")
+    parser.add_argument("--size", type=positive_float, default=0.04,
+                        help="side of the black square in metres (default 0.04)")
+    parser.add_argument("--id", type=int, default=None, help="only this marker id")
+    parser.add_argument("--refine", choices=("subpix", "none", "contour", "apriltag"),
+                        default="subpix", help="corner refinement (default subpix)")
+    parser.add_argument("--overlay", metavar="DIR", help="write an overlay PNG per frame")
+    add_json(parser, "print one JSON document")
+    parser.set_defaults(handler=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    """Measure every frame; exit 2 when some frame was skipped (the others are reported)."""
+    from drivers.dataset import DatasetCamera
+    from drivers.errors import DriverError
+    from pointgrasp.errors import PointgraspError
+    from pointgrasp.markers.detection import MarkerDetector
+    from pointgrasp.markers.overlay import draw_markers
+    from pointgrasp.perception.overlay import write_image
+
+    detector = MarkerDetector(args.dictionary, args.size, refine=args.refine)
+    camera = DatasetCamera(args.dataset)
+    if args.overlay:
+        Path(args.overlay).mkdir(parents=True, exist_ok=True)
+    frames, failures = [], 0
+    for frame_id in progress_bar(camera.ids, desc="marker"):
+        try:
+            frame = camera.load(frame_id)
+            found = detector.measure(frame)
+        except (DriverError, PointgraspError) as exc:   # one bad frame; the others go on
+            failures += 1
+            print_skipped(frame_id, exc)
+            continue
+        if args.overlay:
+            write_image(Path(args.overlay) / f"{frame_id}.png", draw_markers(frame, found))
+        markers = [m.to_dict() for m in found.markers.values()
+                   if args.id is None or m.id == args.id]
+        rejected = [{"id": i, "reason": r} for i, r in found.rejected
+                    if args.id is None or i == args.id]
+        frames.append({"id": frame_id, "markers": markers, "rejected": rejected})
+        if not args.json:
+            _print_frame(frame_id, markers, rejected)
+    if args.json:
+        print_json({"frames": frames})
+    return EXIT_BAD_INPUT if failures else EXIT_OK
+
+
+def _print_frame(frame_id: str, markers: list[dict], rejected: list[dict]) -> None:
+    """A line per measured marker (camera frame, m) and per rejected one, or "no marker"."""
+    for m in markers:
+        x, y, z = m["position"]
+        depth = "no depth" if m["depth_z"] is None else f"depth {m['depth_z']:.3f}"
+        print(f"frame {frame_id}: marker {m['id']} at ({x:+.4f}, {y:+.4f}, {z:.4f}) m "
+              f"+-{1000 * m['sigma'][2]:.1f} mm in z, {m['status']} (ArUco z "
+              f"{m['position_rgb'][2]:.4f}, {depth})")
+    for r in rejected:
+        print(f"frame {frame_id}: marker {r['id']} rejected: {r['reason']}")
+    if not markers and not rejected:
+        print(f"frame {frame_id}: no marker")

@@ -1,0 +1,49 @@
+"""``pointgrasp synth``: a synthetic tabletop dataset with its ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from pointgrasp.cli.options import EXIT_OK, add_json, add_seed, positive_int
+from pointgrasp.cli.output import progress_bar
+
+
+def add_parser(commands) -> argparse.ArgumentParser:
+    """Add ``synth`` to ``commands`` (from ``add_subparsers()``); its handler is :func:`run`."""
+    parser = commands.add_parser(
+        "synth", help="generate a synthetic tabletop dataset with ground truth",
+        description="Render random tables with boxes and cylinders through an Astra-like "
+                    "depth model; writes the dataset layout plus truth.json.")
+    parser.add_argument("out", help="dataset folder to write")
+    parser.add_argument("--frames", type=positive_int, default=4)
+    parser.add_argument("--objects", type=positive_int, default=4)
+    add_seed(parser)
+    add_json(parser)
+    parser.set_defaults(handler=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    """Write the frames (frame ``i`` seeded by ``[seed, i]``) and truth.json."""
+    import numpy as np
+
+    from drivers.dataset import DatasetWriter
+    from drivers.synthetic import ASTRA_INTRINSICS, random_tabletop, render
+
+    out = Path(args.out)
+    writer = DatasetWriter(out, ASTRA_INTRINSICS, depth_scale=1000.0)
+    truth = {}
+    for index in progress_bar(range(args.frames), desc="synth"):
+        rng = np.random.default_rng([args.seed, index])
+        scene = random_tabletop(rng, n_objects=args.objects)
+        frame_id = f"{index:06d}"
+        writer.write(render(scene, rng=rng, frame_id=frame_id))
+        truth[frame_id] = scene.truth()
+    writer.owner.write_json(out / "truth.json", {"frames": truth})
+    if args.json:
+        print(json.dumps({"dataset": str(out), "frames": args.frames}))
+    else:
+        print(f"wrote {args.frames} frames to {out}")
+    return EXIT_OK
