@@ -1,7 +1,8 @@
 """Synthetic tabletop RGB-D frames with known ground truth.
 
 A small ray caster renders a finite table (with a floor below it) carrying
-boxes and upright cylinders, seen by a pinhole RGB-D camera. The depth model
+boxes and upright cylinders (:class:`~drivers.scene.SceneObject`, the simulator's
+too), seen by a pinhole RGB-D camera. The depth model
 imitates a structured-light sensor such as the Orbbec Astra S: noise that
 grows with distance (Nguyen et al. 2012, sigma_z = 1.2 mm + 1.9 mm (z - 0.4 m)^2),
 disparity quantisation, holes at depth edges, random drop-outs and an
@@ -17,53 +18,16 @@ camera's optical frame (x right, y down, z forward).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 
 from drivers.frames import Intrinsics, RGBDFrame
+from drivers.scene import SceneObject, scatter
 
 ASTRA_INTRINSICS = Intrinsics.from_fov(640, 480, 60.0)
 ASTRA_RANGE_M = (0.35, 2.5)
-
-
-@dataclass(frozen=True)
-class SceneObject:
-    """A box or an upright cylinder standing on the table.
-
-    Parameters
-    ----------
-    kind : {"box", "cylinder"}
-    center_xy : tuple of float
-        Centre of the footprint in the table frame (m).
-    size : tuple of float
-        Box: extents along its own x, y, z (m). Cylinder: (diameter, diameter, height).
-    yaw : float
-        Rotation about the table normal (rad).
-    color : tuple of int
-        Base RGB colour.
-    base_z : float
-        Height of the bottom face above the table (m), for stacked objects.
-    """
-
-    kind: str
-    center_xy: tuple[float, float]
-    size: tuple[float, float, float]
-    yaw: float = 0.0
-    color: tuple[int, int, int] = (200, 60, 40)
-    base_z: float = 0.0
-
-    @property
-    def center_table(self) -> np.ndarray:
-        """Centroid in the table frame (m), shape (3,)."""
-        return np.array([self.center_xy[0], self.center_xy[1], self.base_z + self.size[2] / 2])
-
-    @property
-    def R_table_object(self) -> np.ndarray:
-        """Object axes in the table frame, shape (3, 3)."""
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -132,7 +96,7 @@ class TabletopScene:
         objects = []
         for obj in self.objects:
             objects.append({
-                "kind": obj.kind,
+                "kind": obj.shape,
                 "center": (R @ obj.center_table + t).tolist(),
                 "size": list(obj.size),
                 "rotation": (R @ obj.R_table_object).tolist(),
@@ -188,7 +152,7 @@ def _intersect_box(o, d, obj: SceneObject):
 
 def _intersect_cylinder(o, d, obj: SceneObject):
     radius, height = obj.size[0] / 2, obj.size[2]
-    cx, cy = obj.center_xy
+    cx, cy = obj.xy
     ox, oy, oz = o[:, 0] - cx, o[:, 1] - cy, o[:, 2] - obj.base_z
     dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
     a = dx**2 + dy**2
@@ -244,12 +208,12 @@ def render(scene: TabletopScene, intrinsics: Intrinsics = ASTRA_INTRINSICS,
     label = np.where(on_table, 0, -1)
     normals = np.tile([0.0, 0.0, 1.0], (n_pix, 1))
     for index, obj in enumerate(scene.objects, start=1):
-        if obj.kind == "box":
+        if obj.shape == "box":
             t, n = _intersect_box(o, d, obj)
-        elif obj.kind == "cylinder":
+        elif obj.shape == "cylinder":
             t, n = _intersect_cylinder(o, d, obj)
         else:
-            raise ValueError(f"unknown object kind {obj.kind!r}")
+            raise ValueError(f"unknown object shape {obj.shape!r}")
         closer = t < t_best
         t_best = np.where(closer, t, t_best)
         label = np.where(closer, index, label)
@@ -308,12 +272,22 @@ BOX_COLORS = [(200, 60, 40), (40, 120, 200), (230, 200, 40), (60, 170, 80),
               (150, 70, 160), (240, 130, 30), (30, 160, 160), (200, 200, 200)]
 
 
+def _tabletop_object(rng: np.random.Generator, cylinders: bool) -> SceneObject:
+    """A box or (if ``cylinders``) sometimes a cylinder of random size, not yet placed."""
+    if cylinders and rng.random() < 0.35:
+        diameter = float(rng.uniform(0.05, 0.09))
+        return SceneObject("cylinder", (0.0, 0.0),
+                           (diameter, diameter, float(rng.uniform(0.06, 0.15))))
+    size = (rng.uniform(0.04, 0.12), rng.uniform(0.05, 0.18), rng.uniform(0.03, 0.14))
+    return SceneObject("box", (0.0, 0.0), tuple(float(s) for s in size))
+
+
 def random_tabletop(rng: np.random.Generator, n_objects: int = 4,
                     cylinders: bool = True) -> TabletopScene:
     """A random table scene: camera 0.55-0.8 m above the table, looking down 40-60 degrees.
 
     Objects stand apart (at least 3 cm between footprints) inside the camera's
-    view of the table.
+    view of the table; up to 500 objects are drawn to place ``n_objects``.
     """
     height = rng.uniform(0.55, 0.8)
     tilt = np.radians(rng.uniform(40.0, 60.0))          # depression angle below horizontal
@@ -322,23 +296,12 @@ def random_tabletop(rng: np.random.Generator, n_objects: int = 4,
     eye = np.array([-distance * np.sin(azimuth), -distance * np.cos(azimuth), height])
     target = np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), 0.0])
     T_cam_table = look_at(eye, target)
-    placed: list[SceneObject] = []
-    attempts = 0
-    while len(placed) < n_objects and attempts < 500:
-        attempts += 1
-        if cylinders and rng.random() < 0.35:
-            diameter = rng.uniform(0.05, 0.09)
-            size = (diameter, diameter, rng.uniform(0.06, 0.15))
-            kind = "cylinder"
-        else:
-            size = (rng.uniform(0.04, 0.12), rng.uniform(0.05, 0.18), rng.uniform(0.03, 0.14))
-            kind = "box"
-        center = rng.uniform(-0.17, 0.17, 2)
-        radius = np.hypot(size[0], size[1]) / 2
-        if any(np.linalg.norm(center - np.asarray(p.center_xy)) <
-               radius + np.hypot(p.size[0], p.size[1]) / 2 + 0.03 for p in placed):
-            continue
-        placed.append(SceneObject(kind, (float(center[0]), float(center[1])),
-                                  tuple(float(s) for s in size), float(rng.uniform(0, np.pi)),
-                                  BOX_COLORS[len(placed) % len(BOX_COLORS)]))
-    return TabletopScene(T_cam_table, placed)
+
+    def place(obj: SceneObject, xy: tuple[float, float], index: int) -> SceneObject:
+        return replace(obj, xy=xy, yaw=float(rng.uniform(0, np.pi)),
+                       color=BOX_COLORS[index % len(BOX_COLORS)])
+
+    objects = scatter(rng, n_objects, lambda r: _tabletop_object(r, cylinders),
+                      lambda r: r.uniform(-0.17, 0.17, 2), [], draws=500, spot_tries=1,
+                      place=place)
+    return TabletopScene(T_cam_table, objects)

@@ -12,11 +12,13 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from drivers.rigs.spec import JointSpec, RigError, RigSpec, load_rig, parse_rig  # noqa: E402
-from drivers.sim.arm import SimArm, SimHaltedError, SimRig  # noqa: E402
+from drivers.scene import SceneObject  # noqa: E402
+from drivers.sim.arm import SimArm, SimHaltedError  # noqa: E402
 from drivers.sim.camera import SimCamera  # noqa: E402
 from drivers.sim.profile import ErrorProfile, RigErrors  # noqa: E402
+from drivers.sim.rig import SimRig  # noqa: E402
 from drivers.sim.robot import SimRobot  # noqa: E402
-from drivers.sim.world import SIZE_CLASSES, SceneObject, TargetMarker  # noqa: E402
+from drivers.sim.world import SIZE_CLASSES, TargetMarker  # noqa: E402
 
 __all__ = [
     "SIZE_CLASSES", "ErrorProfile", "JointSpec", "RigError", "RigErrors", "RigSpec",

@@ -9,23 +9,54 @@ noisy.
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import cv2
 import numpy as np
 
 from drivers.frames import Intrinsics, RGBDFrame
+from drivers.rigs.spec import RigSpec
+from drivers.sim.profile import ErrorProfile, RigErrors
 from drivers.synthetic import NOISELESS, DepthNoise, apply_depth_noise
 
-if TYPE_CHECKING:
-    from drivers.sim.arm import SimRig
+
+class CameraSource(Protocol):
+    """What :class:`SimCamera` looks through: the rendered world of a simulated rig."""
+
+    rig: RigSpec
+    profile: ErrorProfile
+    errors: RigErrors
+    lock: AbstractContextManager
+    """Held while a frame is rendered; re-entrant."""
+    time_s: float
+    """Simulated time (s), the frames' timestamp."""
+    noise_rng: np.random.Generator
+    """Seeds each frame's sensor noise."""
+    padding: int
+    """Pixels rendered beyond the image on each side, room for the principal point offset."""
+
+    def true_intrinsics(self) -> Intrinsics:
+        """The camera's true intrinsics."""
+
+    def render(self) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free colour (H', W', 3) uint8 and depth (H', W') float32 m, padded."""
+
+    def close(self) -> None:
+        """Free the renderer."""
 
 
 class SimCamera:
-    """Frames of the simulated camera, with the nominal intrinsics a user would be given."""
+    """Frames of the simulated camera, with the nominal intrinsics a user would be given.
 
-    def __init__(self, sim: SimRig):
+    Parameters
+    ----------
+    sim : CameraSource
+        The world it sees (the :class:`~drivers.sim.rig.SimRig`).
+    """
+
+    def __init__(self, sim: CameraSource):
         self._sim = sim
         cam = sim.rig.camera
         self._intrinsics = Intrinsics(cam.focal_px, cam.focal_px, (cam.width - 1) / 2,

@@ -19,8 +19,8 @@ from drivers.dataset import DatasetWriter
 from drivers.errors import DriverError
 from drivers.frames import Intrinsics
 from drivers.rigs.spec import RigSpec
-from drivers.sim.arm import SimRig
 from drivers.sim.profile import ErrorProfile
+from drivers.sim.rig import SimRig
 
 POSE_TRIES = 50
 MIN_MARKER_PX = 300      # a marker this large in the image is detected reliably

@@ -9,18 +9,40 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import TYPE_CHECKING
+from typing import Protocol
 
+from drivers.rigs.spec import JointSpec, RigSpec
 from drivers.robots.base import JointLimitError
 
-if TYPE_CHECKING:
-    from drivers.sim.arm import SimArm
+
+class SteppedArm(Protocol):
+    """What :class:`SimRobot` moves: an arm of whole microsteps and servos (a
+    :class:`~drivers.sim.arm.SimArm`)."""
+
+    rig: RigSpec
+    joints: tuple[str, ...]
+
+    def joint(self, name: str) -> JointSpec:
+        """The spec of stepper joint ``name``."""
+
+    def move_steps(self, steps: dict[str, int], duration_s: float) -> None:
+        """Turn each motor by whole microsteps over ``duration_s`` (s); blocks until done."""
+
+    def set_tool(self, angle: float) -> None:
+        """Turn the tool servo to ``angle`` (rad)."""
+
+    def set_gripper(self, width: float) -> None:
+        """Open the gripper to ``width`` (m)."""
+
+    def halt(self) -> None:
+        """Emergency stop."""
 
 
 class SimRobot:
-    """A :class:`~drivers.robots.base.Robot` on a :class:`~drivers.sim.arm.SimArm`."""
+    """A :class:`~drivers.robots.base.Robot` on a :class:`SteppedArm` (the rig's
+    :class:`~drivers.sim.arm.SimArm`)."""
 
-    def __init__(self, arm: SimArm):
+    def __init__(self, arm: SteppedArm):
         self.arm = arm
         self.joint_names = arm.joints
         self.logical = {j.name: j.start for j in arm.rig.joints}

@@ -31,6 +31,24 @@ def play(output: float, motor: float, width: float) -> float:
     return min(max(output, motor - half), motor + half)
 
 
+def trapezoid(fraction: float, ramp: float = 0.2) -> float:
+    """Share of a move done at time ``fraction`` of its duration, with speed ramps.
+
+    Acceleration and deceleration take ``ramp`` of the time each, as a stepper
+    controller's acceleration planner would; the peak speed is ``1 / (1 - ramp)``
+    times the mean.
+    """
+    f = min(max(fraction, 0.0), 1.0)
+    if ramp == 0:
+        return f
+    peak = 1.0 / (1.0 - ramp)
+    if f < ramp:
+        return 0.5 * peak * f * f / ramp
+    if f > 1.0 - ramp:
+        return 1.0 - 0.5 * peak * (1.0 - f) ** 2 / ramp
+    return peak * (f - ramp / 2)
+
+
 class Stepper:
     """The motor and gearbox of one joint.
 

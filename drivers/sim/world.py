@@ -16,8 +16,10 @@ from dataclasses import dataclass
 import cv2
 import mujoco
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from drivers.rigs.spec import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
+from drivers.scene import Footprint, SceneObject, free_spot, scatter
 from drivers.sim.profile import RigErrors
 
 TIMESTEP_S = 0.002
@@ -25,27 +27,7 @@ TABLE_COLOR = (0.62, 0.52, 0.42)
 OBJECT_COLORS = [(0.80, 0.25, 0.18), (0.18, 0.45, 0.80), (0.90, 0.78, 0.15),
                  (0.25, 0.65, 0.30), (0.60, 0.28, 0.65), (0.95, 0.50, 0.12)]
 MARKER_BORDER_CELLS = 1      # white quiet zone around the black border, in marker cells
-
-
-@dataclass(frozen=True)
-class SceneObject:
-    """A free object on the table: a box or an upright cylinder.
-
-    Attributes
-    ----------
-    shape : {"box", "cylinder"}
-    size : tuple of float
-        Box extents (x, y, z) or cylinder (diameter, diameter, height), m.
-    xy : tuple of float
-        Footprint centre in the robot frame (m).
-    yaw : float
-        Rotation about the table normal (rad).
-    """
-
-    shape: str
-    size: tuple[float, float, float]
-    xy: tuple[float, float]
-    yaw: float = 0.0
+SPOT_TRIES = 200             # random spots tried for each object or marker of a layout
 
 
 @dataclass(frozen=True)
@@ -62,46 +44,40 @@ SIZE_CLASSES = {"small": (0.30, 0.45), "medium": (0.45, 0.62), "large": (0.62, 0
 """Graspable width of objects as fractions of the gripper's opening, per size class."""
 
 
-def random_object(rng: np.random.Generator, rig: RigSpec, xy: tuple[float, float],
+def random_object(rng: np.random.Generator, rig: RigSpec,
                   size_class: str | None = None) -> SceneObject:
-    """A random box or cylinder whose narrow side fits the gripper."""
+    """A random box or cylinder whose narrow side fits the gripper, not yet placed."""
     size_class = size_class or str(rng.choice(list(SIZE_CLASSES)))
     low, high = SIZE_CLASSES[size_class]
     width = rng.uniform(low, high) * rig.gripper_max_width
     height = rng.uniform(0.5, 1.0) * rig.finger_length * 1.6
     if rng.random() < 0.35:
-        return SceneObject("cylinder", (width, width, height), xy)
+        return SceneObject("cylinder", (0.0, 0.0), (width, width, height))
     length = rng.uniform(1.0, 1.6) * width
-    return SceneObject("box", (width, length, height), xy, float(rng.uniform(0, np.pi)))
+    return SceneObject("box", (0.0, 0.0), (width, length, height), float(rng.uniform(0, np.pi)))
 
 
 def random_layout(rng: np.random.Generator, rig: RigSpec, n_objects: int, n_targets: int,
                   ) -> tuple[list[SceneObject], list[TargetMarker]]:
-    """Objects and target markers at random, apart, inside the rig's workspace."""
+    """Objects and target markers at random, apart, inside the rig's workspace.
+
+    Each object is drawn once and dropped when :data:`SPOT_TRIES` spots all collide;
+    the markers are placed after the objects, clear of them.
+    """
     if n_targets > TARGET_MARKERS_MAX:
         raise ValueError(f"at most {TARGET_MARKERS_MAX} target markers, got {n_targets}")
-    placed: list[tuple[np.ndarray, float]] = []
-    objects: list[SceneObject] = []
+
+    def workspace_xy(r: np.random.Generator) -> np.ndarray:
+        radius = r.uniform(*rig.workspace_radius)
+        angle = r.uniform(*rig.workspace_angle)
+        return np.array([radius * math.cos(angle), radius * math.sin(angle)])
+
+    placed: list[Footprint] = []
+    objects = scatter(rng, n_objects, lambda r: random_object(r, rig), workspace_xy, placed,
+                      draws=n_objects, spot_tries=SPOT_TRIES)
     targets: list[TargetMarker] = []
-
-    def free_spot(radius: float) -> np.ndarray | None:
-        for _ in range(200):
-            r = rng.uniform(*rig.workspace_radius)
-            a = rng.uniform(*rig.workspace_angle)
-            xy = np.array([r * math.cos(a), r * math.sin(a)])
-            if all(np.linalg.norm(xy - p) > radius + q + 0.03 for p, q in placed):
-                placed.append((xy, radius))
-                return xy
-        return None
-
-    for _ in range(n_objects):
-        obj = random_object(rng, rig, (0.0, 0.0))
-        xy = free_spot(math.hypot(obj.size[0], obj.size[1]) / 2)
-        if xy is not None:
-            objects.append(SceneObject(obj.shape, obj.size, (float(xy[0]), float(xy[1])),
-                                       obj.yaw))
     for k in range(n_targets):
-        xy = free_spot(TARGET_MARKER_SIZE * 0.75)
+        xy = free_spot(rng, workspace_xy, TARGET_MARKER_SIZE * 0.75, placed, SPOT_TRIES)
         if xy is not None:
             targets.append(TargetMarker(rig.marker.id + 1 + k, (float(xy[0]), float(xy[1])),
                                         float(rng.uniform(0, 2 * np.pi))))
@@ -131,22 +107,35 @@ def _png(image: np.ndarray) -> bytes:
 
 
 def _quat_z(angle: float) -> str:
-    return f"{math.cos(angle / 2):.9f} 0 0 {math.sin(angle / 2):.9f}"
+    """MJCF quaternion (w, x, y, z) of a turn by ``angle`` (rad) about z, 9 decimals."""
+    quat = Rotation.from_euler("z", angle).as_quat(scalar_first=True)
+    return " ".join(f"{v:.9f}" for v in quat)
 
 
 def _fmt(values) -> str:
     return " ".join(f"{v:.9g}" for v in values)
 
 
-def table_rotation(errors: RigErrors) -> np.ndarray:
-    """Rotation of the table top against the robot frame, shape (3, 3)."""
+def table_rotation(errors: RigErrors) -> Rotation:
+    """``R_robot_table``: the tilt of the table top against the robot frame."""
     axis = np.array([math.cos(errors.table_tilt_axis), math.sin(errors.table_tilt_axis), 0.0])
-    return cv2.Rodrigues(axis * errors.table_tilt)[0]
+    return Rotation.from_rotvec(axis * errors.table_tilt)
+
+
+def table_normal(errors: RigErrors) -> np.ndarray:
+    """Unit normal (up) of the table top in the robot frame, shape (3,)."""
+    return table_rotation(errors).as_matrix()[:, 2]
+
+
+def lying_quat(errors: RigErrors, yaw: float) -> np.ndarray:
+    """MuJoCo quaternion (w, x, y, z) of a sheet lying on the table turned by ``yaw`` (rad)."""
+    R_robot_sheet = table_rotation(errors) * Rotation.from_euler("z", yaw)
+    return R_robot_sheet.as_quat(canonical=True, scalar_first=True)
 
 
 def table_point(rig: RigSpec, errors: RigErrors, xy: tuple[float, float]) -> np.ndarray:
     """Point of the (tilted) table top above or below robot-frame ``xy`` (m), shape (3,)."""
-    normal = table_rotation(errors)[:, 2]
+    normal = table_normal(errors)
     center = np.array([sum(rig.workspace_radius) / 2, 0.0, 0.0])
     p = np.array([xy[0], xy[1], 0.0])
     p[2] = -normal[:2] @ (p[:2] - center[:2]) / normal[2]
@@ -223,9 +212,7 @@ class ModelBuilder:
         rig = self.rig
         r_mid = sum(rig.workspace_radius) / 2
         center = np.array([r_mid, 0.0, 0.0])
-        R = table_rotation(self.errors)
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, R.flatten())
+        quat = table_rotation(self.errors).as_quat(canonical=True, scalar_first=True)
         # The table turns about the workspace centre, so the tilt does not move that point.
         half = (0.55, 0.6, 0.02)
         return (f'<body name="table" pos="{_fmt(center)}" quat="{_fmt(quat)}">'
@@ -251,9 +238,7 @@ class ModelBuilder:
         for marker in self.targets:
             sheet = marker_sheet_size(self.rig.marker.dictionary, marker.size) / 2
             pos = self.table_point(marker.xy) + np.array([0.0, 0.0, 0.0002])
-            R = table_rotation(self.errors) @ cv2.Rodrigues(np.array([0, 0, marker.yaw]))[0]
-            quat = np.empty(4)
-            mujoco.mju_mat2Quat(quat, R.flatten())
+            quat = lying_quat(self.errors, marker.yaw)
             out.append(f'<body name="target{marker.id}" pos="{_fmt(pos)}" quat="{_fmt(quat)}">'
                        f'<geom name="target{marker.id}" type="box" size="{sheet:.9g} {sheet:.9g} '
                        f'0.0002" material="{self.marker_material(marker.id)}" contype="0" '

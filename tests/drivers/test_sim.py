@@ -274,7 +274,7 @@ def test_an_overloaded_joint_slips(vicra):
     """Driving the tool down onto a wide box stalls the vertical joint: its motor slips."""
     profile = replace(ErrorProfile.ideal(), lost_steps=True)
     tip = vicra.tool_tip(vicra.start)
-    block = SceneObject("box", (0.2, 0.2, 0.1), (tip[0], tip[1]))
+    block = SceneObject("box", (tip[0], tip[1]), (0.2, 0.2, 0.1))
     sim = SimRig(vicra, seed=1, profile=profile, objects=[block], targets=0)
     sim.robot.move_joints({"z": 0.03 - tip[2]}, speed=0.5)
     assert sim.joint_positions()["z"] > 0.095          # the box stops the tool
@@ -334,7 +334,7 @@ def test_gripper_lifts_a_box_of_each_size(name, size_class):
     wrist = probe.data.xmat[mujoco.mj_name2id(probe.model, mujoco.mjtObj.mjOBJ_BODY,
                                               "wrist")].reshape(3, 3)
     yaw = math.atan2(wrist[1, 1], wrist[0, 1])      # the fingers close along the wrist's y
-    box = SceneObject("box", (width, 1.3 * width, height), (tip[0], tip[1]), yaw)
+    box = SceneObject("box", (tip[0], tip[1]), (width, 1.3 * width, height), yaw)
     sim = SimRig(rig, seed=0, profile="ideal", objects=[box], targets=0)
     z_before = sim.object_poses_robot()[0][0][2]
     grasp_height = height - 0.8 * rig.finger_length

@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
+from drivers.scene import CLEARANCE_M, SceneObject, scatter
 from drivers.synthetic import (
     ASTRA_INTRINSICS,
     NOISELESS,
     DepthNoise,
-    SceneObject,
     TabletopScene,
     look_at,
     random_tabletop,
@@ -61,3 +61,21 @@ def test_random_scenes_repeat_for_a_seed():
     b = render(random_tabletop(np.random.default_rng(3)), rng=np.random.default_rng(1))
     np.testing.assert_array_equal(a.depth, b.depth)
     np.testing.assert_array_equal(a.color, b.color)
+
+
+def test_a_scene_object_takes_xy_before_size():
+    with pytest.raises(ValueError, match="xy"):
+        SceneObject("box", (0.05, 0.07, 0.07), (0.42, 0.05))
+
+
+def test_scatter_keeps_footprints_apart_and_stops_at_n():
+    rng = np.random.default_rng(5)
+    cube = SceneObject("box", (0.0, 0.0), (0.05, 0.05, 0.05))
+    placed = []
+    objects = scatter(rng, 6, lambda r: cube, lambda r: r.uniform(-0.2, 0.2, 2), placed,
+                      draws=1000, spot_tries=1)
+    assert len(objects) == 6 == len(placed)
+    for i, a in enumerate(objects):
+        for b in objects[i + 1:]:
+            gap = np.hypot(a.xy[0] - b.xy[0], a.xy[1] - b.xy[1])
+            assert gap > a.footprint_radius + b.footprint_radius + CLEARANCE_M
