@@ -140,7 +140,7 @@ class SlippingGripper:
 
 @pytest.mark.parametrize("slips, grasped", [(1, True), (2, False)])
 def test_vision_sees_a_failed_grasp_and_retries_once(tmp_path, slips, grasped):
-    box = SceneObject("box", (0.05, 0.07, 0.07), (0.42, 0.05), 0.3)
+    box = SceneObject("box", xy=(0.42, 0.05), size=(0.05, 0.07, 0.07), yaw=0.3)
     sim = SimRig(RIG, seed=1, objects=[box], targets=[TargetMarker(1, (0.38, -0.2))])
     robot = SlippingGripper(sim.robot, slips)
     run = GraspRun(OpenRig(RIG, robot, sim.camera, sim), tmp_path / "run", seed=1)
@@ -156,8 +156,8 @@ def test_vision_sees_a_failed_grasp_and_retries_once(tmp_path, slips, grasped):
 
 
 def test_objects_too_wide_or_out_of_reach_are_not_attempted(tmp_path):
-    wide = SceneObject("box", (0.095, 0.13, 0.06), (0.40, 0.10), 0.0)
-    far = SceneObject("cylinder", (0.05, 0.05, 0.07), (0.64, -0.10))
+    wide = SceneObject("box", xy=(0.40, 0.10), size=(0.095, 0.13, 0.06), yaw=0.0)
+    far = SceneObject("cylinder", xy=(0.64, -0.10), size=(0.05, 0.05, 0.07))
     sim = SimRig(RIG, seed=2, objects=[wide, far], targets=[TargetMarker(1, (0.36, -0.2))])
     start = [c.copy() for c, _ in sim.object_poses_robot()]
     run = GraspRun(OpenRig(RIG, sim.robot, sim.camera, sim), tmp_path / "run", seed=2)
