@@ -74,6 +74,25 @@ def _dobot_joints(rig: RigSpec, tool: np.ndarray, guess: dict[str, float], what:
     return q
 
 
+def _move_tracked(robot: Robot, rig: RigSpec, T_cam_robot: np.ndarray, tracker: MarkerTracker,
+                  compensator: BacklashCompensator | None, delta: dict[str, float],
+                  speed: float) -> None:
+    """Move the joints by ``delta`` (rad) and tell ``tracker`` where the marker went, by the
+    nominal kinematics of the firmware's belief before and after (camera frame)."""
+    before = dict(robot.logical)
+    try:                                        # a refused move moves nothing (Robot protocol)
+        if compensator is not None:
+            compensator.move(robot, delta, speed)
+        else:
+            robot.move_joints(delta, speed)
+    except JointLimitError as exc:
+        raise ServoError(f"the target is out of reach: {exc}") from None
+    after = dict(robot.logical)
+    R_cam_robot = np.asarray(T_cam_robot, float)[:3, :3]
+    shift = R_cam_robot @ (rig.marker_position(after) - rig.marker_position(before))
+    tracker.commanded_move(shift, sigma=max(0.005, 0.5 * float(np.linalg.norm(shift))))
+
+
 def servo_dobot(robot: Robot, camera: Camera, detector: MarkerDetector, rig: RigSpec,
                 T_cam_robot: np.ndarray, target_cam: np.ndarray, *,
                 correction: AxisLinear | PlanarAffine | None = None,
@@ -81,42 +100,33 @@ def servo_dobot(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
                 params: ServoParams = ServoParams()) -> ServoResult:
     """Servo the Dobot's end-effector marker onto ``target_cam`` by inverse kinematics.
 
-    Paper 001, III.C and the procedure of its section IV: the target is mapped into the
-    robot frame with the calibration (and the optional correction, eq 8); the first move
-    sets the joints to the target's IK from where the firmware believes they are
-    (``robot.logical``, off by the unknown start and any lost steps). Then, until the
-    marker is within ``tolerance`` of the target: measure the marker, map it into the
-    robot frame, and move by ``dq = IK(target) - IK(marker)`` (steps 1-7), which closes
-    the loop on vision alone.
+    Paper 001, III.C and section IV: the target goes into the robot frame through the
+    calibration (and the optional correction, eq 8); the first move sets the joints to
+    the target's IK from where the firmware believes they are (``robot.logical``, off by
+    the unknown start and any lost steps). Then, until the marker is within tolerance:
+    measure it, map it into the robot frame, move by ``dq = IK(target) - IK(marker)``
+    (steps 1-7), which closes the loop on vision alone.
 
     Parameters
     ----------
-    robot : Robot
-        A Dobot (joints ``base``, ``rear_arm``, ``forearm``, rad) with a ``logical``
-        mapping, the firmware's joint belief (rad), used as the IK's first guess and for
-        the first move.
-    camera : Camera
-    detector : MarkerDetector
-        Measures ``rig.marker.id``.
-    rig : RigSpec
-        The Dobot's description (links, joint limits, marker offset).
+    robot, camera, detector, rig
+        A Dobot (joints ``base``, ``rear_arm``, ``forearm``, rad) whose ``logical``
+        belief (rad) seeds the IK; the camera; a detector of ``rig.marker.id``; the
+        Dobot's description (links, joint limits, marker offset).
     T_cam_robot : ndarray, shape (4, 4)
         The calibration: maps robot-frame points (m) into the camera frame (rigid, or a
         similarity with a fitted depth scale folded in, as :func:`vision_tool_position`).
     target_cam : ndarray, shape (3,)
         Wanted marker centre, camera frame (m) (a point above a target, not the target).
     correction : AxisLinear or PlanarAffine, optional
-        Maps tool positions vision gives to true ones (robot frame, m); see
-        :func:`vision_tool_position`. It changes the path, not where the loop ends (the
-        marker onto the target as the camera sees both).
+        Maps tool positions vision gives to true ones (robot frame, m). It changes the
+        path, not where the loop ends (the marker onto the target as the camera sees both).
     compensator : BacklashCompensator, optional
         Backlash compensation (it remembers directions across runs).
     params : ServoParams
-        ``tolerance`` (m, camera frame, between measured marker and target),
-        ``max_iterations`` (the first, open-loop, move included), ``max_step`` (rad, of a
-        corrective move, default 10 deg; the first move goes all the way, as the paper's
-        does), ``frames`` and ``retries`` (ArUco misses a marker now and then; only after
-        the retries is it lost), ``speed``.
+        ``tolerance`` (m, camera frame), ``max_iterations`` (the open-loop move
+        included), ``max_step`` (rad, of a corrective move, default 10 deg; the first
+        move goes all the way, as the paper's does), ``frames``, ``retries``, ``speed``.
 
     Returns
     -------
@@ -128,46 +138,26 @@ def servo_dobot(robot: Robot, camera: Camera, detector: MarkerDetector, rig: Rig
     ------
     ServoError
         The target (or the measured marker) is out of reach or a move would leave a
-        joint's limits: nothing is commanded then. The marker was not seen in any of
-        ``frames + retries`` frames, or the error grew three times in a row: the robot is stopped
-        (``robot.stop()``) first.
+        joint's limits: nothing is commanded. The marker was not seen in ``frames +
+        retries`` frames, or the error grew three times in a row: the robot is stopped.
     """
     tolerance, max_iterations = params.tolerance, params.max_iterations
-    frames, retries, speed = params.frames, params.retries, params.speed
     max_step = DOBOT_MAX_STEP if params.max_step is None else params.max_step
-    if (max_iterations < 1 or frames < 1 or retries < 0 or not max_step > 0
-            or not tolerance > 0):
-        raise ParameterError("max_iterations >= 1, frames >= 1, retries >= 0, max_step > 0 "
-                             "and tolerance > 0 are required")
     target_cam = np.asarray(target_cam, float)
-    R_cam_robot = np.asarray(T_cam_robot, float)[:3, :3]
     tracker = MarkerTracker()
     result = ServoResult(False, 0, math.inf)
     goal = _dobot_joints(rig, vision_tool_position(target_cam, T_cam_robot, rig, correction),
                          robot.logical, "the target")
 
-    def measure() -> np.ndarray:
-        return measure_tracked(robot, camera, detector, rig.marker.id, tracker, frames,
-                               retries)
-
     def move(delta: dict[str, float]) -> None:
-        before = dict(robot.logical)
-        try:                                    # a refused move moves nothing (Robot protocol)
-            if compensator is not None:
-                compensator.move(robot, delta, speed)
-            else:
-                robot.move_joints(delta, speed)
-        except JointLimitError as exc:
-            raise ServoError(f"the target is out of reach: {exc}") from None
-        after = dict(robot.logical)
-        shift = R_cam_robot @ (rig.marker_position(after) - rig.marker_position(before))
-        tracker.commanded_move(shift, sigma=max(0.005, 0.5 * float(np.linalg.norm(shift))))
+        _move_tracked(robot, rig, T_cam_robot, tracker, compensator, delta, params.speed)
         result.iterations += 1
 
     # Section IV: the first move by IK from where the firmware believes the joints are.
     move({name: goal[name] - robot.logical[name] for name in goal})
     while True:
-        marker = measure()
+        marker = measure_tracked(robot, camera, detector, rig.marker.id, tracker,
+                                 params.frames, params.retries)
         if result.add(float(np.linalg.norm(marker - target_cam)), tolerance, robot):
             break
         if result.iterations >= max_iterations:

@@ -9,7 +9,7 @@ import numpy as np
 
 from drivers.frames import Camera
 from drivers.robots.base import Robot
-from pointgrasp.errors import PointgraspError
+from pointgrasp.errors import ParameterError, PointgraspError
 from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.markers.tracker import MarkerTracker
 
@@ -41,6 +41,12 @@ class ServoParams:
     frames: int = 2
     retries: int = 4
     speed: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not (self.max_iterations >= 1 and self.frames >= 1 and self.retries >= 0
+                and (self.max_step is None or self.max_step > 0) and self.tolerance > 0):
+            raise ParameterError("max_iterations >= 1, frames >= 1, retries >= 0, max_step > 0 "
+                                 "and tolerance > 0 are required")
 
 
 class ServoError(PointgraspError):
