@@ -327,7 +327,7 @@ def _done(path: Path) -> bool:
 def run_batch(datasets: list[Path], out: Path, workers: int | None = None,
               executor: str = "local", address: str | None = None,
               params: PerceptionParams | None = None, seed: int = 0,
-              overlay: bool = False, progress: bool | None = None) -> BatchReport:
+              overlay: bool = False, *, progress: bool | None = None) -> BatchReport:
     """Perceive every frame of ``datasets`` not yet done in ``out``.
 
     Parameters
@@ -361,8 +361,8 @@ def run_batch(datasets: list[Path], out: Path, workers: int | None = None,
         raise BatchError(f"{out} exists and is not a folder")
     (out / "frames").mkdir(parents=True, exist_ok=True)
     with _exclusive(out):
-        return _run_batch_locked(out, tasks, workers, executor, address, params, seed, overlay,
-                                 progress)
+        return _run_batch_locked(out, tasks, workers, executor, address, params, seed=seed,
+                                 overlay=overlay, progress=progress)
 
 
 LOCK_NAME = ".batch.lock"
@@ -394,8 +394,8 @@ def _exclusive(out: Path):
 
 
 def _run_batch_locked(out: Path, tasks: list[FrameTask], workers: int, executor: str,
-                      address: str | None, params: PerceptionParams, seed: int, overlay: bool,
-                      progress: bool | None) -> BatchReport:
+                      address: str | None, params: PerceptionParams, *, seed: int,
+                      overlay: bool, progress: bool | None) -> BatchReport:
     _write_manifest(out, tasks, params, seed, overlay)
     for folder in (out / "frames", out / "overlays"):    # temporary files of a killed run
         for stale in folder.rglob(f"{TEMPORARY_PREFIX}*"):
