@@ -7,7 +7,7 @@ from drivers.dataset import CameraInfo, DatasetCamera, DatasetWriter, read_camer
 from drivers.errors import DatasetError, DriverError, FrameError
 from drivers.frames import Camera, Intrinsics, RGBDFrame
 from drivers.registration import register_depth_to_color
-from drivers.rigs.spec import JointSpec, RigError, RigSpec, load_rig
+from drivers.rigs import JointSpec, RigError, RigSpec, load_rig
 from drivers.robots.base import JointLimitError, Robot
 
 __all__ = [

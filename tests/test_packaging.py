@@ -56,7 +56,7 @@ def _run_installed(target: Path, cwd: Path, *args: str) -> subprocess.CompletedP
 
 def test_the_installed_wheel_imports_from_where_it_was_installed(installed, tmp_path):
     found = subprocess.run(
-        [sys.executable, "-c", "import pointgrasp, drivers, calibration, drivers.rigs.spec as s; "
+        [sys.executable, "-c", "import pointgrasp, drivers, calibration, drivers.rigs as s; "
          "print(pointgrasp.__file__, drivers.__file__, calibration.__file__, s.RIGS_DIR)"],
         cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(installed), "PYTHONSAFEPATH": "1"},
         capture_output=True, text=True, check=True).stdout.split()

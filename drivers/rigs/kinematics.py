@@ -1,9 +1,9 @@
-"""Nominal kinematics of the two rigs, from their rig descriptions.
+"""Nominal forward and inverse kinematics of the two rigs, from their rig descriptions.
 
 Encoder-less arms do not know their joint positions, so these are used only where
 a method needs them: paper 001's calibration and IK servoing on the Dobot (with the
-firmware's logical joint positions), and in experiments. Forward kinematics is
-``RigSpec.tool_tip``.
+firmware's logical joint positions), the simulator, and experiments. Joint positions
+``q`` map joint names to rad (m for the SCARA's ``z``); points are in the robot frame (m).
 """
 
 from __future__ import annotations
@@ -15,6 +15,25 @@ from scipy.optimize import least_squares
 
 from drivers.errors import OutOfReachError
 from drivers.rigs.spec import RigSpec
+
+
+def tool_tip(rig: RigSpec, q: dict[str, float]) -> np.ndarray:
+    """Nominal tool tip in the robot frame (m), shape (3,), at joint positions ``q``."""
+    L = rig.links
+    if rig.kind == "scara":
+        s, e = q["shoulder"], q["elbow"]
+        return np.array([L["a1"] * math.cos(s) + L["a2"] * math.cos(s + e),
+                         L["a1"] * math.sin(s) + L["a2"] * math.sin(s + e), q["z"]])
+    base, rear, fore = q["base"], q["rear_arm"], q["forearm"]
+    reach = L["rear_arm"] * math.sin(rear) + L["forearm"] * math.cos(fore) + L["tool_reach"]
+    height = (L["base_height"] + L["rear_arm"] * math.cos(rear) - L["forearm"] * math.sin(fore)
+              - L["tool_drop"])
+    return np.array([reach * math.cos(base), reach * math.sin(base), height])
+
+
+def marker_position(rig: RigSpec, q: dict[str, float]) -> np.ndarray:
+    """Nominal marker centre in the robot frame (m), shape (3,), at joint positions ``q``."""
+    return tool_tip(rig, q) + np.array([0.0, 0.0, rig.marker.height_above_tool_tip])
 
 
 def elbow_from_radius(radius: float, a1: float, a2: float, sign: float) -> float:
@@ -49,7 +68,7 @@ def dobot_ik(rig: RigSpec, tip: np.ndarray, guess: dict[str, float] | None = Non
 
     def residual(angles):
         q = {"base": base, "rear_arm": angles[0], "forearm": angles[1]}
-        point = rig.tool_tip(q)
+        point = tool_tip(rig, q)
         return [math.hypot(point[0], point[1]) - reach, point[2] - tip[2]]
 
     solution = least_squares(residual, [guess["rear_arm"], guess["forearm"]])

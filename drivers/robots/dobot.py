@@ -82,7 +82,7 @@ from drivers.robots.serial_link import (
 )
 
 if TYPE_CHECKING:
-    from drivers.rigs.spec import RigSpec
+    from drivers.rigs import RigSpec
 
 __all__ = ["DEFAULT_BAUDRATE", "DEFAULT_RETRIES", "DEFAULT_TIMEOUT_S", "DobotRobot"]
 

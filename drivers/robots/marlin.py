@@ -62,7 +62,7 @@ from drivers.robots.serial_link import (
 )
 
 if TYPE_CHECKING:
-    from drivers.rigs.spec import RigSpec
+    from drivers.rigs import RigSpec
 
 __all__ = ["DEFAULT_BAUDRATE", "MarlinRobot"]
 

@@ -29,7 +29,7 @@ from drivers.robots.base import JointLimitError
 if TYPE_CHECKING:
     import serial
 
-    from drivers.rigs.spec import JointSpec, RigSpec
+    from drivers.rigs import JointSpec, RigSpec
 
 __all__ = [
     "FirmwareError", "FirmwareHaltedError", "FirmwareLimitError", "RobotError",

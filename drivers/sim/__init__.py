@@ -11,7 +11,7 @@ import os
 # Offscreen rendering without a display; MuJoCo picks its GL backend when first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from drivers.rigs.spec import JointSpec, RigError, RigSpec, load_rig, parse_rig  # noqa: E402
+from drivers.rigs import JointSpec, RigError, RigSpec, load_rig, parse_rig  # noqa: E402
 from drivers.scene import SceneObject  # noqa: E402
 from drivers.sim.arm import SimArm, SimHaltedError  # noqa: E402
 from drivers.sim.camera import SimCamera  # noqa: E402

@@ -12,7 +12,7 @@ from contextlib import AbstractContextManager
 from typing import Protocol
 
 from drivers.errors import DriverError
-from drivers.rigs.spec import RigSpec
+from drivers.rigs import RigSpec
 from drivers.sim.world import TIMESTEP_S
 
 

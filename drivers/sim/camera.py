@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from drivers.frames import Intrinsics, RGBDFrame
-from drivers.rigs.spec import RigSpec
+from drivers.rigs import RigSpec
 from drivers.sim.profile import ErrorProfile, RigErrors
 from drivers.synthetic import NOISELESS, DepthNoise, apply_depth_noise
 

@@ -18,7 +18,8 @@ import numpy as np
 from drivers.dataset import DatasetWriter
 from drivers.errors import DriverError
 from drivers.frames import Intrinsics
-from drivers.rigs.spec import RigSpec
+from drivers.rigs import RigSpec
+from drivers.rigs.kinematics import marker_position, tool_tip
 from drivers.sim.profile import ErrorProfile
 from drivers.sim.rig import SimRig
 
@@ -59,9 +60,9 @@ def random_pose(sim: SimRig, rng: np.random.Generator) -> dict[str, float]:
                 hi = min(hi, joint.start + math.radians(8))
             if lo < hi:
                 q[joint.name] = float(rng.uniform(lo, hi))
-        if rig.tool_tip(q)[2] < tallest + 0.03:
+        if tool_tip(rig, q)[2] < tallest + 0.03:
             continue
-        marker = T_cam_robot[:3, :3] @ rig.marker_position(q) + T_cam_robot[:3, 3]
+        marker = T_cam_robot[:3, :3] @ marker_position(rig, q) + T_cam_robot[:3, 3]
         u, v = k.project(marker[None])[0]
         margin = 40
         if (cam.range[0] + 0.05 < marker[2] < cam.range[1] - 0.1

@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from drivers.frames import Intrinsics
-from drivers.rigs.spec import RigSpec
+from drivers.rigs import RigSpec
 from drivers.scene import SceneObject
 from drivers.sim.arm import SimArm
 from drivers.sim.camera import SimCamera

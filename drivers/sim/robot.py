@@ -11,7 +11,7 @@ import math
 from collections.abc import Mapping
 from typing import Protocol
 
-from drivers.rigs.spec import JointSpec, RigSpec
+from drivers.rigs import JointSpec, RigSpec
 from drivers.robots.base import JointLimitError
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.rigs.spec import JointSpec
+from drivers.rigs import JointSpec
 
 
 def play(output: float, motor: float, width: float) -> float:

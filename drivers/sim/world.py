@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from drivers.rigs.spec import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
+from drivers.rigs import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, RigSpec
 from drivers.scene import Footprint, SceneObject, free_spot, scatter
 from drivers.sim.profile import RigErrors
 

@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _record_sim(args: argparse.Namespace, out: Path) -> int:
-    from drivers.rigs.spec import load_rig
+    from drivers.rigs import load_rig
     from drivers.sim.record import record_sim
 
     rig = load_rig(args.rig)

@@ -10,8 +10,8 @@ import numpy as np
 from calibration.correction import AxisLinear, PlanarAffine
 from drivers.errors import OutOfReachError
 from drivers.frames import Camera
-from drivers.rigs.kinematics import dobot_ik
-from drivers.rigs.spec import RigSpec
+from drivers.rigs import RigSpec
+from drivers.rigs.kinematics import dobot_ik, marker_position
 from drivers.robots.base import JointLimitError, Robot
 from pointgrasp.control.backlash import BacklashCompensator
 from pointgrasp.control.servo import ServoError, ServoParams, ServoResult, measure_tracked
@@ -89,7 +89,7 @@ def _move_tracked(robot: Robot, rig: RigSpec, T_cam_robot: np.ndarray, tracker: 
         raise ServoError(f"the target is out of reach: {exc}") from None
     after = dict(robot.logical)
     R_cam_robot = np.asarray(T_cam_robot, float)[:3, :3]
-    shift = R_cam_robot @ (rig.marker_position(after) - rig.marker_position(before))
+    shift = R_cam_robot @ (marker_position(rig, after) - marker_position(rig, before))
     tracker.commanded_move(shift, sigma=max(0.005, 0.5 * float(np.linalg.norm(shift))))
 
 

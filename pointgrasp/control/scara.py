@@ -20,8 +20,8 @@ import numpy as np
 from calibration.scara import AxisCalibration
 from drivers.errors import OutOfReachError
 from drivers.frames import Camera
+from drivers.rigs import RigSpec
 from drivers.rigs.kinematics import elbow_from_radius
-from drivers.rigs.spec import RigSpec
 from drivers.robots.base import JointLimitError, Robot
 from pointgrasp.control.backlash import BacklashCompensator
 from pointgrasp.control.servo import ServoError, ServoParams, ServoResult, measure_tracked

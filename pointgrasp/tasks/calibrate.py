@@ -22,6 +22,7 @@ from calibration.scara import AxisCalibration, CalibrationError, fit_axis, two_s
 from calibration.sensor import DepthBend, SensorCalibrationError, fit_depth_bend, radius2_image
 from calibration.store import CalibrationFileError, CalibrationRecord, read_calibration
 from drivers.frames import Camera
+from drivers.rigs.kinematics import tool_tip
 from drivers.robots.base import Robot
 from pointgrasp.errors import ParameterError, PerceptionError
 from pointgrasp.markers.detection import MarkerDetector
@@ -271,7 +272,7 @@ def capture_cartesian(robot: Robot, camera: Camera, detector: MarkerDetector, ri
 
     plane = supporting_plane(camera)
     q = dict(rig.start)
-    tip0 = rig.tool_tip(q)
+    tip0 = tool_tip(rig, q)
     offsets = [(0, 0), (step, 0), (step, step)] + [
         (dx, dy) for dx in (-step, 0, step) for dy in (-step, 0, step)
         if (dx, dy) not in ((0, 0), (step, 0), (step, step))]
@@ -282,7 +283,7 @@ def capture_cartesian(robot: Robot, camera: Camera, detector: MarkerDetector, ri
             robot.move_joints({name: target[name] - q[name] for name in target})
             q = target
             markers.append(measure_marker(camera, detector, rig.marker.id)[0])
-            tools.append(rig.tool_tip(q))
+            tools.append(tool_tip(rig, q))
             yaws.append(q["base"])
     robot.move_joints({name: rig.start[name] - q[name] for name in q})
     return CartesianCapture(np.array(markers), np.array(tools), np.array(yaws), plane.normal,

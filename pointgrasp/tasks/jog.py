@@ -110,7 +110,7 @@ def jog(rig_name: str, port: str, joint: str, value: float, *, speed: float = 0.
     drivers.errors.DriverError
         When the rig file is bad, the move is refused (limits) or the link fails.
     """
-    from drivers.rigs.spec import load_rig
+    from drivers.rigs import load_rig
 
     rig = load_rig(rig_name)
     steppers = [j.name for j in rig.joints]

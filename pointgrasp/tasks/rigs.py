@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from drivers.frames import Camera
-from drivers.rigs.spec import RigSpec, load_rig
+from drivers.rigs import RigSpec, load_rig
 from drivers.robots.base import Robot
 from pointgrasp.errors import UsageError
 

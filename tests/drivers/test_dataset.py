@@ -331,7 +331,7 @@ def test_camera_json_refuses_hostile_documents(tmp_path, text, reason):
     ("a: !!python/object/apply:os.system [ls]", "could not determine a constructor"),
 ])
 def test_rig_file_refuses_hostile_documents(tmp_path, text, reason):
-    from drivers.rigs.spec import RigError, load_rig
+    from drivers.rigs import RigError, load_rig
 
     path = tmp_path / "rig.yaml"
     path.write_text(text)
@@ -343,7 +343,7 @@ def test_rig_file_refuses_hostile_documents(tmp_path, text, reason):
 def test_a_rig_file_of_many_aliases_is_read_in_linear_time(tmp_path):
     """A 'billion laughs' file: 9^12 leaves by aliases. It is a shallow tree of shared
     lists, so the loader passes it, and the validator's message shows a bounded repr."""
-    from drivers.rigs.spec import RigError, load_rig
+    from drivers.rigs import RigError, load_rig
 
     text = "x0: &x0 [a, a, a, a, a, a, a, a, a]\n" + "".join(
         f"x{i}: &x{i} [" + ", ".join([f"*x{i - 1}"] * 9) + "]\n" for i in range(1, 12))
@@ -361,7 +361,7 @@ def test_rig_parser_returns_a_rig_or_a_rig_error(tmp_path, value):
     """A valid rig file with one field replaced by an arbitrary YAML value."""
     import yaml
 
-    from drivers.rigs.spec import RIGS_DIR, RigError, RigSpec, load_rig
+    from drivers.rigs import RIGS_DIR, RigError, RigSpec, load_rig
 
     doc = yaml.safe_load((RIGS_DIR / "vicra.yaml").read_text())
     sections = sorted(k for k, v in doc.items() if isinstance(v, dict))

@@ -18,7 +18,8 @@ import pytest
 import yaml
 from scipy.optimize import fsolve
 
-from drivers.rigs.spec import rig_path
+from drivers.rigs import rig_path
+from drivers.rigs.kinematics import tool_tip
 from drivers.robots.base import JointLimitError, Robot
 from drivers.sim import (
     SIZE_CLASSES,
@@ -273,7 +274,7 @@ def test_too_fast_moves_lose_steps(vicra):
 def test_an_overloaded_joint_slips(vicra):
     """Driving the tool down onto a wide box stalls the vertical joint: its motor slips."""
     profile = replace(ErrorProfile.ideal(), lost_steps=True)
-    tip = vicra.tool_tip(vicra.start)
+    tip = tool_tip(vicra, vicra.start)
     block = SceneObject("box", (tip[0], tip[1]), (0.2, 0.2, 0.1))
     sim = SimRig(vicra, seed=1, profile=profile, objects=[block], targets=0)
     sim.robot.move_joints({"z": 0.03 - tip[2]}, speed=0.5)
@@ -311,11 +312,11 @@ def test_stop_halts_the_arm(vicra):
 def dobot_lower(rig, tip_height: float) -> dict[str, float]:
     """Rear-arm and forearm changes that lower the Dobot's tip, keeping its reach (nominal IK)."""
     start = rig.start
-    reach = np.hypot(*rig.tool_tip(start)[:2])
+    reach = np.hypot(*tool_tip(rig, start)[:2])
 
     def residual(angles):
         q = dict(start, rear_arm=angles[0], forearm=angles[1])
-        tip = rig.tool_tip(q)
+        tip = tool_tip(rig, q)
         return [np.hypot(*tip[:2]) - reach, tip[2] - tip_height]
 
     rear, fore = fsolve(residual, [start["rear_arm"], start["forearm"]])
@@ -329,7 +330,7 @@ def test_gripper_lifts_a_box_of_each_size(name, size_class):
     low, high = SIZE_CLASSES[size_class]
     width = (low + high) / 2 * rig.gripper_max_width
     height = rig.finger_length * 1.2
-    tip = rig.tool_tip(rig.start)
+    tip = tool_tip(rig, rig.start)
     probe = SimRig(rig, seed=0, profile="ideal", objects=0, targets=0)
     wrist = probe.data.xmat[mujoco.mj_name2id(probe.model, mujoco.mjtObj.mjOBJ_BODY,
                                               "wrist")].reshape(3, 3)

@@ -213,7 +213,7 @@ def test_record_from_a_dataset_camera_round_trips(tmp_path):
 
 
 def test_leaving_a_rig_on_an_error_stops_the_arm():
-    from drivers.rigs.spec import load_rig
+    from drivers.rigs import load_rig
     from drivers.sim import SimRig
     from pointgrasp.tasks.rigs import OpenRig
 

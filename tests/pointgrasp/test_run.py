@@ -13,8 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.errors import OutOfReachError
+from drivers.rigs import load_rig
 from drivers.rigs.kinematics import scara_tool_angle
-from drivers.rigs.spec import load_rig
 from drivers.sim import SceneObject, SimRig, TargetMarker
 from pointgrasp.cli import main
 from pointgrasp.tasks.rigs import OpenRig

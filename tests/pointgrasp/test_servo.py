@@ -9,6 +9,7 @@ import pytest
 
 from calibration.scara import AxisCalibration
 from drivers.errors import OutOfReachError
+from drivers.rigs.kinematics import marker_position
 from drivers.sim import SimRig, TargetMarker, load_rig
 from pointgrasp.control.backlash import BacklashCompensator
 from pointgrasp.control.scara import scara_step, servo_scara
@@ -24,7 +25,7 @@ def test_one_step_is_exact_with_a_perfect_model():
     axis = AxisCalibration(np.array([0.0, 0.0, 1.0]), np.zeros(3), "truth")
     q = {"shoulder": 0.3, "elbow": 1.2, "z": 0.2}
     q_target = {"shoulder": -0.4, "elbow": 0.7, "z": 0.1}
-    marker, target = rig.marker_position(q), rig.marker_position(q_target)
+    marker, target = marker_position(rig, q), marker_position(rig, q_target)
     step = scara_step(axis, marker, target, a1, a2, elbow_sign=1.0)
     assert step.delta_shoulder == pytest.approx(-0.7, abs=1e-9)
     assert step.delta_elbow == pytest.approx(-0.5, abs=1e-9)

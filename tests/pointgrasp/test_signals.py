@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from drivers.rigs.spec import load_rig
+from drivers.rigs import load_rig
 from drivers.sim import SimRig
 from pointgrasp.errors import Interrupted
 from pointgrasp.tasks.rigs import OpenRig

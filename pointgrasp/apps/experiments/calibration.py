@@ -12,7 +12,7 @@ import numpy as np
 from calibration.cartesian import three_point
 from calibration.scara import CalibrationError
 from drivers.errors import OutOfReachError
-from drivers.rigs.kinematics import scara_ik
+from drivers.rigs.kinematics import marker_position, scara_ik
 from drivers.sim import SimRig, load_rig
 from pointgrasp.apps.experiments.common import (
     MARKER_HEIGHT_ABOVE_TARGET,
@@ -78,7 +78,7 @@ def opencv_baselines(sim: SimRig, poses: list, positions: list) -> dict[str, np.
         yaw = q["shoulder"] + q["elbow"]
         R_gripper = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw),
                               math.cos(yaw), 0], [0, 0, 1.0]])
-        t_gripper = rig.marker_position(q)
+        t_gripper = marker_position(rig, q)
         R_base2gripper.append(R_gripper.T)
         t_base2gripper.append(-R_gripper.T @ t_gripper)
         R_target2cam.append(rotation)

@@ -13,8 +13,8 @@ import numpy as np
 from calibration.cartesian import CartesianFit, fit_least_squares, three_point
 from calibration.correction import AxisLinear, fit_axis_linear
 from calibration.scara import CalibrationError
-from drivers.rigs.kinematics import dobot_ik
-from drivers.rigs.spec import TARGET_MARKER_SIZE
+from drivers.rigs import TARGET_MARKER_SIZE
+from drivers.rigs.kinematics import dobot_ik, tool_tip
 from drivers.sim import SimRig, TargetMarker, load_rig
 from pointgrasp.apps.experiments.common import (
     ServoRecord,
@@ -224,7 +224,7 @@ def _dobot_tables(sim: SimRig, detector: MarkerDetector, T_ls: np.ndarray,
             q = dobot_ik(rig, point, guess=robot.logical)
             robot.move_joints({n: q[n] - robot.logical[n] for n in q})
             markers.append(measure_marker(sim.camera, detector, rig.marker.id)[0])
-            given.append(rig.tool_tip(robot.logical))      # the position given to the robot
+            given.append(tool_tip(rig, robot.logical))      # the position given to the robot
             truth.append(sim.tool_tip_robot())
             kept.append(cell)
         except PerceptionError:

@@ -17,7 +17,7 @@ from contextlib import contextmanager
 import numpy as np
 
 from drivers.frames import Camera
-from drivers.rigs.spec import RigSpec
+from drivers.rigs import RigSpec
 from pointgrasp.control.backlash import BacklashCompensator
 from pointgrasp.control.scara import servo_scara
 from pointgrasp.control.servo import ServoParams, ServoResult

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from calibration.scara import AxisCalibration
+from drivers.rigs import RigSpec
 from drivers.rigs.kinematics import scara_tool_angle
-from drivers.rigs.spec import RigSpec
 from pointgrasp.perception.patches import PatchParams
 from pointgrasp.perception.scene import DetectedObject, PerceptionParams, Scene
 

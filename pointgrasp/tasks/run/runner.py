@@ -15,7 +15,7 @@ import numpy as np
 from calibration.scara import AxisCalibration, CalibrationError
 from calibration.store import CalibrationRecord, write_calibration
 from drivers.errors import DriverError, OutOfReachError
-from drivers.rigs.spec import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX
+from drivers.rigs import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX
 from drivers.robots.base import JointLimitError
 from pointgrasp.control.backlash import BacklashCompensator
 from pointgrasp.control.servo import ServoError
