@@ -4,8 +4,10 @@ Every sub-command exits 0 on success and 2 on bad input, with a one-line
 reason on stderr and never a traceback for a user's mistake; ``batch`` exits 1
 when some frames failed (or the run stopped early) and the others are done.
 
-Each sub-command is a module here with ``add_parser(commands)`` and ``run(args)``;
-:mod:`pointgrasp.cli.options` holds the option grammar they share. A module imports
+Each sub-command is a module here with ``NAME``, ``HELP``, ``DESCRIPTION`` (and
+``DRIVES_ROBOT`` where it moves an arm: SIGINT and SIGTERM then stop the arm first),
+``add_arguments(parser)`` and ``run(args)``; :mod:`pointgrasp.cli.options` holds the
+option grammar they share. A module imports
 what its command needs (Open3D, MuJoCo, OpenCV, the tasks and apps) only when the
 command runs, so that ``pointgrasp --help`` and ``pointgrasp COMMAND --help`` are fast.
 """
@@ -41,7 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version="pointgrasp 0.1.0")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for command in COMMANDS:
-        command.add_parser(commands)
+        sub = commands.add_parser(command.NAME, help=command.HELP,
+                                  description=command.DESCRIPTION)
+        command.add_arguments(sub)
+        sub.set_defaults(handler=command.run,
+                         drives_robot=getattr(command, "DRIVES_ROBOT", False))
     return parser
 
 

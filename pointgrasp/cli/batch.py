@@ -7,36 +7,28 @@ import json
 import sys
 from pathlib import Path
 
-from pointgrasp.cli.options import (
-    EXIT_INCOMPLETE,
-    EXIT_OK,
-    add_json,
-    add_perception_options,
-    perception_params,
-    positive_int,
-)
+from pointgrasp.cli import options
+
+NAME = "batch"
+HELP = "perceive every frame of datasets into files, resumably, in parallel"
+DESCRIPTION = ("Writes DIR/frames/ID.json per frame (the frame objects of perceive "
+               "--json), DIR/summary.csv and DIR/summary.parquet, and DIR/failures.jsonl. "
+               "A rerun skips the frames already done. Exit 0 when every frame "
+               "succeeded, 1 when some failed, 2 for bad arguments.")
 
 
-def add_parser(commands) -> argparse.ArgumentParser:
-    """Add ``batch`` to ``commands`` (from ``add_subparsers()``); its handler is :func:`run`."""
-    parser = commands.add_parser(
-        "batch", help="perceive every frame of datasets into files, resumably, in parallel",
-        description="Writes DIR/frames/ID.json per frame (the frame objects of perceive "
-                    "--json), DIR/summary.csv and DIR/summary.parquet, and DIR/failures.jsonl. "
-                    "A rerun skips the frames already done. Exit 0 when every frame "
-                    "succeeded, 1 when some failed, 2 for bad arguments.")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``batch``; :func:`run` runs it."""
     parser.add_argument("datasets", nargs="+", help="dataset folders")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    parser.add_argument("--workers", type=positive_int, default=None,
+    parser.add_argument("--workers", type=options.positive_int, default=None,
                         help="worker processes (default: all cores)")
     parser.add_argument("--executor", choices=("local", "ray"), default="local",
                         help="local processes (default) or Ray")
     parser.add_argument("--address", help="Ray cluster address (default: a local Ray)")
     parser.add_argument("--overlay", action="store_true", help="write DIR/overlays/ID.png")
-    add_json(parser, "print the run's counts as JSON")
-    add_perception_options(parser)
-    parser.set_defaults(handler=run)
-    return parser
+    options.add_json(parser, "print the run's counts as JSON")
+    options.add_perception_options(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from pointgrasp.apps.batch import run_batch
 
     report = run_batch([Path(d) for d in args.datasets], Path(args.out), args.workers,
-                       args.executor, args.address, perception_params(args), args.seed,
+                       args.executor, args.address, options.perception_params(args), args.seed,
                        args.overlay)
     if args.json:
         print(json.dumps(report.to_dict()))
@@ -57,4 +49,4 @@ def run(args: argparse.Namespace) -> int:
         print(f"pointgrasp: frame {failure['id']} failed: {failure['reason']}", file=sys.stderr)
     if report.aborted:
         print(f"pointgrasp: the run stopped early: {report.aborted}", file=sys.stderr)
-    return EXIT_INCOMPLETE if report.failures or report.aborted else EXIT_OK
+    return options.EXIT_INCOMPLETE if report.failures or report.aborted else options.EXIT_OK

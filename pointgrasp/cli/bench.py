@@ -6,26 +6,21 @@ import argparse
 import json
 from pathlib import Path
 
-from pointgrasp.cli.options import (
-    EXIT_OK,
-    add_json,
-    add_perception_options,
-    perception_params,
-    positive_int,
-)
+from pointgrasp.cli import options
 from pointgrasp.errors import UsageError
 
+NAME = "bench"
+HELP = "time the pipeline against a plain Open3D pipeline"
+DESCRIPTION = ("Per-frame median time of pointgrasp's pipeline and of the plain Open3D "
+               "pipeline (voxel 5 mm, segment_plane, estimate_normals, "
+               "detect_planar_patches, cluster_dbscan, get_oriented_bounding_box) "
+               "on the same frames, in one run.")
 
-def add_parser(commands) -> argparse.ArgumentParser:
-    """Add ``bench`` to ``commands`` (from ``add_subparsers()``); its handler is :func:`run`."""
-    parser = commands.add_parser(
-        "bench", help="time the pipeline against a plain Open3D pipeline",
-        description="Per-frame median time of pointgrasp's pipeline and of the plain Open3D "
-                    "pipeline (voxel 5 mm, segment_plane, estimate_normals, "
-                    "detect_planar_patches, cluster_dbscan, get_oriented_bounding_box) "
-                    "on the same frames, in one run.")
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``bench``; :func:`run` runs it."""
     parser.add_argument("datasets", nargs="*", help="dataset folders")
-    parser.add_argument("--repeat", type=positive_int, default=5,
+    parser.add_argument("--repeat", type=options.positive_int, default=5,
                         help="runs per frame (passes over the frames with --batch)")
     parser.add_argument("--batch", action="store_true",
                         help="instead: batch frames per second at 1 and 2 workers")
@@ -35,10 +30,8 @@ def add_parser(commands) -> argparse.ArgumentParser:
                         help="simulated rig for --sim (default vicra)")
     parser.add_argument("--marker", action="store_true",
                         help="time marker measurement on simulated frames instead")
-    add_json(parser)
-    add_perception_options(parser)
-    parser.set_defaults(handler=run)
-    return parser
+    options.add_json(parser)
+    options.add_perception_options(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,8 +52,8 @@ def run(args: argparse.Namespace) -> int:
     elif not datasets:
         raise UsageError("bench needs dataset folders, or --sim")
     elif args.batch:
-        report = run_batch_benchmark(datasets, args.repeat, perception_params(args))
+        report = run_batch_benchmark(datasets, args.repeat, options.perception_params(args))
     else:
-        report = run_benchmark(datasets, args.repeat, args.seed, perception_params(args))
+        report = run_benchmark(datasets, args.repeat, args.seed, options.perception_params(args))
     print(json.dumps(report, indent=2) if args.json else format_report(report))
-    return EXIT_OK
+    return options.EXIT_OK

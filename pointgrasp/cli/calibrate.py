@@ -7,20 +7,21 @@ import json
 import sys
 from pathlib import Path
 
-from pointgrasp.cli.options import EXIT_OK, add_json, add_profile, add_rig_options, add_seed
+from pointgrasp.cli import options
 from pointgrasp.errors import UsageError
 
+NAME = "calibrate"
+HELP = "hand-eye calibration of a SCARA rig (the shoulder axis)"
+DESCRIPTION = ("Move the arm, measure the marker and the supporting plane, fit the "
+               "shoulder axis in the camera frame and write a calibration file. An "
+               "existing file is kept while the supporting plane has not moved in the "
+               "camera's view; when it has (the camera was moved), it recalibrates.")
+DRIVES_ROBOT = True
 
-def add_parser(commands) -> argparse.ArgumentParser:
-    """Add ``calibrate`` to ``commands`` (from ``add_subparsers()``); its handler is
-    :func:`run`."""
-    parser = commands.add_parser(
-        "calibrate", help="hand-eye calibration of a SCARA rig (the shoulder axis)",
-        description="Move the arm, measure the marker and the supporting plane, fit the "
-                    "shoulder axis in the camera frame and write a calibration file. An "
-                    "existing file is kept while the supporting plane has not moved in the "
-                    "camera's view; when it has (the camera was moved), it recalibrates.")
-    add_rig_options(parser, "sim, sim:dobot, sim:FILE.yaml (simulated; default sim), or "
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``calibrate``; :func:`run` runs it."""
+    options.add_rig_options(parser, "sim, sim:dobot, sim:FILE.yaml (simulated; default sim), or "
                             "vicra, dobot, FILE.yaml (hardware: with --port and --camera)")
     parser.add_argument("--method", choices=("least_squares", "two_step", "three_point"),
                         default="least_squares",
@@ -28,11 +29,9 @@ def add_parser(commands) -> argparse.ArgumentParser:
                              "three_point (default least_squares)")
     parser.add_argument("--out", default="out/calibration.json", metavar="FILE")
     parser.add_argument("--force", action="store_true", help="recalibrate even if valid")
-    add_seed(parser, "simulated rig seed")
-    add_profile(parser)
-    add_json(parser)
-    parser.set_defaults(handler=run, drives_robot=True)
-    return parser
+    options.add_seed(parser, "simulated rig seed")
+    options.add_profile(parser)
+    options.add_json(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         out = Path(args.out)
         reason = _why_recalibrate(args, out, rig)
         if reason is None:
-            return EXIT_OK
+            return options.EXIT_OK
         detector = MarkerDetector(spec.marker.dictionary, spec.marker.size)
         record, summary = calibrate_rig(rig, detector, args.method, args.seed)
         write_calibration(out, record)
@@ -66,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
                           if k.startswith("simulated_"))
         print(f"{out}: {summary['method']} calibration ({reason})"
               + (f"; on the simulated rig it is {truth}" if truth else ""))
-    return EXIT_OK
+    return options.EXIT_OK
 
 
 def _why_recalibrate(args: argparse.Namespace, out: Path, rig) -> str | None:

@@ -6,28 +6,29 @@ import argparse
 import json
 from pathlib import Path
 
-from pointgrasp.cli.options import EXIT_OK, add_json, add_seed, positive_int
-from pointgrasp.cli.output import progress_bar
+from pointgrasp.cli import options, output
 from pointgrasp.errors import UsageError
 
 DEFAULT_TRIALS = {"calibration": 20, "servo": 75, "grasp": 60, "dobot": 30}
 DOBOT_GRID = 10                 # the Dobot experiment's grid is DOBOT_GRID x DOBOT_GRID
 
 
-def add_parser(commands) -> argparse.ArgumentParser:
-    """Add ``experiment`` to ``commands`` (from ``add_subparsers()``); its handler is
-    :func:`run`."""
-    parser = commands.add_parser(
-        "experiment", help="experiments on the simulated rig",
-        description="calibration: the hand-eye methods side by side (paper 002's two-step, "
-                    "paper 001's three-point, the least-squares axis fit, OpenCV's solvers). "
-                    "servo: paper 002's Table 1 and Figure 9 (5 calibrations x 15 targets, the "
-                    "camera re-aimed between calibrations). grasp: paper 002's Table 2 (12 "
-                    "sets of a calibration and 5 grasps). dobot: paper 001's Tables I-III "
-                    "on the simulated Dobot (a 10x10 grid before and after the linear "
-                    "correction, 30 servo targets).")
+NAME = "experiment"
+HELP = "experiments on the simulated rig"
+DESCRIPTION = ("calibration: the hand-eye methods side by side (paper 002's two-step, "
+               "paper 001's three-point, the least-squares axis fit, OpenCV's solvers). "
+               "servo: paper 002's Table 1 and Figure 9 (5 calibrations x 15 targets, the "
+               "camera re-aimed between calibrations). grasp: paper 002's Table 2 (12 "
+               "sets of a calibration and 5 grasps). dobot: paper 001's Tables I-III "
+               "on the simulated Dobot (a 10x10 grid before and after the linear "
+               "correction, 30 servo targets).")
+DRIVES_ROBOT = True
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``experiment``; :func:`run` runs it."""
     parser.add_argument("name", choices=tuple(DEFAULT_TRIALS))
-    parser.add_argument("--trials", type=positive_int, default=None,
+    parser.add_argument("--trials", type=options.positive_int, default=None,
                         help="trials (default: calibration 20, servo 75, grasp 60, "
                              "dobot 30 servo targets)")
     parser.add_argument("--plot", metavar="PNG",
@@ -36,10 +37,8 @@ def add_parser(commands) -> argparse.ArgumentParser:
     parser.add_argument("--out", metavar="DIR",
                         help="grasp: keep the run folders here (default: a temporary "
                              "folder)")
-    add_seed(parser)
-    add_json(parser)
-    parser.set_defaults(handler=run, drives_robot=True)
-    return parser
+    options.add_seed(parser)
+    options.add_json(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot and args.name == "calibration":
         raise UsageError("--plot draws the servo, grasp and dobot experiments")
     total = DOBOT_GRID * DOBOT_GRID + trials if args.name == "dobot" else trials
-    with progress_bar(desc=args.name, unit="trial", total=total) as bar:
+    with output.progress_bar(desc=args.name, unit="trial", total=total) as bar:
         report = _experiment(args, trials, bar.update)
     if args.plot:
         _plot(args.name, report, args.plot)
@@ -62,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         {"servo": _print_servo, "calibration": _print_calibration, "grasp": _print_grasp,
          "dobot": _print_dobot}[args.name](report)
-    return EXIT_OK
+    return options.EXIT_OK
 
 
 def _experiment(args: argparse.Namespace, trials: int, progress) -> dict:

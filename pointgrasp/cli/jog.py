@@ -4,49 +4,42 @@ from __future__ import annotations
 
 import argparse
 
-from pointgrasp.cli.options import (
-    EXIT_OK,
-    add_json,
-    baudrate,
-    finite_float,
-    finite_positive,
-    speed_fraction,
-)
-from pointgrasp.cli.output import print_json
+from pointgrasp.cli import options, output
 
 # The rigs' stepper joints (the rig file says which it has), the tool servo and the gripper.
 JOINTS = ("shoulder", "elbow", "z", "base", "rear_arm", "forearm", "tool", "gripper")
 
 
-def add_parser(commands) -> argparse.ArgumentParser:
-    """Add ``jog`` to ``commands`` (from ``add_subparsers()``); its handler is :func:`run`."""
-    parser = commands.add_parser(
-        "jog", help="move one joint of a real arm and wait until the move is done",
-        description="Connect to the arm's board (it resets), move one joint and wait until "
-                    "it is done, print what was done, disconnect. Stepper joints move "
-                    "RELATIVE to where the firmware believes they are (the rig's start pose "
-                    "after the reset): --by in degrees, or mm for z. For the tool servo "
-                    "--by is the ABSOLUTE servo angle in degrees; for the gripper the "
-                    "ABSOLUTE opening in mm. VICRA speaks Marlin G-code (X = shoulder deg, "
-                    "Y = elbow deg, Z = vertical mm), the Dobot the open-dobot protocol.")
+NAME = "jog"
+HELP = "move one joint of a real arm and wait until the move is done"
+DESCRIPTION = ("Connect to the arm's board (it resets), move one joint and wait until "
+               "it is done, print what was done, disconnect. Stepper joints move "
+               "RELATIVE to where the firmware believes they are (the rig's start pose "
+               "after the reset): --by in degrees, or mm for z. For the tool servo "
+               "--by is the ABSOLUTE servo angle in degrees; for the gripper the "
+               "ABSOLUTE opening in mm. VICRA speaks Marlin G-code (X = shoulder deg, "
+               "Y = elbow deg, Z = vertical mm), the Dobot the open-dobot protocol.")
+DRIVES_ROBOT = True
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``jog``; :func:`run` runs it."""
     parser.add_argument("--rig", required=True, metavar="vicra|dobot|FILE.yaml",
                         help="rig description: vicra, dobot or a rig YAML file")
     parser.add_argument("--port", required=True, help="serial port, e.g. /dev/ttyACM0")
     parser.add_argument("--joint", required=True, choices=JOINTS,
                         help="joint to move (the rig's steppers, tool or gripper)")
-    parser.add_argument("--by", required=True, type=finite_float, metavar="VALUE",
+    parser.add_argument("--by", required=True, type=options.finite_float, metavar="VALUE",
                         help="steppers: relative move in degrees (mm for z); tool: absolute "
                              "servo angle in degrees; gripper: absolute opening in mm")
-    parser.add_argument("--speed", type=speed_fraction, default=0.5,
+    parser.add_argument("--speed", type=options.speed_fraction, default=0.5,
                         help="fraction of the joint's configured speed, (0, 2] (default 0.5)")
-    parser.add_argument("--baudrate", type=baudrate, default=None,
+    parser.add_argument("--baudrate", type=options.baudrate, default=None,
                         help="serial baud rate (default: 250000 for Marlin, 115200 for "
                              "open-dobot)")
-    parser.add_argument("--timeout", type=finite_positive, default=None, metavar="S",
+    parser.add_argument("--timeout", type=options.finite_positive, default=None, metavar="S",
                         help="seconds a reply may take (default: the driver's)")
-    add_json(parser, "print one JSON document")
-    parser.set_defaults(handler=run, drives_robot=True)
-    return parser
+    options.add_json(parser, "print one JSON document")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,11 +57,11 @@ def run(args: argparse.Namespace) -> int:
     done = jog(args.rig, args.port, args.joint, args.by, speed=args.speed,
                baudrate=args.baudrate, timeout_s=args.timeout)
     if args.json:
-        print_json(done.to_dict())
+        output.print_json(done.to_dict())
     else:
         belief = ", ".join(f"{name} {value:.3f} {done.units[name]}"
                            for name, value in done.position.items())
         print(f"{done.rig} on {done.port}: {done.did}, done in {done.move_s:.2f} s "
               f"(connecting took {done.connect_s:.2f} s)")
         print(f"  the firmware now believes: {belief}")
-    return EXIT_OK
+    return options.EXIT_OK

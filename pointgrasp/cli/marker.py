@@ -5,29 +5,27 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pointgrasp.cli.options import EXIT_BAD_INPUT, EXIT_OK, add_json, positive_float
-from pointgrasp.cli.output import print_json, print_skipped, progress_bar
+from pointgrasp.cli import options, output
+
+NAME = "marker"
+HELP = "measure ArUco markers with depth fusion in a dataset"
+DESCRIPTION = ("ArUco pose (IPPE_SQUARE, two-fold ambiguity resolved by depth), depth "
+               "around the centre, and their fusion (paper 002, eqs 1-2). Positions "
+               "in the camera frame, metres.")
 
 
-def add_parser(commands) -> argparse.ArgumentParser:
-    """Add ``marker`` to ``commands`` (from ``add_subparsers()``); its handler is :func:`run`."""
-    parser = commands.add_parser(
-        "marker", help="measure ArUco markers with depth fusion in a dataset",
-        description="ArUco pose (IPPE_SQUARE, two-fold ambiguity resolved by depth), depth "
-                    "around the centre, and their fusion (paper 002, eqs 1-2). Positions "
-                    "in the camera frame, metres.")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``marker``; :func:`run` runs it."""
     parser.add_argument("dataset", help="dataset folder")
     parser.add_argument("--dictionary", default="DICT_4X4_50",
                         help="OpenCV ArUco dictionary (default DICT_4X4_50)")
-    parser.add_argument("--size", type=positive_float, default=0.04,
+    parser.add_argument("--size", type=options.positive_float, default=0.04,
                         help="side of the black square in metres (default 0.04)")
     parser.add_argument("--id", type=int, default=None, help="only this marker id")
     parser.add_argument("--refine", choices=("subpix", "none", "contour", "apriltag"),
                         default="subpix", help="corner refinement (default subpix)")
     parser.add_argument("--overlay", metavar="DIR", help="write an overlay PNG per frame")
-    add_json(parser, "print one JSON document")
-    parser.set_defaults(handler=run)
-    return parser
+    options.add_json(parser, "print one JSON document")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,13 +42,13 @@ def run(args: argparse.Namespace) -> int:
     if args.overlay:
         Path(args.overlay).mkdir(parents=True, exist_ok=True)
     frames, failures = [], 0
-    for frame_id in progress_bar(camera.ids, desc="marker"):
+    for frame_id in output.progress_bar(camera.ids, desc="marker"):
         try:
             frame = camera.load(frame_id)
             found = detector.measure(frame)
         except (DriverError, PointgraspError) as exc:   # one bad frame; the others go on
             failures += 1
-            print_skipped(frame_id, exc)
+            output.print_skipped(frame_id, exc)
             continue
         if args.overlay:
             write_image(Path(args.overlay) / f"{frame_id}.png", draw_markers(frame, found))
@@ -62,8 +60,8 @@ def run(args: argparse.Namespace) -> int:
         if not args.json:
             _print_frame(frame_id, markers, rejected)
     if args.json:
-        print_json({"frames": frames})
-    return EXIT_BAD_INPUT if failures else EXIT_OK
+        output.print_json({"frames": frames})
+    return options.EXIT_BAD_INPUT if failures else options.EXIT_OK
 
 
 def _print_frame(frame_id: str, markers: list[dict], rejected: list[dict]) -> None:

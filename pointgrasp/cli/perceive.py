@@ -5,28 +5,20 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pointgrasp.cli.options import (
-    EXIT_BAD_INPUT,
-    EXIT_OK,
-    add_json,
-    add_perception_options,
-    perception_params,
-)
-from pointgrasp.cli.output import print_json, print_skipped, progress_bar
+from pointgrasp.cli import options, output
+
+NAME = "perceive"
+HELP = "find the table, objects, boxes and grasps in a dataset"
+DESCRIPTION = ("Run the perception pipeline on every frame of DATASET (the project's "
+               "layout or a TUM RGB-D folder). Results are in the camera frame, metres.")
 
 
-def add_parser(commands) -> argparse.ArgumentParser:
-    """Add ``perceive`` to ``commands`` (from ``add_subparsers()``); its handler is :func:`run`."""
-    parser = commands.add_parser(
-        "perceive", help="find the table, objects, boxes and grasps in a dataset",
-        description="Run the perception pipeline on every frame of DATASET (the project's "
-                    "layout or a TUM RGB-D folder). Results are in the camera frame, metres.")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``perceive``; :func:`run` runs it."""
     parser.add_argument("dataset", help="dataset folder")
-    add_json(parser, "print one JSON document")
+    options.add_json(parser, "print one JSON document")
     parser.add_argument("--overlay", metavar="DIR", help="write an overlay PNG per frame")
-    add_perception_options(parser)
-    parser.set_defaults(handler=run)
-    return parser
+    options.add_perception_options(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,18 +29,18 @@ def run(args: argparse.Namespace) -> int:
     from pointgrasp.perception.overlay import write_overlay
     from pointgrasp.perception.scene import perceive
 
-    params = perception_params(args)
+    params = options.perception_params(args)
     camera = DatasetCamera(args.dataset)
     if args.overlay:
         Path(args.overlay).mkdir(parents=True, exist_ok=True)    # fail before any work
     frames, failures = [], 0
-    for frame_id in progress_bar(camera.ids, desc="perceive"):
+    for frame_id in output.progress_bar(camera.ids, desc="perceive"):
         try:
             frame = camera.load(frame_id)
             scene = perceive(frame, params, seed=args.seed)
         except (DriverError, PointgraspError) as exc:
             failures += 1
-            print_skipped(frame_id, exc)
+            output.print_skipped(frame_id, exc)
             continue
         if args.overlay:
             write_overlay(Path(args.overlay) / f"{frame_id}.png", frame, scene)
@@ -57,8 +49,8 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(format_scene(scene))
     if args.json:
-        print_json({"frames": frames})
-    return EXIT_BAD_INPUT if failures else EXIT_OK
+        output.print_json({"frames": frames})
+    return options.EXIT_BAD_INPUT if failures else options.EXIT_OK
 
 
 def format_scene(scene) -> str:

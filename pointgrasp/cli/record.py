@@ -6,47 +6,38 @@ import argparse
 import json
 from pathlib import Path
 
-from pointgrasp.cli.options import (
-    EXIT_OK,
-    add_json,
-    add_profile,
-    add_seed,
-    positive_float,
-    positive_int,
-)
-from pointgrasp.cli.output import progress_bar
+from pointgrasp.cli import options, output
 from pointgrasp.errors import UsageError
 
+NAME = "record"
+HELP = "record RGB-D frames into a dataset folder"
+DESCRIPTION = ("Record frames in the dataset layout, with the device's intrinsics and "
+               "depth scale. With --camera sim each frame is a new seeded scene of the "
+               "simulated rig, and DATASET/truth.json holds its ground truth (camera "
+               "frame, metres); --rig, --profile, --objects and --targets apply to it.")
 
-def add_parser(commands) -> argparse.ArgumentParser:
-    """Add ``record`` to ``commands`` (from ``add_subparsers()``); its handler is :func:`run`."""
-    parser = commands.add_parser(
-        "record", help="record RGB-D frames into a dataset folder",
-        description="Record frames in the dataset layout, with the device's intrinsics and "
-                    "depth scale. With --camera sim each frame is a new seeded scene of the "
-                    "simulated rig, and DATASET/truth.json holds its ground truth (camera "
-                    "frame, metres); --rig, --profile, --objects and --targets apply to it.")
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``record``; :func:`run` runs it."""
     parser.add_argument("--camera", default="sim",
                         metavar="sim|realsense|astra|orbbec|dataset:PATH",
                         help="camera to record from (default sim); a hardware camera needs "
                              "its extra: pip install '.[realsense]', '.[openni]' or "
                              "'.[orbbec]'")
     parser.add_argument("--out", required=True, metavar="DATASET", help="dataset folder")
-    parser.add_argument("--frames", type=positive_int, default=10)
-    add_seed(parser)
+    parser.add_argument("--frames", type=options.positive_int, default=10)
+    options.add_seed(parser)
     parser.add_argument("--rig", default="vicra",
                         help="simulated rig: vicra, dobot or a rig YAML file (default vicra)")
-    add_profile(parser, "simulated error sources (default realistic)")
-    parser.add_argument("--objects", type=positive_int, default=3,
+    options.add_profile(parser, "simulated error sources (default realistic)")
+    parser.add_argument("--objects", type=options.positive_int, default=3,
                         help="objects per simulated scene (default 3)")
     parser.add_argument("--targets", type=int, default=1, choices=range(0, 6),
                         metavar="{0..5}", help="target markers on the table (default 1)")
     parser.add_argument("--overwrite", action="store_true",
                         help="record into a folder that is not empty")
     _add_hardware_options(parser.add_argument_group("hardware cameras"))
-    add_json(parser)
-    parser.set_defaults(handler=run)
-    return parser
+    options.add_json(parser)
 
 
 def _add_hardware_options(hardware) -> None:
@@ -54,10 +45,10 @@ def _add_hardware_options(hardware) -> None:
     hardware.add_argument("--device", help="serial number (or OpenNI2 URI) of the camera")
     hardware.add_argument("--playback", metavar="FILE",
                           help="replay a recording (.bag/.db3, .oni for astra)")
-    hardware.add_argument("--width", type=positive_int)
-    hardware.add_argument("--height", type=positive_int)
-    hardware.add_argument("--fps", type=positive_int)
-    hardware.add_argument("--timeout", type=positive_float, metavar="S",
+    hardware.add_argument("--width", type=options.positive_int)
+    hardware.add_argument("--height", type=options.positive_int)
+    hardware.add_argument("--fps", type=options.positive_int)
+    hardware.add_argument("--timeout", type=options.positive_float, metavar="S",
                           help="seconds a frame may take")
     hardware.add_argument("--openni-lib", metavar="PATH",
                           help="astra: folder with Orbbec's libOpenNI2.so")
@@ -80,23 +71,23 @@ def run(args: argparse.Namespace) -> int:
     from drivers.record import record
 
     name, _, path = args.camera.partition(":")
-    options = {"device": args.device, "playback": args.playback, "width": args.width,
-               "height": args.height, "fps": args.fps, "timeout_s": args.timeout,
-               "openni_lib": args.openni_lib, "registration": args.registration,
-               "calibration": args.calibration, "align": args.align}
+    camera_options = {"device": args.device, "playback": args.playback, "width": args.width,
+                      "height": args.height, "fps": args.fps, "timeout_s": args.timeout,
+                      "openni_lib": args.openni_lib, "registration": args.registration,
+                      "calibration": args.calibration, "align": args.align}
     if name == "dataset":
         if not path:
             raise UsageError("--camera dataset:PATH needs the dataset folder")
-        options = {"path": path}
-    with open_camera(name, **options) as camera, \
-            progress_bar(desc="record", total=args.frames) as bar:
+        camera_options = {"path": path}
+    with open_camera(name, **camera_options) as camera, \
+            output.progress_bar(desc="record", total=args.frames) as bar:
         count = record(camera, out, args.frames, progress=bar.update)
     if args.json:
         print(json.dumps({"dataset": str(out), "camera": args.camera, "frames": count}))
     else:
         ended = "" if count == args.frames else " (the recording ended early)"
         print(f"wrote {count} frames from {args.camera} to {out}{ended}")
-    return EXIT_OK
+    return options.EXIT_OK
 
 
 def _record_sim(args: argparse.Namespace, out: Path) -> int:
@@ -104,7 +95,7 @@ def _record_sim(args: argparse.Namespace, out: Path) -> int:
     from drivers.sim.record import record_sim
 
     rig = load_rig(args.rig)
-    with progress_bar(desc="record", total=args.frames) as bar:
+    with output.progress_bar(desc="record", total=args.frames) as bar:
         truth = record_sim(out, rig, args.seed, args.frames, profile=args.profile,
                            objects=args.objects, targets=args.targets, progress=bar.update)
     if args.json:
@@ -112,4 +103,4 @@ def _record_sim(args: argparse.Namespace, out: Path) -> int:
                           "frames": len(truth["frames"]), "truth": str(out / "truth.json")}))
     else:
         print(f"wrote {len(truth['frames'])} frames of the simulated {rig.name} rig to {out}")
-    return EXIT_OK
+    return options.EXIT_OK

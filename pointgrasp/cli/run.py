@@ -8,29 +8,24 @@ import sys
 import time
 from pathlib import Path
 
-from pointgrasp.cli.options import (
-    EXIT_INCOMPLETE,
-    EXIT_OK,
-    add_json,
-    add_profile,
-    add_rig_options,
-    add_seed,
-)
+from pointgrasp.cli import options
 from pointgrasp.errors import UsageError
 
+NAME = "run"
+HELP = "grasp every object on the table and place each on a target marker"
+DESCRIPTION = ("Calibrate (or load a calibration that still holds), perceive the "
+               "objects, and for each: servo above its grasp point, turn the tool, "
+               "open, descend, close, lift, check by vision that it left the table "
+               "(one retry), carry it to a free target marker and release it. Writes "
+               "a run folder (frames, overlays, the calibration, log.txt, run.json). "
+               "Exit 0 when every object was placed, 1 when some were not or the robot "
+               "was stopped (the reason is printed), 2 for bad input.")
+DRIVES_ROBOT = True
 
-def add_parser(commands) -> argparse.ArgumentParser:
-    """Add ``run`` to ``commands`` (from ``add_subparsers()``); its handler is :func:`run`."""
-    parser = commands.add_parser(
-        "run", help="grasp every object on the table and place each on a target marker",
-        description="Calibrate (or load a calibration that still holds), perceive the "
-                    "objects, and for each: servo above its grasp point, turn the tool, "
-                    "open, descend, close, lift, check by vision that it left the table "
-                    "(one retry), carry it to a free target marker and release it. Writes "
-                    "a run folder (frames, overlays, the calibration, log.txt, run.json). "
-                    "Exit 0 when every object was placed, 1 when some were not or the robot "
-                    "was stopped (the reason is printed), 2 for bad input.")
-    add_rig_options(parser, "sim (the simulated VICRA, default), sim:FILE.yaml, or vicra, "
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``run``; :func:`run` runs it."""
+    options.add_rig_options(parser, "sim (the simulated VICRA, default), sim:FILE.yaml, or vicra, "
                             "FILE.yaml (hardware: with --port and --camera)")
     parser.add_argument("--calibration", metavar="FILE",
                         help="use this calibration while it holds; calibrate and write it "
@@ -40,16 +35,14 @@ def add_parser(commands) -> argparse.ArgumentParser:
                         help="calibration method (default least_squares)")
     parser.add_argument("--out", metavar="DIR", help="run folder (default runs/DATE-TIME)")
     parser.add_argument("--overwrite", action="store_true", help="replace a run folder")
-    add_seed(parser, "simulated rig and perception seed (default 0)")
-    add_profile(parser, "simulated error sources (default realistic)")
+    options.add_seed(parser, "simulated rig and perception seed (default 0)")
+    options.add_profile(parser, "simulated error sources (default realistic)")
     parser.add_argument("--objects", type=int, choices=range(1, 6), metavar="{1..5}",
                         help="objects on the simulated table (default 3)")
     parser.add_argument("--targets", type=int, choices=range(0, 6), metavar="{0..5}",
                         help="target markers on the simulated table (default: one per object)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-    add_json(parser, 'print {"calibration", "picks", "stopped", "folder"}')
-    parser.set_defaults(handler=run, drives_robot=True)
-    return parser
+    options.add_json(parser, 'print {"calibration", "picks", "stopped", "folder"}')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -93,8 +86,8 @@ def run(args: argparse.Namespace) -> int:
     if grasps.stopped:
         print(f"pointgrasp: the run stopped: {grasps.stopped}", file=sys.stderr)
     placed = sum(p["placed"] for p in report["picks"])
-    return EXIT_OK if report["picks"] and placed == len(report["picks"]) and not grasps.stopped \
-        else EXIT_INCOMPLETE
+    all_placed = report["picks"] and placed == len(report["picks"]) and not grasps.stopped
+    return options.EXIT_OK if all_placed else options.EXIT_INCOMPLETE
 
 
 def _table(args: argparse.Namespace) -> tuple[int, int]:

@@ -6,23 +6,21 @@ import argparse
 import json
 from pathlib import Path
 
-from pointgrasp.cli.options import EXIT_OK, add_json, add_seed, positive_int
-from pointgrasp.cli.output import progress_bar
+from pointgrasp.cli import options, output
+
+NAME = "synth"
+HELP = "generate a synthetic tabletop dataset with ground truth"
+DESCRIPTION = ("Render random tables with boxes and cylinders through an Astra-like "
+               "depth model; writes the dataset layout plus truth.json.")
 
 
-def add_parser(commands) -> argparse.ArgumentParser:
-    """Add ``synth`` to ``commands`` (from ``add_subparsers()``); its handler is :func:`run`."""
-    parser = commands.add_parser(
-        "synth", help="generate a synthetic tabletop dataset with ground truth",
-        description="Render random tables with boxes and cylinders through an Astra-like "
-                    "depth model; writes the dataset layout plus truth.json.")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``synth``; :func:`run` runs it."""
     parser.add_argument("out", help="dataset folder to write")
-    parser.add_argument("--frames", type=positive_int, default=4)
-    parser.add_argument("--objects", type=positive_int, default=4)
-    add_seed(parser)
-    add_json(parser)
-    parser.set_defaults(handler=run)
-    return parser
+    parser.add_argument("--frames", type=options.positive_int, default=4)
+    parser.add_argument("--objects", type=options.positive_int, default=4)
+    options.add_seed(parser)
+    options.add_json(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     writer = DatasetWriter(out, ASTRA_INTRINSICS, depth_scale=1000.0)
     truth = {}
-    for index in progress_bar(range(args.frames), desc="synth"):
+    for index in output.progress_bar(range(args.frames), desc="synth"):
         rng = np.random.default_rng([args.seed, index])
         scene = random_tabletop(rng, n_objects=args.objects)
         frame_id = f"{index:06d}"
@@ -46,4 +44,4 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"dataset": str(out), "frames": args.frames}))
     else:
         print(f"wrote {args.frames} frames to {out}")
-    return EXIT_OK
+    return options.EXIT_OK

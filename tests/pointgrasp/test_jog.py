@@ -1,8 +1,7 @@
 """``pointgrasp jog`` against the fake firmwares on a pseudo-terminal.
 
-The parser is built here as the CLI builds it (``add_subparsers`` and
-:func:`pointgrasp.cli.jog.add_parser`), and the handler runs the real drivers against
-the simulated rigs (profile "ideal").
+The command line is parsed by the CLI's own parser (:func:`pointgrasp.cli.build_parser`),
+and the handler runs the real drivers against the simulated rigs (profile "ideal").
 """
 
 from __future__ import annotations
@@ -19,14 +18,12 @@ from drivers.robots.base import JointLimitError
 from drivers.robots.serial_link import RobotLinkError
 from drivers.sim import SimRig, load_rig
 from drivers.sim.firmware import FakeMarlin, FakeOpenDobot
-from pointgrasp.cli import jog
+from pointgrasp.cli import build_parser, jog
 from pointgrasp.errors import UsageError
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="pointgrasp")
-    jog.add_parser(parser.add_subparsers(dest="command", required=True))
-    return parser.parse_args(["jog", *argv])
+    return build_parser().parse_args(["jog", *argv])
 
 
 def run(argv: list[str]) -> int:
@@ -113,9 +110,8 @@ def test_jog_errors_are_driver_errors_with_one_line():
     ["--joint", "z", "--by", "1", "--baudrate", "fast"], ["--joint", "z"],
 ])
 def test_jog_rejects_bad_arguments(argv):
-    with pytest.raises(SystemExit) as caught:                   # cli's parser: UsageError
+    with pytest.raises(UsageError):                     # main() prints it on one line, exit 2
         parse(["--rig", "vicra", "--port", "/dev/null", *argv])
-    assert caught.value.code == 2
 
 
 def test_the_handler_is_the_jog_command():
