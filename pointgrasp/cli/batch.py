@@ -11,10 +11,10 @@ from pointgrasp.cli import options
 
 NAME = "batch"
 HELP = "perceive every frame of datasets into files, resumably, in parallel"
-DESCRIPTION = ("Writes DIR/frames/ID.json per frame (the frame objects of perceive "
-               "--json), DIR/summary.csv and DIR/summary.parquet, and DIR/failures.jsonl. "
-               "A rerun skips the frames already done. Exit 0 when every frame "
-               "succeeded, 1 when some failed, 2 for bad arguments.")
+DESCRIPTION = """Writes DIR/frames/ID.json per frame (the frame objects of perceive
+--json), DIR/summary.csv and DIR/summary.parquet, and DIR/failures.jsonl. A rerun skips the
+frames already done. Exit 0 when every frame succeeded, 1 when some failed, 2 for bad
+arguments."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

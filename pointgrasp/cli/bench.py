@@ -11,10 +11,9 @@ from pointgrasp.errors import UsageError
 
 NAME = "bench"
 HELP = "time the pipeline against a plain Open3D pipeline"
-DESCRIPTION = ("Per-frame median time of pointgrasp's pipeline and of the plain Open3D "
-               "pipeline (voxel 5 mm, segment_plane, estimate_normals, "
-               "detect_planar_patches, cluster_dbscan, get_oriented_bounding_box) "
-               "on the same frames, in one run.")
+DESCRIPTION = """Per-frame median time of pointgrasp's pipeline and of the plain Open3D
+pipeline (voxel 5 mm, segment_plane, estimate_normals, detect_planar_patches,
+cluster_dbscan, get_oriented_bounding_box) on the same frames, in one run."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -12,10 +12,10 @@ from pointgrasp.errors import UsageError
 
 NAME = "calibrate"
 HELP = "hand-eye calibration of a SCARA rig (the shoulder axis)"
-DESCRIPTION = ("Move the arm, measure the marker and the supporting plane, fit the "
-               "shoulder axis in the camera frame and write a calibration file. An "
-               "existing file is kept while the supporting plane has not moved in the "
-               "camera's view; when it has (the camera was moved), it recalibrates.")
+DESCRIPTION = """Move the arm, measure the marker and the supporting plane, fit the
+shoulder axis in the camera frame and write a calibration file. An existing file is kept
+while the supporting plane has not moved in the camera's view; when it has (the camera was
+moved), it recalibrates."""
 DRIVES_ROBOT = True
 
 

@@ -15,13 +15,12 @@ DOBOT_GRID = 10                 # the Dobot experiment's grid is DOBOT_GRID x DO
 
 NAME = "experiment"
 HELP = "experiments on the simulated rig"
-DESCRIPTION = ("calibration: the hand-eye methods side by side (paper 002's two-step, "
-               "paper 001's three-point, the least-squares axis fit, OpenCV's solvers). "
-               "servo: paper 002's Table 1 and Figure 9 (5 calibrations x 15 targets, the "
-               "camera re-aimed between calibrations). grasp: paper 002's Table 2 (12 "
-               "sets of a calibration and 5 grasps). dobot: paper 001's Tables I-III "
-               "on the simulated Dobot (a 10x10 grid before and after the linear "
-               "correction, 30 servo targets).")
+DESCRIPTION = """calibration: the hand-eye methods side by side (paper 002's two-step,
+paper 001's three-point, the least-squares axis fit, OpenCV's solvers). servo: paper 002's
+Table 1 and Figure 9 (5 calibrations x 15 targets, the camera re-aimed between
+calibrations). grasp: paper 002's Table 2 (12 sets of a calibration and 5 grasps). dobot:
+paper 001's Tables I-III on the simulated Dobot (a 10x10 grid before and after the linear
+correction, 30 servo targets)."""
 DRIVES_ROBOT = True
 
 

@@ -12,13 +12,12 @@ JOINTS = ("shoulder", "elbow", "z", "base", "rear_arm", "forearm", "tool", "grip
 
 NAME = "jog"
 HELP = "move one joint of a real arm and wait until the move is done"
-DESCRIPTION = ("Connect to the arm's board (it resets), move one joint and wait until "
-               "it is done, print what was done, disconnect. Stepper joints move "
-               "RELATIVE to where the firmware believes they are (the rig's start pose "
-               "after the reset): --by in degrees, or mm for z. For the tool servo "
-               "--by is the ABSOLUTE servo angle in degrees; for the gripper the "
-               "ABSOLUTE opening in mm. VICRA speaks Marlin G-code (X = shoulder deg, "
-               "Y = elbow deg, Z = vertical mm), the Dobot the open-dobot protocol.")
+DESCRIPTION = """Connect to the arm's board (it resets), move one joint and wait until it
+is done, print what was done, disconnect. Stepper joints move RELATIVE to where the
+firmware believes they are (the rig's start pose after the reset): --by in degrees, or mm
+for z. For the tool servo --by is the ABSOLUTE servo angle in degrees; for the gripper the
+ABSOLUTE opening in mm. VICRA speaks Marlin G-code (X = shoulder deg, Y = elbow deg, Z =
+vertical mm), the Dobot the open-dobot protocol."""
 DRIVES_ROBOT = True
 
 

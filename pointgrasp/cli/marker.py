@@ -9,9 +9,9 @@ from pointgrasp.cli import options, output
 
 NAME = "marker"
 HELP = "measure ArUco markers with depth fusion in a dataset"
-DESCRIPTION = ("ArUco pose (IPPE_SQUARE, two-fold ambiguity resolved by depth), depth "
-               "around the centre, and their fusion (paper 002, eqs 1-2). Positions "
-               "in the camera frame, metres.")
+DESCRIPTION = """ArUco pose (IPPE_SQUARE, two-fold ambiguity resolved by depth), depth
+around the centre, and their fusion (paper 002, eqs 1-2). Positions in the camera frame,
+metres."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -9,8 +9,8 @@ from pointgrasp.cli import options, output
 
 NAME = "perceive"
 HELP = "find the table, objects, boxes and grasps in a dataset"
-DESCRIPTION = ("Run the perception pipeline on every frame of DATASET (the project's "
-               "layout or a TUM RGB-D folder). Results are in the camera frame, metres.")
+DESCRIPTION = """Run the perception pipeline on every frame of DATASET (the project's
+layout or a TUM RGB-D folder). Results are in the camera frame, metres."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

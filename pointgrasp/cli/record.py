@@ -11,10 +11,10 @@ from pointgrasp.errors import UsageError
 
 NAME = "record"
 HELP = "record RGB-D frames into a dataset folder"
-DESCRIPTION = ("Record frames in the dataset layout, with the device's intrinsics and "
-               "depth scale. With --camera sim each frame is a new seeded scene of the "
-               "simulated rig, and DATASET/truth.json holds its ground truth (camera "
-               "frame, metres); --rig, --profile, --objects and --targets apply to it.")
+DESCRIPTION = """Record frames in the dataset layout, with the device's intrinsics and
+depth scale. With --camera sim each frame is a new seeded scene of the simulated rig, and
+DATASET/truth.json holds its ground truth (camera frame, metres); --rig, --profile,
+--objects and --targets apply to it."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -13,13 +13,12 @@ from pointgrasp.errors import UsageError
 
 NAME = "run"
 HELP = "grasp every object on the table and place each on a target marker"
-DESCRIPTION = ("Calibrate (or load a calibration that still holds), perceive the "
-               "objects, and for each: servo above its grasp point, turn the tool, "
-               "open, descend, close, lift, check by vision that it left the table "
-               "(one retry), carry it to a free target marker and release it. Writes "
-               "a run folder (frames, overlays, the calibration, log.txt, run.json). "
-               "Exit 0 when every object was placed, 1 when some were not or the robot "
-               "was stopped (the reason is printed), 2 for bad input.")
+DESCRIPTION = """Calibrate (or load a calibration that still holds), perceive the objects,
+and for each: servo above its grasp point, turn the tool, open, descend, close, lift, check
+by vision that it left the table (one retry), carry it to a free target marker and release
+it. Writes a run folder (frames, overlays, the calibration, log.txt, run.json). Exit 0 when
+every object was placed, 1 when some were not or the robot was stopped (the reason is
+printed), 2 for bad input."""
 DRIVES_ROBOT = True
 
 

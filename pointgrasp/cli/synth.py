@@ -10,8 +10,8 @@ from pointgrasp.cli import options, output
 
 NAME = "synth"
 HELP = "generate a synthetic tabletop dataset with ground truth"
-DESCRIPTION = ("Render random tables with boxes and cylinders through an Astra-like "
-               "depth model; writes the dataset layout plus truth.json.")
+DESCRIPTION = """Render random tables with boxes and cylinders through an Astra-like depth
+model; writes the dataset layout plus truth.json."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
