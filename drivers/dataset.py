@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.documents import DocumentError, Fields, read_document
+from drivers.documents import Fields, read_fields
 from drivers.errors import DatasetError, FrameError
 from drivers.files import OwnedFolder
 from drivers.frames import Intrinsics, RGBDFrame
@@ -60,13 +60,8 @@ CAMERA_JSON_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
 
 def read_camera_json(path: Path) -> CameraInfo:
     """Parse a ``camera.json``; raise :class:`DatasetError` naming what is wrong."""
-    try:
-        doc = read_document(path)
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: camera.json is missing") from None
-    except DocumentError as exc:
-        raise DatasetError(f"{path}: camera.json: {exc}") from None
-    fields = Fields(doc, DatasetError, str(path), "camera.json")
+    fields = read_fields(path, DatasetError, "camera.json", missing="camera.json is missing",
+                         unreadable="camera.json: {reason}")
     fields.require(CAMERA_JSON_KEYS)
     return CameraInfo(read_intrinsics(fields), fields.positive("depth_scale"))
 

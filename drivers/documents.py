@@ -275,6 +275,29 @@ def read_document(path: str | os.PathLike, kind: str = "json",
     return parse_json(data, bool(allow_nonfinite))
 
 
+def read_fields(path: str | os.PathLike, error: type[Exception], what: str, *, missing: str,
+                unreadable: str) -> Fields:
+    """The JSON file ``path`` as :class:`Fields` that refuse with ``error``.
+
+    Parameters
+    ----------
+    path : path-like
+    error : type of Exception
+        The reader's own error class.
+    what : str
+        The document in words, for :class:`Fields`.
+    missing, unreadable : str
+        What the refusal says after ``"PATH: "`` when the file does not exist, and when it
+        cannot be read or parsed (``{reason}`` in it is replaced by why).
+    """
+    try:
+        document = read_document(path)
+    except FileNotFoundError:
+        raise error(f"{path}: {missing}") from None
+    except DocumentError as exc:
+        raise error(f"{path}: " + unreadable.format(reason=exc)) from None
+    return Fields(document, error, str(path), what)
+
 def _is_number(value: object) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 

@@ -38,7 +38,7 @@ from drivers.cameras.openni2 import OpenNICamera, SoftwareRegistration, rgbd_fro
 from drivers.cameras.orbbec import OrbbecCamera, rgbd_from_orbbec
 from drivers.cameras.realsense import RealSenseCamera, rgbd_from_realsense
 from drivers.dataset import DatasetCamera, read_intrinsics
-from drivers.documents import DocumentError, Fields, read_document
+from drivers.documents import read_fields
 from drivers.frames import Camera, RGBDFrame
 
 __all__ = [
@@ -98,13 +98,9 @@ def read_registration_file(path: str | os.PathLike) -> dict:
         ``depth_intrinsics``, ``T_color_depth`` (those present).
     """
     path = Path(path)
-    try:
-        doc = read_document(path)
-    except FileNotFoundError:
-        raise CameraError(f"{path}: no such calibration file") from None
-    except DocumentError as exc:
-        raise CameraError(f"{path}: not a JSON calibration file ({exc})") from None
-    fields = Fields(doc, CameraError, str(path), "a calibration file")
+    fields = read_fields(path, CameraError, "a calibration file",
+                         missing="no such calibration file",
+                         unreadable="not a JSON calibration file ({reason})")
     fields.only(("color", "depth", "T_color_depth"))
     options: dict = {f"{key}_intrinsics": read_intrinsics(fields, f"{key}.")
                      for key in ("color", "depth") if fields.has(key)}

@@ -5,17 +5,9 @@ kinematics are in :mod:`drivers.rigs.kinematics`.
 """
 
 from drivers.rigs.load import RIGS_DIR, load_rig, parse_rig, rig_path
-from drivers.rigs.spec import (
-    TARGET_MARKER_SIZE,
-    TARGET_MARKERS_MAX,
-    CameraSpec,
-    JointSpec,
-    MarkerSpec,
-    RigError,
-    RigSpec,
-)
+from drivers.rigs.spec import TARGET_MARKER_SIZE, TARGET_MARKERS_MAX, JointSpec, RigError, RigSpec
 
 __all__ = [
-    "RIGS_DIR", "TARGET_MARKERS_MAX", "TARGET_MARKER_SIZE", "CameraSpec", "JointSpec",
-    "MarkerSpec", "RigError", "RigSpec", "load_rig", "parse_rig", "rig_path",
+    "RIGS_DIR", "TARGET_MARKERS_MAX", "TARGET_MARKER_SIZE", "JointSpec", "RigError", "RigSpec",
+    "load_rig", "parse_rig", "rig_path",
 ]

@@ -42,15 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Jog, print what was done and where the firmware believes the joints are.
-
-    Raises
-    ------
-    pointgrasp.errors.UsageError
-        When the joint is not one of the rig's.
-    drivers.errors.DriverError
-        When the rig file is bad, the move is refused (limits) or the link fails.
-    """
+    """Jog, print what was done and where the firmware believes the joints are; raises as
+    :func:`pointgrasp.tasks.jog.jog` does."""
     from pointgrasp.tasks.jog import jog
 
     done = jog(args.rig, args.port, args.joint, args.by, speed=args.speed,
