@@ -38,7 +38,7 @@ def marker_position(rig: RigSpec, q: dict[str, float]) -> np.ndarray:
 
 def elbow_from_radius(radius: float, a1: float, a2: float, sign: float) -> float:
     """The elbow angle q3 (rad) that puts the wrist ``radius`` (m) from the shoulder axis,
-    on the side ``sign`` (+1/-1); a OutOfReachError when the arm cannot reach it."""
+    on the side ``sign`` (+1/-1); an OutOfReachError when the arm cannot reach it."""
     c = (radius * radius - a1 * a1 - a2 * a2) / (2 * a1 * a2)
     if abs(c) > 1 + 1e-9:
         raise OutOfReachError(f"a point {radius * 1000:.0f} mm from the shoulder axis is out of "

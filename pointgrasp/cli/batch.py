@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from pointgrasp.cli import options
+from pointgrasp.cli import options, output
 
 NAME = "batch"
 HELP = "perceive every frame of datasets into files, resumably, in parallel"
@@ -39,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
                        args.executor, args.address, options.perception_params(args), args.seed,
                        args.overlay)
     if args.json:
-        print(json.dumps(report.to_dict()))
+        output.print_json(report.to_dict())
     else:
         summary = report.to_dict()
         print(f"{summary['frames']} frames: {summary['processed']} processed, "

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from pointgrasp.cli import options
+from pointgrasp.cli import options, output
 from pointgrasp.errors import UsageError
 
 NAME = "calibrate"
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         write_calibration(out, record)
     summary = {"calibration": str(out), "status": "calibrated", "reason": reason, **summary}
     if args.json:
-        print(json.dumps(json_ready(summary)))
+        output.print_json(json_ready(summary))
     else:
         truth = ", ".join(f"{k.removeprefix('simulated_')} {v:.3f}" for k, v in summary.items()
                           if k.startswith("simulated_"))

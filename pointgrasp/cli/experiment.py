@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from pointgrasp.cli import options, output
@@ -56,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         _plot(args.name, report, args.plot)
     if args.json:
-        print(json.dumps(json_ready(report)))
+        output.print_json(json_ready(report))
     else:
         {"servo": _print_servo, "calibration": _print_calibration, "grasp": _print_grasp,
          "dobot": _print_dobot}[args.name](report)

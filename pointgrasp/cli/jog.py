@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 
 from pointgrasp.cli import options, output
+from pointgrasp.tasks.jog import GRIPPER, TOOL
 
 # The rigs' stepper joints (the rig file says which it has), the tool servo and the gripper.
-JOINTS = ("shoulder", "elbow", "z", "base", "rear_arm", "forearm", "tool", "gripper")
-
+JOINTS = ("shoulder", "elbow", "z", "base", "rear_arm", "forearm", TOOL, GRIPPER)
 
 NAME = "jog"
 HELP = "move one joint of a real arm and wait until the move is done"

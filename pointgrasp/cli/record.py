@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from pointgrasp.cli import options, output
@@ -83,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
             output.progress_bar(desc="record", total=args.frames) as bar:
         count = record(camera, out, args.frames, progress=bar.update)
     if args.json:
-        print(json.dumps({"dataset": str(out), "camera": args.camera, "frames": count}))
+        output.print_json({"dataset": str(out), "camera": args.camera, "frames": count})
     else:
         ended = "" if count == args.frames else " (the recording ended early)"
         print(f"wrote {count} frames from {args.camera} to {out}{ended}")
@@ -99,8 +98,8 @@ def _record_sim(args: argparse.Namespace, out: Path) -> int:
         truth = record_sim(out, rig, args.seed, args.frames, profile=args.profile,
                            objects=args.objects, targets=args.targets, progress=bar.update)
     if args.json:
-        print(json.dumps({"dataset": str(out), "camera": "sim", "rig": rig.name,
-                          "frames": len(truth["frames"]), "truth": str(out / "truth.json")}))
+        output.print_json({"dataset": str(out), "camera": "sim", "rig": rig.name,
+                           "frames": len(truth["frames"]), "truth": str(out / "truth.json")})
     else:
         print(f"wrote {len(truth['frames'])} frames of the simulated {rig.name} rig to {out}")
     return options.EXIT_OK

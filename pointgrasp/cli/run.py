@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
-from pointgrasp.cli import options
+from pointgrasp.cli import options, output
 from pointgrasp.errors import UsageError
 
 NAME = "run"
@@ -79,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
                 grasps.run()
     report = grasps.report()
     if args.json:
-        print(json.dumps(report))
+        output.print_json(report)
     else:
         _print_picks(report)
     if grasps.stopped:

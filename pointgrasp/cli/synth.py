@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from pointgrasp.cli import options, output
@@ -41,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
         truth[frame_id] = scene.truth()
     writer.owner.write_json(out / "truth.json", {"frames": truth})
     if args.json:
-        print(json.dumps({"dataset": str(out), "frames": args.frames}))
+        output.print_json({"dataset": str(out), "frames": args.frames})
     else:
         print(f"wrote {args.frames} frames to {out}")
     return options.EXIT_OK

@@ -50,8 +50,9 @@ from drivers.robots.serial_link import (
     RobotTimeoutError,
 )
 from drivers.sim import SimRig, load_rig
-from drivers.sim.firmware import DOBOT_QUEUE_SIZE, FakeOpenDobot, _DobotBoard
+from drivers.sim.firmware import DOBOT_QUEUE_SIZE, FakeOpenDobot
 from drivers.sim.firmware import crc16_ccitt as firmware_crc
+from drivers.sim.firmware.dobot import _DobotBoard
 from tests.drivers.arm_probe import ArmProbe
 
 DEG = math.pi / 180

@@ -4,7 +4,8 @@ import pytest
 from drivers.errors import FrameError
 from drivers.frames import Intrinsics
 from drivers.registration import register_depth_to_color
-from drivers.synthetic import NOISELESS, SceneObject, TabletopScene, look_at, render
+from drivers.scene import SceneObject
+from drivers.synthetic import NOISELESS, TabletopScene, look_at, render
 
 COLOR_K = Intrinsics.from_fov(320, 240, 60.0)
 DEPTH_K = Intrinsics(540.0, 540.0, 318.0, 243.0, 640, 480)   # wider and finer than colour

@@ -3,7 +3,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.synthetic import NOISELESS, SceneObject, TabletopScene, look_at, render
+from drivers.scene import SceneObject
+from drivers.synthetic import NOISELESS, TabletopScene, look_at, render
 from pointgrasp.perception.grasp import GraspParams, fit_circle, grasp_uncertainty
 from pointgrasp.perception.scene import PerceptionParams, perceive
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from drivers.frames import Intrinsics, RGBDFrame
-from drivers.synthetic import SceneObject, TabletopScene, look_at, random_tabletop, render
+from drivers.scene import SceneObject
+from drivers.synthetic import TabletopScene, look_at, random_tabletop, render
 from pointgrasp.errors import ParameterError
 from pointgrasp.perception.evaluate import score_scene
 from pointgrasp.perception.grasp import GraspParams

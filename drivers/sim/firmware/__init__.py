@@ -31,11 +31,10 @@ real drivers in :mod:`drivers.robots`, so they cannot agree with a driver's bugs
 """
 
 from drivers.sim.firmware.dobot import DOBOT_QUEUE_SIZE, FakeOpenDobot
-from drivers.sim.firmware.dobot import _DobotBoard as _DobotBoard  # tests feed a bare board
-from drivers.sim.firmware.dobot_frames import FPGA_STEP_COEFF, OpenDobotCommand, crc16_ccitt
+from drivers.sim.firmware.dobot_frames import OpenDobotCommand, crc16_ccitt
 from drivers.sim.firmware.marlin import BLOCK_BUFFER_SIZE, FakeMarlin
 
 __all__ = [
-    "BLOCK_BUFFER_SIZE", "DOBOT_QUEUE_SIZE", "FPGA_STEP_COEFF", "FakeMarlin", "FakeOpenDobot",
+    "BLOCK_BUFFER_SIZE", "DOBOT_QUEUE_SIZE", "FakeMarlin", "FakeOpenDobot",
     "OpenDobotCommand", "crc16_ccitt",
 ]

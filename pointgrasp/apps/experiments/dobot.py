@@ -13,6 +13,7 @@ import numpy as np
 from calibration.cartesian import CartesianFit, fit_least_squares, three_point
 from calibration.correction import AxisLinear, fit_axis_linear
 from calibration.scara import CalibrationError
+from drivers.errors import OutOfReachError
 from drivers.rigs import TARGET_MARKER_SIZE
 from drivers.rigs.kinematics import dobot_ik, tool_tip
 from drivers.sim import SimRig, TargetMarker, load_rig
@@ -230,7 +231,7 @@ def _dobot_tables(sim: SimRig, detector: MarkerDetector, T_ls: np.ndarray,
         except PerceptionError:
             failures.append({"stage": "grid", "point_m": point.round(4).tolist(),
                              "reason": f"marker {rig.marker.id} not seen at this point"})
-        except ParameterError as exc:
+        except (ParameterError, OutOfReachError) as exc:
             failures.append({"stage": "grid", "point_m": point.round(4).tolist(),
                              "reason": str(exc)})
         if progress is not None:

@@ -11,7 +11,6 @@ from collections.abc import Callable
 
 import numpy as np
 
-from drivers.errors import OutOfReachError
 from pointgrasp.errors import ParameterError
 from pointgrasp.tasks.run.plan import Planned, Planner
 
@@ -61,7 +60,7 @@ class Checks:
         for i, position in targets.items():
             try:
                 self.reach(position, f"target marker {i}")
-            except (ParameterError, OutOfReachError) as exc:
+            except ParameterError as exc:
                 self.log(str(exc))
                 continue
             if i not in used:
