@@ -1,7 +1,9 @@
 # pointgrasp: `make demo`, `make test`, `make bench`. Each sets up .venv first when
 # it is missing or older than pyproject.toml, installing the Debian packages that a
 # fresh machine lacks (Open3D needs libusb, libGL, libEGL, libX11 and libgomp; MuJoCo's
-# headless rendering needs Mesa's EGL and its CPU renderer, llvmpipe).
+# headless rendering needs Mesa's EGL and its CPU renderer, llvmpipe). Where the firmware
+# bundle is (../shared/firmware, or $POINTGRASP_FIRMWARE), also its compilers and libsimavr,
+# and `make test` first builds the real firmware (`make firmware`, cached) for its tests.
 
 PYTHON ?= python3
 VENV := .venv
@@ -11,8 +13,14 @@ SAMPLE := data/sample
 DEBIAN_PACKAGES := python3 python3-venv python3-pip libusb-1.0-0 libgl1 libegl1 libx11-6 \
 	libgomp1 libudev1 libegl-mesa0 libgl1-mesa-dri libgbm1 libopenni2-0
 REALDATA := ../shared/realdata
+FIRMWARE := $(or $(POINTGRASP_FIRMWARE),../shared/firmware)
+FIRMWARE_PACKAGES := gcc-avr avr-libc binutils-avr arduino-core-avr libsimavr-dev \
+	libsimavrparts1 gcc make
+ifneq ($(wildcard $(FIRMWARE)/build.sh),)
+DEBIAN_PACKAGES += $(FIRMWARE_PACKAGES)
+endif
 
-.PHONY: demo test bench lint system-packages clean
+.PHONY: demo test bench lint firmware system-packages clean
 
 demo: $(STAMP)
 	$(BIN)/pointgrasp run --rig sim --seed 0 --out out/demo --overwrite
@@ -21,7 +29,16 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
+	@if [ -f $(FIRMWARE)/build.sh ]; then $(MAKE) --no-print-directory firmware; fi
 	$(BIN)/python -m pytest
+
+# Marlin with the project's own settings for VICRA (ADVANCED_OK on and off), and open-dobot, built into the cache
+# (~/.cache/pointgrasp/firmware) that the tests use; rebuilt only when either changes.
+firmware: $(STAMP)
+	@mkdir -p out/firmware
+	$(BIN)/pointgrasp marlin-config --rig vicra > out/firmware/vicra-marlin.txt
+	$(BIN)/pointgrasp marlin-config --rig vicra --no-advanced-ok > out/firmware/vicra-marlin-ok.txt
+	$(BIN)/python -m drivers.sim.boards out/firmware/vicra-marlin.txt out/firmware/vicra-marlin-ok.txt
 
 bench: $(STAMP) $(SAMPLE)/truth.json
 	@if [ -d $(REALDATA)/realsense-tabletop ]; then \

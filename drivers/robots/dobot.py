@@ -1,8 +1,9 @@
-"""Dobot Arm V1.0 with the open-dobot firmware (FPGA board, firmware 1.2).
+"""Dobot Arm V1.0 with the open-dobot firmware (FPGA board, firmware 1.2.2).
 
 :class:`DobotRobot` is the :class:`~drivers.robots.base.Robot` over open-dobot's binary
 protocol at 115200 baud, as :class:`drivers.sim.firmware.FakeOpenDobot`
-implements it (written from the firmware). The frames and slices are those of
+implements it (written from the firmware, checked against the real firmware 1.2.2 on a
+simulated board). The frames and slices are those of
 :mod:`drivers.robots.dobot_protocol`; how a request is sent, resent and answered
 is told in :mod:`drivers.robots.dobot_link`.
 
@@ -20,6 +21,33 @@ is told in :mod:`drivers.robots.dobot_link`.
   reset) or that go on moving once there after a slice had to be resent (its
   reply was lost, so it may have been queued twice) are a fault, and the
   logical position stays where the last confirmed move left it.
+- The firmware assumed is open-dobot 1.2.2 as users flash it (``CMD_QUEUE_SIZE``
+  200, so 199 slices; the newest open-dobot queues 100 and has a command 13, not
+  used here). Its counters add each slice's steps, reported by the FPGA two
+  frames after the slice, signed by the direction byte of the *previous* slice
+  it sent (``prevMotorDirections``); an idle frame (``writeSpiRest``) leaves
+  that record alone. So a slice followed by an idle frame is counted with the
+  directions of the slice before it: on a fresh board a lone 44-step base slice
+  counted -44, and a move whose second slice came one frame late, or whose slow
+  joint stepped only in the last slice after an empty one, was miscounted the
+  same way. The driver avoids it by never letting a direction change ride on a
+  slice with steps: all the slices of a move carry one direction byte
+  (:func:`~drivers.robots.dobot_protocol.move_control`: a joint that does not
+  move, or has no step in a slice, keeps its bit), and when that byte differs
+  from the last slice's (or is unknown: at connection, after a stop) an empty
+  slice with the new byte goes first. Every slice with steps is then preceded
+  by one with its directions, and it is counted right whenever the next slice
+  comes, whatever the host's latency.
+- The idle frames of 1.2.2 carry the servo values of the last ``CMD_STEPS`` the
+  board *received* with their bytes swapped (``writeSpiRest`` writes them high
+  byte first; the slices' frames low byte first): after a move the gripper
+  and the tool would be sent elsewhere (tool 512 as 2, gripper 480 as 57345)
+  until the next one. So every batch of slices ends with an empty slice whose
+  set-points are byte-swapped
+  (:func:`~drivers.robots.dobot_protocol.idle_servo_value`): its own frame
+  carries them swapped, once (20 ms), and every idle frame after it the right
+  values. An idle frame inside a move (the host was late with a slice) still
+  carries them swapped; the firmware leaves no way around that.
 - The counters are set (``CMD_SET_COUNTERS``) to the logical position in steps
   at connection and by :meth:`DobotRobot.set_position`, so after
   :meth:`DobotRobot.stop` (``CMD_EMERGENCY_STOP``: the queue is cleared, the
@@ -70,6 +98,8 @@ from drivers.robots.dobot_protocol import (
     encode_frame,
     encode_steps_payload,
     gripper_value,
+    idle_servo_value,
+    move_control,
     plan_slices,
     tool_value,
 )
@@ -145,6 +175,7 @@ class DobotRobot(DobotLink):
         self._gripper = GRIPPER_RANGE[1]                 # open
         self._tool = 0
         self._counters = self._steps_of(self.logical)
+        self._control: int | None = None          # direction byte of the last slice queued
         self._in_flight: tuple[tuple[int, ...], tuple[int, ...]] | None = None
         self._open(READ_POLL_S)
 
@@ -178,16 +209,20 @@ class DobotRobot(DobotLink):
         if not slices:
             self.logical = target                  # less than a step: remembered, not sent
             return
+        control = move_control(steps, self._control)
         # Each request takes the lock on its own, so stop() can come in between.
         self._check_counters(generation)
         start = self._counters
         expected = tuple(c + s for c, s in zip(start, steps, strict=True))
         self._in_flight = (start, expected)        # where a stop may find the counters
         ambiguous = self.stats.ambiguous
+        if control != self._control:               # the direction change rides on no steps
+            self._queue_slice((0, 0, 0), generation, control)
         for piece in slices:
-            self._queue_slice(piece, generation)
+            self._queue_slice(piece, generation, control)
+        self._queue_idle_servos(generation)
         self.last_command = summary + f" in {len(slices)} slices"
-        queued = min(len(slices), BOARD_QUEUE_SLOTS)
+        queued = min(len(slices) + 2, BOARD_QUEUE_SLOTS)
         self._wait_counters(start, expected,
                             time.monotonic() + self.timeout_s + 2 * queued * SLICE_S, generation)
         if self.stats.ambiguous != ambiguous:
@@ -227,6 +262,7 @@ class DobotRobot(DobotLink):
         if self._closed:
             return
         self._stops += 1                           # a move in another thread stops asking
+        self._control = None                       # which slices ran is unknown
         try:
             self._write(RESYNC + encode_frame(DobotCommand.EMERGENCY_STOP)[0],
                         "CMD_EMERGENCY_STOP")
@@ -329,22 +365,28 @@ class DobotRobot(DobotLink):
                       "CMD_SET_COUNTERS " + " ".join(map(str, counters)), repeatable=True)
 
     # --- requests -------------------------------------------------------------------------
-    def _queue_slice(self, piece: Sequence[int], generation: int) -> None:
+    def _queue_slice(self, piece: Sequence[int], generation: int, control: int,
+                     servos: tuple[int, int] | None = None) -> None:
         """Queue one slice; while the queue is full, send it again a slice time later.
 
-        A full queue frees a slot every 20 ms; one that stays full for ``timeout_s``
-        and a few slices more means the board stopped running slices: a fault. The
-        lock is taken per request, never across the waits, so :meth:`stop` gets in.
+        ``control`` is its direction byte, ``servos`` the set-points it carries
+        (default the driver's). A full queue frees a slot every 20 ms; one that
+        stays full for ``timeout_s`` and a few slices more means the board stopped
+        running slices: a fault. The lock is taken per request, never across the
+        waits, so :meth:`stop` gets in.
         """
-        payload = encode_steps_payload(piece, self._gripper, self._tool)
+        gripper, tool = (self._gripper, self._tool) if servos is None else servos
+        payload = encode_steps_payload(piece, gripper, tool, control)
         text = ("CMD_STEPS " + " ".join(f"{n}={s:+d}" for n, s in
                                         zip(self.joint_names, piece, strict=True))
-                + f" gripper={self._gripper} tool={self._tool}")
+                + f" dir={control:03b} gripper={gripper} tool={tool}")
         deadline = time.monotonic() + self.timeout_s + 4 * SLICE_S
         while True:
             if self._request(DobotCommand.STEPS, payload, text, repeatable=False,
                              generation=generation)[0]:
                 self.stats.slices += 1
+                if self._stops == generation:      # a stop since may have cleared it
+                    self._control = control
                 return
             self.stats.queue_full += 1
             if time.monotonic() >= deadline:
@@ -352,11 +394,17 @@ class DobotRobot(DobotLink):
                                              "full: it runs no slices"))
             time.sleep(SLICE_S)
 
+    def _queue_idle_servos(self, generation: int) -> None:
+        """The empty slice that ends a batch: the idle frames after it carry the servos."""
+        self._queue_slice((0, 0, 0), generation, 0 if self._control is None else self._control,
+                          (idle_servo_value(self._gripper), idle_servo_value(self._tool)))
+
     def _servo_slice(self, gripper: int, tool: int) -> None:
         generation = self._stops
         self._gripper, self._tool = gripper, tool
-        self._queue_slice((0, 0, 0), generation)
-        time.sleep(2 * SLICE_S + self.servo_wait_s)
+        self._queue_slice((0, 0, 0), generation, 0 if self._control is None else self._control)
+        self._queue_idle_servos(generation)
+        time.sleep(3 * SLICE_S + self.servo_wait_s)
 
     def _switch(self, command: DobotCommand, on: bool) -> None:
         self._check_usable()

@@ -24,6 +24,14 @@ exchanges frames (:mod:`drivers.robots.dobot_protocol`) with the board:
   separate: the board resets as its port opens, and the driver asks
   ``CMD_READY`` for up to ``boot_timeout_s`` (5 s by default) before it gives
   up.
+- Long replies are spaced: open-dobot 1.2.2 answers inside the loop that must
+  end before the FPGA's next 20 ms frame (``processSerialBuffer``: a fixed
+  budget of iterations, with the reply's bytes written out blocking), so two
+  14-byte replies (``CMD_GET_COUNTERS``, ``CMD_GET_ACCELS``) in one frame make it
+  miss the next frame, whose step report is then lost from the counters (and
+  its slice runs a frame late). Measured on the simulated board: one such
+  reply per frame is safe, two miss a frame. The driver sends one at least
+  :data:`LONG_REPLY_GAP_S` after the last one's reply, so never two in a frame.
 - On a fault the driver sends ``0xFF x 20`` and ``CMD_EMERGENCY_STOP``, raises a
   typed :class:`~drivers.robots.serial_link.RobotError` naming the port and the last
   command, and then refuses every call until a new one connects.
@@ -41,6 +49,7 @@ from typing import TYPE_CHECKING
 from drivers.robots.dobot_protocol import (
     REPLY_SIZE,
     RESYNC,
+    SLICE_S,
     DobotCommand,
     DobotReplyError,
     check_reply,
@@ -67,6 +76,8 @@ WRITE_TIMEOUT_S = 0.2             # a write the port does not take by then: the 
 RESYNC_QUIET_S = 2 * READ_POLL_S  # after a resync, this much silence: the board is done
 DRAIN_LIMIT_S = 0.2               # a board still sending unasked after this babbles: a fault
 _DRAIN_CHUNK = 4096               # a drain's read: more than a healthy board ever owes
+LONG_REPLY_GAP_S = 2 * SLICE_S    # between 14-byte replies: never two in one FPGA frame
+_LONG_REPLIES = (DobotCommand.GET_COUNTERS, DobotCommand.GET_ACCELS)
 
 
 
@@ -142,6 +153,7 @@ class DobotLink(SerialArm):
         self._io = threading.RLock()            # one exchange (request and reply) at a time
         self._tx = threading.RLock()            # one write at a time: frames never interleave
         self._stops = 0                         # stop() calls so far: a request's generation
+        self._long_reply_at = -LONG_REPLY_GAP_S  # monotonic time of the last long reply
 
     def _request(self, command: DobotCommand, payload: bytes, text: str, *,
                  repeatable: bool, generation: int | None = None,
@@ -175,6 +187,9 @@ class DobotLink(SerialArm):
                 if command == DobotCommand.STEPS:
                     self.stats.ambiguous += 1      # no reply: taken, or not, or twice?
                 self._resync(deadline)
+            long_reply = command in _LONG_REPLIES
+            if long_reply:
+                self._space_long_reply(deadline)
             self._drain(0.0)
             self._write(frame, text)
             tries += 1
@@ -182,6 +197,8 @@ class DobotLink(SerialArm):
             if deadline is not None:
                 read_deadline = min(read_deadline, deadline)
             raw = self._read_exact(size + 2, read_deadline, stopped)
+            if long_reply:
+                self._long_reply_at = time.monotonic()
             if generation is not None and len(raw) < size + 2:
                 self._check_stop(generation)       # the wait was cut short by stop()
             try:
@@ -194,6 +211,14 @@ class DobotLink(SerialArm):
                 _log.debug("%s: %s: %s (try %d)", self.port, text, error, attempt + 1)
         raise self._fail(self._error(RobotTimeoutError, f"no valid reply in {tries} tries "
                                      f"of {self.timeout_s:g} s"))
+
+    def _space_long_reply(self, deadline: float | None) -> None:
+        """Wait until :data:`LONG_REPLY_GAP_S` after the last long reply (not past ``deadline``)."""
+        wait = self._long_reply_at + LONG_REPLY_GAP_S - time.monotonic()
+        if deadline is not None:
+            wait = min(wait, deadline - time.monotonic())
+        if wait > 0:
+            time.sleep(wait)
 
     def _check_stop(self, generation: int) -> None:
         if self._stops != generation:

@@ -1,4 +1,4 @@
-"""The open-dobot firmware's wire protocol (FPGA board, firmware 1.2): frames, CRC, slices.
+"""The open-dobot firmware's wire protocol (FPGA board, firmware 1.2.2): frames, CRC, slices.
 
 Pure functions and constants, no port, written from the firmware (``dobot.h``) as
 :class:`drivers.sim.firmware.FakeOpenDobot` implements it:
@@ -15,6 +15,13 @@ Pure functions and constants, no port, written from the firmware (``dobot.h``) a
   16-bit little-endian). Every step count up to :data:`MAX_EXACT_SLICE_STEPS`
   survives the period's round trip exactly. The board queues
   :data:`BOARD_QUEUE_SLOTS` slices and answers 0 when its queue is full.
+- Firmware 1.2.2 (the release users flash; its ``CMD_QUEUE_SIZE`` is 200, the
+  newest open-dobot has 100 and a command 13) counts each slice's steps with the
+  direction byte of the slice the Mega sent *before* it whenever the FPGA frame
+  after it carries no slice (``writeSpiRest`` does not move its record of the
+  directions on), and its idle frames carry the servo set-points of the last
+  ``CMD_STEPS`` it received with their two bytes swapped. :func:`move_control`
+  and :func:`idle_servo_value` are what a host needs to stay exact on it.
 """
 
 from __future__ import annotations
@@ -29,7 +36,8 @@ from drivers.errors import DriverError
 __all__ = [
     "DobotCommand", "DobotReplyError", "REPLY_SIZE", "check_reply", "crc16_ccitt",
     "decode_steps_payload", "encode_frame", "encode_steps_payload", "gripper_value",
-    "period_wire", "plan_slices", "slice_steps_of_wire", "tool_value",
+    "idle_servo_value", "move_control", "period_wire", "plan_slices", "slice_steps_of_wire",
+    "tool_value",
 ]
 
 SLICE_S = 0.020                   # one CMD_STEPS slice: the FPGA's 50 Hz window (s)
@@ -149,7 +157,33 @@ def tool_value(angle: float) -> int:
     return round(TOOL_MAX * min(max(math.degrees(angle) / TOOL_MAX_DEG, 0.0), 1.0))
 
 
-def encode_steps_payload(steps: Sequence[int], gripper: int, tool: int) -> bytes:
+def move_control(steps: Sequence[int], previous: int | None) -> int:
+    """The direction byte for every slice of a move of ``steps`` (signed, per joint).
+
+    A moving joint's bit follows the sign of its steps (:data:`COUNTER_SIGNS`); a
+    joint that does not move keeps its bit from ``previous`` (0 when unknown), so
+    that one byte serves all of a move's slices, its empty ones included.
+    """
+    control = 0
+    for i, (count, sign) in enumerate(zip(steps, COUNTER_SIGNS, strict=True)):
+        bit = count * sign > 0 if count else previous is not None and (previous >> i) & 1
+        control |= int(bit) << i
+    return control
+
+
+def idle_servo_value(value: int) -> int:
+    """The set-point to send so that the board's idle frames carry ``value`` (16 bits).
+
+    Firmware 1.2.2 keeps a received ``CMD_STEPS``'s servo values and writes them
+    high byte first in its idle frames (``writeSpiRest``), while the slices' own
+    frames carry them as received, low byte first: sending the value byte-swapped
+    puts ``value`` in every idle frame that follows.
+    """
+    return ((value & 0xFF) << 8) | (value >> 8 & 0xFF)
+
+
+def encode_steps_payload(steps: Sequence[int], gripper: int, tool: int,
+                         control: int | None = None) -> bytes:
     """The 17-byte payload of ``CMD_STEPS`` for one slice.
 
     Parameters
@@ -158,16 +192,23 @@ def encode_steps_payload(steps: Sequence[int], gripper: int, tool: int) -> bytes
         Signed motor steps of base, rear arm and forearm in this slice, each at most
         :data:`MAX_EXACT_SLICE_STEPS` in magnitude.
     gripper, tool : int
-        Servo set-points (:func:`gripper_value`, :func:`tool_value`).
+        Servo set-points (:func:`gripper_value`, :func:`tool_value`), 16 bits.
+    control : int, optional
+        The direction byte (:func:`move_control`); by default the steps' own signs,
+        0 for a joint without steps. It must agree with every joint that steps.
     """
-    control, wire = 0, b""
-    for i, (count, sign) in enumerate(zip(steps, COUNTER_SIGNS, strict=True)):
+    own = move_control(steps, None)
+    if control is None:
+        control = own
+    moving = sum(1 << i for i, count in enumerate(steps) if count)
+    if (control ^ own) & moving or not 0 <= control <= 7:
+        raise ValueError(f"direction byte {control:#x} disagrees with steps {list(steps)}")
+    wire = b""
+    for count in steps:
         if abs(count) > MAX_EXACT_SLICE_STEPS:
             raise ValueError(f"{abs(count)} steps in one slice: at most "
                              f"{MAX_EXACT_SLICE_STEPS} are exact")
         wire += period_wire(abs(count))
-        if count * sign > 0:
-            control |= 1 << i
     return wire + bytes([control]) + gripper.to_bytes(2, "little") + tool.to_bytes(2, "little")
 
 

@@ -22,10 +22,16 @@ returns once the move is done. ``set_gripper`` and ``rotate_tool`` send
 
 The step check: after each move's ``M400`` the driver sends ``M114`` and requires
 ``Count`` (machine steps) to equal ``round(native x steps per unit)``, Marlin's
-own rounding of the native position (``G92`` shifts only the logical one), one
-step either way allowed only within 1e-3 of a half step. A mismatch (a move lost or
-cut short) is a :class:`~drivers.robots.serial_link.StepCountError`; a move is believed
-only once its count checks out.
+own rounding of its native position (``G92`` shifts only the logical one). The
+driver does not know that native position exactly: Marlin powers up believing it
+stands at the minimum corner (``X_MIN_POS`` ..., not a whole step), and a board that
+was already running stands wherever its last host left it. So the driver keeps,
+per joint, the range of native positions that agree with every count seen: one step
+wide at connection (``Count`` +-0.5 step), narrowed by each move's count, and moved
+by each move's commanded change. A count outside what that range allows (a move
+lost or cut short) is a :class:`~drivers.robots.serial_link.StepCountError`; a move
+is believed only once its count checks out. The range is widened by 1e-3 step for
+the board's 32-bit floats.
 
 Power the arm up in its start pose (the rig's ``start``: VICRA shoulder 0 deg,
 elbow 90 deg, z 250 mm) or pass ``position=`` for where it is. The driver
@@ -67,6 +73,7 @@ if TYPE_CHECKING:
 __all__ = ["DEFAULT_BAUDRATE", "MarlinRobot"]
 
 DEFAULT_BAUDRATE = 250000       # Configuration.h's BAUDRATE (drivers.robots.marlin_protocol)
+FLOAT_SLACK_STEPS = 1e-3        # steps: what the board's 32-bit float sums may differ by
 
 
 class MarlinRobot(MarlinLink):
@@ -135,7 +142,9 @@ class MarlinRobot(MarlinLink):
         # Machine steps per Marlin unit, computed as the firmware computes them.
         self._spu = {j.name: j.steps_per_unit * (math.pi / 180.0 if j.unit == "rad" else 1e-3)
                      for j in rig.joints}
-        self._native: dict[str, float] = {}     # Marlin's native position (G92 leaves it)
+        # The native positions (Marlin units; G92 leaves them) that agree with every
+        # Count seen: (lowest, highest) per joint.
+        self._native: dict[str, tuple[float, float]] = {}
         self._counts: dict[str, int] = {}       # M114's Count at the last check
         self._open(READ_POLL_S)
 
@@ -147,8 +156,6 @@ class MarlinRobot(MarlinLink):
         ------
         RobotLimitError
             When a target leaves the rig's soft limits; nothing is sent.
-        FirmwareLimitError
-            When the firmware refuses the move at its soft endstops; nothing moved.
         RobotError
             On a fault (the arm is stopped with ``M112`` first).
         """
@@ -170,7 +177,8 @@ class MarlinRobot(MarlinLink):
         command = f"G1 {' '.join(words)} F{format_number(60.0 * length / duration_s, 3)}"
         for name, target in targets.items():
             self._check_fw_limit(name, target, command)
-        native = {n: self._native[n] + changes.get(n, 0.0) for n in self.joint_names}
+        native = {n: (lo + changes.get(n, 0.0), hi + changes.get(n, 0.0))
+                  for n, (lo, hi) in self._native.items()}
         self._command(command)
         self._command("M400", work_s=duration_s)
         # Believe the move only once the board's step count says it happened.
@@ -225,7 +233,8 @@ class MarlinRobot(MarlinLink):
         command = "G92 " + " ".join(words)
         for name, value in values.items():
             self._check_fw_limit(name, value, command)
-        self._command(command)
+        report = self._command(command)
+        self._take_g92_counts(report, values)
         for name, value in values.items():
             self._fw[name] = value
             self.logical[name] = value / self._scale[name]
@@ -261,47 +270,71 @@ class MarlinRobot(MarlinLink):
         self._fw = {n: float(format_number(self._fw[n])) for n in self.joint_names}
         self.logical = {n: self._fw[n] / self._scale[n] for n in self.joint_names}
         self._command("G91")                    # every move is relative
-        # The step counts from here on are checked against what is commanded; Marlin's
-        # native position starts on the step grid (0 at boot), so steps / spu is exact.
+        # The step counts from here on are checked against what is commanded; the native
+        # position is known to within the step that Count rounds it to.
         self._counts = self._read_counts()
-        self._native = {n: self._counts[n] / self._spu[n] for n in self.joint_names}
+        self._native = {n: ((c - 0.5) / self._spu[n], (c + 0.5) / self._spu[n])
+                        for n, c in self._counts.items()}
 
     # --- step counts ----------------------------------------------------------------------
+    @staticmethod
+    def _parse_counts(lines: list[str]) -> dict[str, int] | None:
+        """``Count`` per axis letter from the first position report in ``lines``."""
+        for text in lines:
+            if classify_reply(text).kind is ReplyKind.POSITION:
+                counts = M114_RE.findall(text.split(" Count ", 1)[1])
+                return {axis: int(float(value)) for axis, value in counts}
+        return None
+
     def _read_counts(self) -> dict[str, int]:
         """M114's ``Count`` (machine steps) per joint."""
-        for text in self._command("M114"):
-            reply = classify_reply(text)
-            if reply.kind is ReplyKind.POSITION:
-                counts = dict(M114_RE.findall(text.split(" Count ", 1)[1]))
-                if all(self._axis[n] in counts for n in self.joint_names):
-                    return {n: int(float(counts[self._axis[n]])) for n in self.joint_names}
+        counts = self._parse_counts(self._command("M114")) or {}
+        if all(self._axis[n] in counts for n in self.joint_names):
+            return {n: counts[self._axis[n]] for n in self.joint_names}
         raise self._fail(self._error(
             UnexplainedReplyError, "M114 was answered without its position report: the "
             "replies are out of step with the lines (an unexplained 'ok' came earlier)"))
 
-    def _verify_counts(self, native: dict[str, float], command: str) -> None:
-        """After ``M400``: Count must have changed by exactly the steps commanded.
+    def _take_g92_counts(self, report: list[str], values: dict[str, float]) -> None:
+        """G92's position report: a Count that changed means a board without workspace
+        offsets (``NO_WORKSPACE_OFFSETS``), whose G92 sets the native position itself."""
+        counts = self._parse_counts(report) or {}
+        for name, value in values.items():
+            count = counts.get(self._axis[name])
+            if name in self._counts and count is not None and count != self._counts[name]:
+                self._counts[name] = count
+                self._native[name] = (value, value)
 
-        Marlin plans ``round(native x spu)`` minus the steps already planned; on a
-        board with 32-bit floats a product within 1e-3 of a half step may round the
-        other way, so one step either way is allowed there, and only there.
+    def _verify_counts(self, native: dict[str, tuple[float, float]], command: str) -> None:
+        """After ``M400``: Count must be one that the native range allows.
+
+        Marlin plans ``round(native x spu)`` minus the steps already planned; every
+        native position in the range (widened by :data:`FLOAT_SLACK_STEPS` for the
+        board's 32-bit floats) gives one of at most two neighbouring counts. The count
+        seen then narrows the range to the positions that give it.
         """
         counts = self._read_counts()
-        wrong = []
+        wrong, narrowed = [], {}
         for name in self.joint_names:
-            exact = native[name] * self._spu[name]
-            expected = round(exact)
-            ambiguous = abs(abs(exact - math.floor(exact)) - 0.5) < 1e-3
-            if counts[name] != expected and not (ambiguous and abs(counts[name] - expected) <= 1):
-                wrong.append(f"{name} {counts[name] - self._counts[name]:+d} steps, "
-                             f"{expected - self._counts[name]:+d} commanded")
+            spu, (lo, hi) = self._spu[name], native[name]
+            first = round(lo * spu - FLOAT_SLACK_STEPS)
+            last = round(hi * spu + FLOAT_SLACK_STEPS)
+            count = counts[name]
+            if not first <= count <= last:
+                allowed = (f"{first - self._counts[name]:+d}" if first == last else
+                           f"{first - self._counts[name]:+d}..{last - self._counts[name]:+d}")
+                wrong.append(f"{name} {count - self._counts[name]:+d} steps, {allowed} "
+                             "commanded")
+                continue
+            narrowed[name] = (max(lo, (count - 0.5 - FLOAT_SLACK_STEPS) / spu),
+                              min(hi, (count + 0.5 + FLOAT_SLACK_STEPS) / spu))
         if wrong:
             raise self._fail(self._error(
                 StepCountError, f"the board's step count (M114 Count) after {command!r} "
                 f"disagrees: {'; '.join(wrong)}: the move did not happen as sent",
                 command="M114"))
         self._counts = counts
-        self._native = dict(native)
+        self._native = narrowed
 
     def _check_fw_limit(self, name: str, target: float, command: str) -> None:
         """The soft-limit check in Marlin's units, exactly as the firmware sums positions."""

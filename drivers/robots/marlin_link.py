@@ -17,8 +17,9 @@ The host protocol it speaks
   :class:`~drivers.robots.serial_link.UnexplainedReplyError` (without ADVANCED_OK a stray
   ``ok`` shows as replies out of step: an ``M114`` answered without its report).
 - Before a line goes out, whatever came unasked must be ``echo:`` or busy. Lines
-  before an ``ok`` are output only for ``M114`` and ``M115``; for any other command
-  they, and bytes no Marlin prints (control or non-ASCII: line noise), are
+  before an ``ok`` are output only for ``M114`` and ``M115``, and M114's position
+  report for ``G92`` (Marlin 2.1 prints one after every ``G92``); for any other
+  command they, and bytes no Marlin prints (control or non-ASCII: line noise), are
   unexplained.
 - ``Resend: <n>`` (or ``rs <n>``) after a line error (``Error:checksum mismatch``,
   ...): the bare ``ok`` that follows is not an acknowledgement, and the line is sent
@@ -31,16 +32,15 @@ The host protocol it speaks
   :class:`~drivers.robots.serial_link.RobotTimeoutError`. ``busy: paused for user`` /
   ``input`` (the board waits for a person): a
   :class:`~drivers.robots.serial_link.FirmwareError`.
-- ``Error:Move out of range: ...`` (the fake firmware's soft-endstop refusal):
-  :class:`~drivers.robots.serial_link.FirmwareLimitError`, a
-  :class:`~drivers.robots.base.JointLimitError`; nothing moved and the driver goes on.
 - ``Error:Printer halted. kill() called!`` (``!!``, ``Printer stopped due to
   errors``): :class:`~drivers.robots.serial_link.FirmwareHaltedError`. ``start``
   mid-session (the board rebooted, its position is lost):
   :class:`~drivers.robots.serial_link.FirmwareRestartError`. Any other ``Error:`` or
   ``echo:Unknown command``: a FirmwareError. A failed read or write:
   :class:`~drivers.robots.serial_link.RobotLinkError`.
-- Every error above but FirmwareLimitError is a fault: the driver sends ``M112``
+- Every error above is a fault (Marlin 2.1 refuses no move at its soft endstops: it
+  clamps, or on an arm that never homed ignores them, so the driver's own limit check
+  before sending is the guard): the driver sends ``M112``
   (acted on at once by Marlin's emergency parser), raises the typed
   :class:`~drivers.robots.serial_link.RobotError` naming the port and the last command,
   and then refuses every call (``RobotFaultedError``) until a new one connects.
@@ -72,6 +72,7 @@ from typing import TYPE_CHECKING
 
 from drivers.robots.marlin_protocol import (
     COMMANDS_WITH_OUTPUT,
+    POSITION_REPORTERS,
     MarlinReply,
     MarlinReplyParser,
     ReplyKind,
@@ -80,7 +81,6 @@ from drivers.robots.marlin_protocol import (
 from drivers.robots.serial_link import (
     FirmwareError,
     FirmwareHaltedError,
-    FirmwareLimitError,
     FirmwareRestartError,
     RobotError,
     RobotLinkError,
@@ -126,6 +126,7 @@ class _Line:
     allowance: float              # s its ok may take after each write
     deadline: float               # monotonic s: the ok is due by then
     wants_output: bool            # lines before its ok are its output (M114, M115)
+    reports_position: bool        # M114's report before its ok is its output (G92)
     info: list[str] = field(default_factory=list)
     problem: MarlinReply | None = None    # the first Error: / Unknown command for it
     resend_from: int | None = None        # the board asked for this line again
@@ -342,8 +343,10 @@ class MarlinLink(SerialArm):
         wire = numbered_line(number, text)
         allowance = self.timeout_s + 2.0 * work_s
         self._write_line(wire, number)
+        code = text.split()[0]
         line = _Line(number, text, wire, allowance, time.monotonic() + allowance,
-                     wants_output=text.split()[0] in COMMANDS_WITH_OUTPUT)
+                     wants_output=code in COMMANDS_WITH_OUTPUT,
+                     reports_position=code in POSITION_REPORTERS)
         while True:
             reply = self._next_reply(line.deadline, line.allowance)
             if reply.kind is not ReplyKind.OK:
@@ -393,9 +396,10 @@ class MarlinLink(SerialArm):
             self.stats.busy += 1
         elif kind in (ReplyKind.LINE_ERROR, ReplyKind.ECHO):
             _log.debug("%s: %s", self.port, reply.text)
-        elif kind in (ReplyKind.LIMIT, ReplyKind.ERROR, ReplyKind.UNKNOWN_COMMAND):
+        elif kind in (ReplyKind.ERROR, ReplyKind.UNKNOWN_COMMAND):
             line.problem = line.problem or reply
-        elif kind in (ReplyKind.INFO, ReplyKind.POSITION) and line.wants_output:
+        elif (kind in (ReplyKind.INFO, ReplyKind.POSITION) and line.wants_output
+              or kind is ReplyKind.POSITION and line.reports_position):
             line.info.append(reply.text)
         else:
             raise self._reply_fault(reply, line.text)
@@ -430,9 +434,6 @@ class MarlinLink(SerialArm):
         """The answered line's output, or the error the firmware reported for it."""
         if line.problem is None:
             return line.info
-        if line.problem.kind is ReplyKind.LIMIT:
-            raise self._error(FirmwareLimitError, f"the firmware refused the move: "
-                              f"{line.problem.text}; nothing moved")
         raise self._fail(self._error(FirmwareError,
                                      f"the firmware answered {line.problem.text!r}"))
 

@@ -10,7 +10,10 @@ The Marlin configuration it expects
 -----------------------------------
 Marlin 2.1 on a RAMPS 1.4 (``MOTHERBOARD BOARD_RAMPS_14_EFB`` or a sibling),
 without kinematics: a "Cartesian" machine whose axes are the joints
-(:data:`AXIS_LETTERS`).
+(:data:`AXIS_LETTERS`). ``pointgrasp marlin-config --rig vicra|FILE.yaml`` prints it,
+derived from the rig file by :mod:`drivers.robots.marlin_config`: the firmware
+bundle's settings file (the default), or with ``--format header`` the ``#define``
+lines for ``Configuration.h`` / ``Configuration_adv.h``.
 
 ==========================================  =========================================
 ``Configuration.h`` / ``_adv.h``            value (VICRA, ``drivers/rigs/vicra.yaml``)
@@ -28,6 +31,8 @@ axes                                        X = shoulder (deg), Y = elbow (deg),
                                             Marlin never slows the driver's ``F``
 ``DEFAULT_MAX_ACCELERATION``                what the arm tolerates; a move then takes
                                             somewhat longer than its nominal duration
+                                            (``marlin-config``: ``max_speed`` in 0.2 s,
+                                            ``{ 300, 300, 200 }``)
 ``MIN/MAX_SOFTWARE_ENDSTOPS``               on, ``X_MIN_POS -120 X_MAX_POS 120``,
                                             ``Y_MIN_POS -140 Y_MAX_POS 140``,
                                             ``Z_MIN_POS 0 Z_MAX_POS 550``: the rig
@@ -61,7 +66,8 @@ from dataclasses import dataclass
 
 __all__ = [
     "AXIS_LETTERS", "COMMANDS_WITH_OUTPUT", "M114_RE", "MAX_REPLY_LINE", "MarlinReply",
-    "MarlinReplyParser", "ReplyKind", "SERVO_GRIPPER", "SERVO_MAX_DEG", "SERVO_TOOL",
+    "MarlinReplyParser", "POSITION_REPORTERS", "ReplyKind", "SERVO_GRIPPER", "SERVO_MAX_DEG",
+    "SERVO_TOOL",
     "classify_reply", "format_number", "gcode_checksum", "numbered_line",
 ]
 
@@ -70,6 +76,7 @@ SERVO_TOOL, SERVO_GRIPPER = 0, 1
 SERVO_MAX_DEG = 180             # a hobby servo's travel, M280's S range (deg)
 MAX_REPLY_LINE = 1024           # longer lines (noise without newlines) are cut
 COMMANDS_WITH_OUTPUT = ("M114", "M115")   # lines before their ok are their output
+POSITION_REPORTERS = ("G92",)   # print M114's report before their ok (Marlin 2.1's G92 does)
 M114_RE = re.compile(r"([XYZE]):\s*([-+]?\d+(?:\.\d*)?)")   # one axis of M114's report
 
 
@@ -83,7 +90,6 @@ class ReplyKind(enum.Enum):
     BUSY = "busy"                 # keepalive while a command runs (busy: processing)
     PAUSED = "paused"             # busy: paused for user / input: waits for a person
     LINE_ERROR = "line_error"     # checksum or sequence error; a Resend follows
-    LIMIT = "limit"               # a move refused at the soft endstops
     HALTED = "halted"             # killed (M112 or a fault) or stopped: no ok ever again
     ERROR = "error"               # any other Error:
     UNKNOWN_COMMAND = "unknown"   # the firmware does not know the command
@@ -115,7 +121,6 @@ _REPLY_PATTERNS: tuple[tuple[re.Pattern[str], ReplyKind], ...] = (
      ReplyKind.HALTED),
     (_words(r"error:\s*(?:" + "|".join(map(re.escape, _LINE_ERRORS)) + ")"),
      ReplyKind.LINE_ERROR),
-    (_words(r"error:\s*move out of range"), ReplyKind.LIMIT),
     (_words(r"error:"), ReplyKind.ERROR),
     (_words(r"echo:unknown command"), ReplyKind.UNKNOWN_COMMAND),
     (_words(r"start\Z"), ReplyKind.START),

@@ -24,6 +24,7 @@ from pointgrasp.cli import (
     experiment,
     jog,
     marker,
+    marlin_config,
     perceive,
     record,
     run,
@@ -33,7 +34,8 @@ from pointgrasp.cli.options import EXIT_BAD_INPUT, EXIT_OK, Parser
 from pointgrasp.errors import Interrupted, PointgraspError, UsageError
 
 # In the order ``pointgrasp --help`` lists them.
-COMMANDS = (perceive, batch, marker, synth, record, jog, calibrate, run, experiment, bench)
+COMMANDS = (perceive, batch, marker, synth, record, jog, marlin_config, calibrate, run, experiment,
+            bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

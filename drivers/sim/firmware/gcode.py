@@ -9,8 +9,11 @@ its code and words.
   is checked, as in Marlin. A line longer than ``MAX_CMD_SIZE`` (96) is cut to
   95 characters. Bytes are read as Latin-1, so no input can fail to decode.
 - ``N<n> ... *<checksum>``: the checksum is the XOR of every byte before ``*``.
-  A bad checksum, a line out of sequence, a numbered line without checksum, or
-  a checksum without a line number is refused (:class:`LineError`).
+  A bad checksum, a line out of sequence or a numbered line without checksum is
+  refused (:class:`LineError`); a line numbered as the last line taken or the one
+  before it is dropped without a word (:class:`DuplicateLine`: Marlin's "a resend
+  request was already in transit"). An unnumbered line's checksum is dropped
+  unchecked, as Marlin's parser does.
 """
 
 from __future__ import annotations
@@ -33,13 +36,16 @@ _MOVE_RE = re.compile(r"(?:N\s*[-+]?\d*\s*)?G0*[01](?![\d.])", re.IGNORECASE)
 ERR_LINE_NO = "Line Number is not Last Line Number+1, Last Line: "
 ERR_CHECKSUM = "checksum mismatch, Last Line: "
 ERR_NO_CHECKSUM = "No Checksum with line number, Last Line: "
-ERR_NO_LINE_NUMBER = "No Line Number with checksum, Last Line: "
 
 Params = dict[str, float | None]
 
 
 class LineError(ValueError):
     """A line Marlin refuses; the message is one of the ``ERR_*`` texts."""
+
+
+class DuplicateLine(LineError):
+    """A line numbered as one already taken (or the one before): Marlin drops it silently."""
 
 
 class LineReader:
@@ -99,7 +105,7 @@ def checksum(text: str) -> int:
 
 def line_number_as_sent(line: str) -> str | None:
     """The digits after a numbered line's ``N`` as the host sent them; None if unnumbered."""
-    if line[:1] not in ("N", "n"):
+    if line[:1] != "N":                        # as Marlin's ok_to_send reads it
         return None
     return _LINE_NUMBER_RE.match(line).group(1)
 
@@ -126,12 +132,12 @@ def strip_line_number(line: str, last_line: int) -> tuple[str, int]:
     ------
     LineError
         The line is refused; the host is to resend ``last_line + 1``.
+    DuplicateLine
+        The line repeats the last one taken or the one before: it is to be dropped.
     """
     star = line.rfind("*")
-    if line[0] not in "Nn":
-        if star >= 0:
-            raise LineError(ERR_NO_LINE_NUMBER)
-        return line, last_line
+    if line[0] != "N":                         # Marlin wants a capital N to start the line
+        return (line[:star].strip() if star >= 0 else line), last_line
     number_match = _LINE_NUMBER_RE.match(line)
     number_text = number_match.group(1)
     is_m110 = "M110" in line.upper()
@@ -141,6 +147,8 @@ def strip_line_number(line: str, last_line: int) -> tuple[str, int]:
             number_text = m110.group(1)
     number = int(number_text) if number_text not in ("", "+", "-") else 0
     if number != last_line + 1 and not is_m110:
+        if last_line - 1 <= number <= last_line:
+            raise DuplicateLine(ERR_LINE_NO)
         raise LineError(ERR_LINE_NO)
     if star < 0:
         raise LineError(ERR_NO_CHECKSUM)

@@ -3,9 +3,12 @@
 X, Y and Z are the arm's joints in order, in degrees or millimetres
 (:mod:`drivers.sim.firmware.marlin_axes` has the table).
 
-- Position: Marlin's float logical position, starting at each joint's
-  ``start``. A move's steps are the rounded absolute step target minus the
-  planned step position, so rounding never accumulates.
+- Position: Marlin's float logical position. At power-up the board believes
+  it stands at the minimum corner (each joint's lower limit: ``X_MIN_POS``
+  ...; ``M114`` gives ``X:-120.00 Y:-140.00 Z:0.00 Count X:-5333 Y:-6222 Z:0``
+  on VICRA) until ``G92``, wherever the arm is; the host declares the real
+  pose with ``G92``. A move's steps are the rounded absolute step target minus
+  the planned step position, so rounding never accumulates.
 - Feed rate: ``F`` in units/min, modal, default 1500 (Marlin's 25 units/s). A
   block lasts the Euclidean length of the move in mixed units (deg and mm, as
   Marlin computes it) over the feed rate, stretched so no axis exceeds its
@@ -17,25 +20,28 @@ X, Y and Z are the arm's joints in order, in degrees or millimetres
   so 15 blocks, the one running included. ``G0``/``G1`` answer ``ok`` once
   queued. With the buffer full, the ``ok`` waits until a slot frees: that is
   Marlin's back-pressure.
-- Soft endstops on the logical position: a move naming an axis whose target
-  leaves ``joint.limits`` is refused with ``Error:Move out of range: X 130.00``
-  and ``ok``. Nothing moves and the position stays. Marlin would clip; this rig
-  wants refusal. ``G92`` moves the logical position, and the limits go with it.
+- Soft endstops: none in effect. Marlin applies them only to homed axes and
+  this arm never homes, so every move is taken (the host's own check is the
+  guard). ``G92`` shifts the logical position (a workspace offset: the native
+  position and ``Count`` stay) and prints M114's report.
 - Host protocol (:mod:`drivers.sim.firmware.gcode`): optional
   ``N<n> ... *<checksum>`` (XOR of every byte before ``*``), ``M110 N<n>``,
   ``Error:...`` + ``Resend: <n>`` + ``ok`` for a bad checksum, a line out of
-  sequence, a numbered line without checksum, or a checksum without a line
-  number. Comments after ``;`` are dropped before the checksum is checked, as
-  in Marlin. A line longer than ``MAX_CMD_SIZE`` (96) is cut to 95 characters.
+  sequence, or a numbered line without checksum; a line numbered as the last
+  one taken or the one before (a resend already in transit) is ignored without
+  a word; an unnumbered line's checksum is dropped. ``M999`` asks for the next
+  line again (``Resend: <n>``, ``ok``, then its own ``ok``). Comments after
+  ``;`` are dropped before the checksum is checked, as in Marlin. A line longer
+  than ``MAX_CMD_SIZE`` (96) is cut to 95 characters.
   Bytes are read as Latin-1, so no input can fail to decode. Unknown commands
   answer ``echo:Unknown command: "<cmd>"`` and ``ok``.
 - Keepalive: while a command waits (full buffer, ``M400``, ``G4``, ``G92``,
   ``M84``), ``echo:busy: processing`` is printed every ``M113`` seconds, 2 by
   default, in wall-clock time.
 - Emergency parser: ``M112`` acts the moment its line arrives, even while
-  another command waits. It halts the arm and prints
-  ``Error:Printer halted. kill() called!``. From then on every line is answered
-  with that error and no ``ok`` (a killed Marlin never sends ``ok`` again).
+  another command waits. It halts the arm and prints ``echo:M112 Shutdown`` and
+  ``Error:Printer halted. kill() called!``. From then on the board says nothing
+  at all (a killed Marlin loops in ``kill()`` until it is reset).
 
 Commands: ``G0``/``G1`` X Y Z F, ``G4`` P(ms)/S(s) (waits for the planner,
 then dwells; the arm holds still while simulated time passes), ``G90``/``G91``,
@@ -45,7 +51,7 @@ and accepted: a simulated motor keeps its holding torque, so disabling loses
 no position), ``M84 S<s>`` (inactivity timeout, accepted), ``M110``, ``M112``,
 ``M113 S<s>``, ``M114`` (``X:.. Y:.. Z:.. E:0.00 Count X:.. Y:.. Z:..``; the
 position is the planned one and the counts are the steps done), ``M115``,
-``M203`` (set or report), ``M280 P0 S<deg>`` (tool servo, 0..180 deg,
+``M203`` (set or report), ``M999``, ``M280 P0 S<deg>`` (tool servo, 0..180 deg,
 :meth:`SimArm.set_tool`), ``M280 P1 S<deg>`` (gripper servo: S0 closed, S180
 fully open, width linear), ``M400``. Servo angles are whole degrees, as
 Marlin's ``value_int`` reads them. ``M280`` acts at once and does not wait for
@@ -120,12 +126,11 @@ class _MarlinBoard(Board):
         self._absolute = True
         self._feedrate = DEFAULT_FEEDRATE
         self._max_feedrate = [a.max_feedrate for a in self._axes]
-        self._position = [a.start for a in self._axes]     # logical (what M114 reports)
-        self._planned_steps = [round(a.start * a.steps_per_unit) for a in self._axes]
-        # Native position: boots on the step grid, as Marlin's does (0 there); G92 only
-        # shifts the logical position against it (workspace offset), as Marlin's does.
-        self._native = [s / a.steps_per_unit
-                        for s, a in zip(self._planned_steps, self._axes, strict=True)]
+        # Marlin powers up believing it is at the minimum corner (not a whole step);
+        # G92 only shifts the logical position against the native one.
+        self._position = [a.lo for a in self._axes]        # logical (what M114 reports)
+        self._native = [a.lo for a in self._axes]
+        self._planned_steps = [round(a.lo * a.steps_per_unit) for a in self._axes]
         self._counts = list(self._planned_steps)        # steps done by the arm
         self._running: Block | None = None             # the block the planner waits out
         self._quick_stopped = False                     # M410 cut the running block
@@ -137,7 +142,7 @@ class _MarlinBoard(Board):
             "M110": self._m110_line_number, "M112": self._m112_kill, "M113": self._m113_keepalive,
             "M114": self._m114_position, "M115": self._m115_info, "M203": self._m203_feedrate,
             "M280": self._m280_servo, "M400": self._m400_finish_moves,
-            "M410": self._m410_quick_stop,
+            "M410": self._m410_quick_stop, "M999": self._m999_resend,
         }
         self._threads = [
             threading.Thread(target=self._run_commands, name="marlin-commands", daemon=True),
@@ -164,7 +169,9 @@ class _MarlinBoard(Board):
         for line in self._reader.lines(data):
             self._fw.received.append(line)
             if gcode.is_emergency_stop(line):
-                self._kill()
+                if not self._killed:
+                    self._say("echo:M112 Shutdown")
+                    self._kill()
                 continue
             if gcode.is_move(line) and self._fw._faults.take("restart"):
                 self._fw._reboot()               # this board is gone; the rest is lost
@@ -197,6 +204,10 @@ class _MarlinBoard(Board):
     def _line_error(self, message: str) -> None:
         """Marlin's gcode_line_error: the error, a resend request, and ``ok``."""
         self._say(f"Error:{message}{self._last_line}")
+        self._request_resend()
+
+    def _request_resend(self) -> None:
+        """Marlin's flush_and_request_resend: ``Resend: <last + 1>`` and a bare ``ok``."""
         self._say(f"Resend: {self._last_line + 1}")
         self._ok()
 
@@ -283,11 +294,12 @@ class _MarlinBoard(Board):
                 self._ok()
 
     def _process_line(self, line: str) -> None:
-        if self._killed:
-            self._say(KILLED_MESSAGE)
+        if self._killed:                          # a killed Marlin reads nothing more
             return
         try:
             command, self._last_line = gcode.strip_line_number(line, self._last_line)
+        except gcode.DuplicateLine:               # a resend already in transit: dropped
+            return
         except gcode.LineError as error:
             self._line_error(str(error))
             return
@@ -329,10 +341,6 @@ class _MarlinBoard(Board):
             if value is None:
                 continue
             target[i] = value if self._absolute else self._position[i] + value
-            tolerance = 1e-9 * max(1.0, abs(axis.lo), abs(axis.hi))
-            if not axis.lo - tolerance <= target[i] <= axis.hi + tolerance:
-                self._say(f"Error:Move out of range: {axis.letter} {target[i]:.2f}")
-                return
         # Steps are planned in native space: the logical target less the G92 shift.
         # Relative words add to it as they add to the logical position, bit for bit.
         native = list(self._native)
@@ -373,6 +381,7 @@ class _MarlinBoard(Board):
                 value = params.get(axis.letter)
                 if value is not None:
                     self._position[i] = value
+        self._m114_position(command, {})          # Marlin 2.1's G92 reports the position
 
     def _m84_disable(self, command: str, params: gcode.Params) -> None:
         """M18/M84: disable motors (a no-op here) once moves are done; S sets the timeout."""
@@ -401,7 +410,7 @@ class _MarlinBoard(Board):
         position = " ".join(f"{a.letter}:{p + 0.0:.2f}"
                             for a, p in zip(self._axes, self._position, strict=True))
         count = " ".join(f"{a.letter}:{c}" for a, c in zip(self._axes, counts, strict=True))
-        self._say(f"{position} E:0.00 Count {count}")
+        self._say(f"{position} Count {count}")          # no E: EXTRUDERS 0
 
     def _m115_info(self, command: str, params: gcode.Params) -> None:
         rig = self._arm.rig
@@ -427,7 +436,7 @@ class _MarlinBoard(Board):
             return
         index = int(index)
         if index not in (0, 1):
-            self._say(f"echo: Servo {index} out of range")
+            self._say(f"Error:Servo {index} out of range")
             return
         if params.get("S") is None:
             self._say(f"echo: Servo {index}: {self._servo_deg[index]}")
@@ -443,6 +452,12 @@ class _MarlinBoard(Board):
                 self._arm.set_gripper(rig.gripper_max_width * angle_deg / SERVO_MAX_DEG)
         except SimHaltedError:
             self._kill(halt_arm=False)
+
+    def _m999_resend(self, command: str, params: gcode.Params) -> None:
+        """M999: back to running (a stopped board; this one never stops) and, unless
+        ``S1``, ask for the line after the last one again."""
+        if not params.get("S"):
+            self._request_resend()
 
     def _m400_finish_moves(self, command: str, params: gcode.Params) -> None:
         self._wait(self._planner_empty)

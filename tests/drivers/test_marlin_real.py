@@ -1,0 +1,366 @@
+"""The real :class:`~drivers.robots.marlin.MarlinRobot` against the real Marlin 2.1.2.1.
+
+The firmware is built from the bundle (:mod:`drivers.sim.boards`, cached) with the
+settings that ``marlin-config`` derives from the VICRA rig file, and runs on a
+simulated RAMPS 1.4 whose pins are counted: every step and servo pulse checked here
+is one the firmware made. One board serves the module; a test that needs a fresh one
+(the power-up position known, or a halted board) restarts it. Nothing waits on the
+board's speed (0.8-2x real time) beyond the driver's own timeouts; the pins are read
+once the status file was rewritten after the driver returned.
+
+Protocol tests at the end run against the fake (:class:`~drivers.sim.firmware.FakeMarlin`)
+and the real firmware alike: where they differ, the fake is wrong.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import pytest
+
+serial = pytest.importorskip("serial")
+
+from drivers.robots.marlin import MarlinRobot  # noqa: E402
+from drivers.robots.marlin_config import marlin_settings, render_settings  # noqa: E402
+from drivers.robots.serial_link import (  # noqa: E402
+    FirmwareHaltedError,
+    RobotLimitError,
+    RobotStoppedError,
+    RobotTimeoutError,
+)
+from drivers.sim import SimRig, load_rig  # noqa: E402
+from drivers.sim.boards import BoardUnavailable, marlin_board  # noqa: E402
+from drivers.sim.firmware import FakeMarlin  # noqa: E402
+
+RIG = load_rig("vicra")
+AXES = {"shoulder": "X", "elbow": "Y", "z": "Z"}
+SPU = {j.name: j.steps_per_unit * (math.pi / 180 if j.unit == "rad" else 1e-3)
+       for j in RIG.joints}                                   # steps per deg or mm
+POWER_UP = {"shoulder": -120.0, "elbow": -140.0, "z": 0.0}   # Marlin's minimum corner
+SERVO_US = (544.0, 2400.0)      # Marlin's servo pulse at 0 and 180 deg (Servo.h)
+SERVO_TOLERANCE_US = 5.0        # the servo timer's resolution and the harness's sampling
+KILLED = "Error:Printer halted. kill() called!"
+
+
+def _unit(name: str, value: float) -> float:
+    """Marlin units (deg, mm) to the driver's SI units."""
+    return math.radians(value) if RIG.joint(name).unit == "rad" else value / 1000.0
+
+
+def _start_board(advanced_ok: bool):
+    try:
+        return marlin_board(render_settings(marlin_settings(RIG, advanced_ok=advanced_ok)))
+    except BoardUnavailable as error:
+        pytest.skip(f"real Marlin unavailable: {error}")
+
+
+@pytest.fixture(scope="module")
+def board():
+    with _start_board(advanced_ok=True) as running:
+        yield running
+
+
+@pytest.fixture
+def fresh(board):
+    """The module's board, restarted before the test and after it (a power-up board)."""
+    board.restart()
+    yield board
+    board.restart()
+
+
+def connect(board, **options) -> MarlinRobot:
+    """A driver on ``board``; a board already running prints no banner: wait 1 s for one."""
+    options.setdefault("boot_timeout_s", 1.0)
+    return MarlinRobot(RIG, board.port, **options)
+
+
+def pins(board) -> dict:
+    """The board's status once rewritten after this call (what the pins did so far)."""
+    first = board.status()
+    return board.wait_status(lambda s: s["real"] >= first["real"] + 0.25, timeout=20.0)
+
+
+def steps(status) -> dict[str, int]:
+    return {name: status[axis]["steps"] for name, axis in AXES.items()}
+
+
+def expected_steps(native0: dict[str, float], moved: dict[str, float]) -> dict[str, int]:
+    """Marlin's steps from native ``native0`` after relative moves summing to ``moved``."""
+    out = {}
+    for name, start in native0.items():
+        exact = (start + moved.get(name, 0.0)) * SPU[name]
+        assert abs(abs(exact - math.floor(exact)) - 0.5) > 1e-2, "a test value on a half step"
+        out[name] = round(exact) - round(start * SPU[name])
+    return out
+
+
+def servo_us(angle_deg: float) -> float:
+    return SERVO_US[0] + (SERVO_US[1] - SERVO_US[0]) * angle_deg / 180.0
+
+
+# ----------------------------------------------------------------------------- connection
+
+def test_connects_to_a_running_board_without_banner(board):
+    with connect(board) as robot:
+        assert robot.banner == []                      # the board was running already
+        assert robot.firmware_name.startswith("Marlin 2.1.2.1")
+        assert robot.emergency_parser                   # M115's Cap:EMERGENCY_PARSER:1
+        assert robot._advanced_ok is True
+        position = robot.firmware_position()            # G92 declared the rig's start
+        for joint in RIG.joints:
+            assert position[joint.name] == pytest.approx(joint.start, abs=1e-4)
+
+
+def test_connects_to_a_board_booting_as_the_port_opens(board):
+    board.restart()
+    with MarlinRobot(RIG, board.port, boot_timeout_s=5.0) as robot:
+        if not robot.banner:
+            pytest.skip("the harness dropped the banner before the port opened")
+        assert robot.banner[0] == "start"
+        assert "Marlin 2.1.2.1" in robot.banner
+        robot.move_joints({"shoulder": _unit("shoulder", 2.0)}, speed=2.0)
+
+
+# ----------------------------------------------------------------------------- moves
+
+def test_each_joint_both_signs_exact_steps_and_count(fresh):
+    """On a power-up board the native position is the minimum corner: every step known."""
+    moves = [("shoulder", 7.3), ("shoulder", -11.9), ("elbow", 12.1), ("elbow", -4.7),
+             ("z", 3.7), ("z", -8.1)]
+    with connect(fresh) as robot:
+        counts0 = robot._read_counts()
+        assert counts0 == {n: round(POWER_UP[n] * SPU[n]) for n in AXES}   # M114 Count
+        before, moved = steps(pins(fresh)), {}
+        for name, change in moves:
+            robot.move_joints({name: _unit(name, change)}, speed=2.0)
+            moved[name] = moved.get(name, 0.0) + change
+            done = {n: s - before[n] for n, s in steps(pins(fresh)).items()}
+            assert done == expected_steps(POWER_UP, moved), (name, change)
+            counts = robot._read_counts()
+            assert {n: counts[n] - counts0[n] for n in AXES} == done
+
+
+def test_several_joints_at_once(board):
+    with connect(board) as robot:
+        counts0, before = robot._read_counts(), steps(pins(board))
+        change = {"shoulder": 5.5, "elbow": -9.25, "z": 12.5}
+        robot.move_joints({n: _unit(n, v) for n, v in change.items()}, speed=1.5)
+        done = {n: s - before[n] for n, s in steps(pins(board)).items()}
+        counts = robot._read_counts()
+        for name, value in change.items():
+            assert done[name] == counts[name] - counts0[name]
+            assert abs(done[name] - value * SPU[name]) <= 1.0      # to one step
+        robot.move_joints({n: -_unit(n, v) for n, v in change.items()}, speed=2.0)
+        assert robot.logical == pytest.approx({j.name: j.start for j in RIG.joints})
+
+
+def test_long_move_keeps_busy_and_m400_is_the_barrier(board):
+    with connect(board) as robot:
+        before = steps(pins(board))
+        robot.move_joints({"shoulder": _unit("shoulder", 100.0)}, speed=0.5)   # > 3 s
+        assert robot.stats.busy >= 1                    # echo:busy: processing, every 2 s
+        at_return = steps(pins(board))                  # M400 answered: the move is over
+        later = steps(pins(board))
+        assert at_return == later
+        assert abs(later["shoulder"] - before["shoulder"] - 100.0 * SPU["shoulder"]) <= 1
+        robot.move_joints({"shoulder": _unit("shoulder", -100.0)}, speed=2.0)
+
+
+def test_limit_refused_before_sending(board):
+    with connect(board) as robot:
+        sent, before = robot.stats.lines_sent, steps(pins(board))
+        top = math.degrees(RIG.joint("shoulder").limits[1])
+        with pytest.raises(RobotLimitError):
+            robot.move_joints({"shoulder": _unit("shoulder", top + 1.0)}, speed=2.0)
+        assert robot.stats.lines_sent == sent
+        assert steps(pins(board)) == before
+        robot.move_joints({"shoulder": _unit("shoulder", 1.0)}, speed=2.0)   # still usable
+        robot.move_joints({"shoulder": _unit("shoulder", -1.0)}, speed=2.0)
+
+
+def test_g92_rezero_moves_nothing_and_shifts_the_limits(board):
+    with connect(board) as robot:
+        before = steps(pins(board))
+        robot.set_position({"shoulder": _unit("shoulder", 115.0), "z": _unit("z", 10.0)})
+        position = robot.firmware_position()            # M114's logical position
+        assert math.degrees(position["shoulder"]) == pytest.approx(115.0, abs=0.01)
+        assert position["z"] * 1000 == pytest.approx(10.0, abs=0.01)
+        assert steps(pins(board)) == before
+        with pytest.raises(RobotLimitError):            # 115 + 6 > 120: the driver's guard
+            robot.move_joints({"shoulder": _unit("shoulder", 6.0)}, speed=2.0)
+        robot.move_joints({"shoulder": _unit("shoulder", -4.5)}, speed=2.0)
+        done = steps(pins(board))["shoulder"] - before["shoulder"]
+        assert abs(done + 4.5 * SPU["shoulder"]) <= 1.0
+        robot.move_joints({"shoulder": _unit("shoulder", 4.5)}, speed=2.0)
+
+
+# ----------------------------------------------------------------------------- servos
+
+def test_servo_pulse_widths_follow_the_commanded_angle(board):
+    with connect(board, servo_wait_s=0.4) as robot:
+        for degrees in (0, 90, 180, 37):
+            robot.rotate_tool(math.radians(degrees))
+            assert pins(board)["S0"] == pytest.approx(servo_us(degrees), abs=SERVO_TOLERANCE_US)
+        top = RIG.gripper_max_width
+        for fraction in (0.0, 0.5, 1.0):
+            robot.set_gripper(fraction * top)           # 0-100 mm linear over 0-180 deg
+            assert pins(board)["S1"] == pytest.approx(servo_us(180 * fraction),
+                                                      abs=SERVO_TOLERANCE_US)
+
+
+# ----------------------------------------------------------------------------- stops
+
+def _move_in_thread(robot, change_deg: float):
+    caught: list[BaseException] = []
+
+    def run():
+        try:
+            robot.move_joints({"shoulder": _unit("shoulder", change_deg)}, speed=0.5)
+        except BaseException as error:                  # noqa: BLE001 - handed to the test
+            caught.append(error)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread, caught
+
+
+def _wait_for_motion(board, before: dict[str, int]) -> None:
+    board.wait_status(lambda s: steps(s)["shoulder"] != before["shoulder"], timeout=20.0)
+
+
+def test_m112_halts_the_board_at_once_and_it_stays_silent(fresh):
+    robot = connect(fresh)
+    before = steps(pins(fresh))
+    thread, caught = _move_in_thread(robot, 100.0)
+    _wait_for_motion(fresh, before)
+    with serial.Serial(fresh.port, 250000, timeout=0.1) as kill_switch:   # a second host
+        kill_switch.write(b"\nM112\n")
+        thread.join(30.0)
+    assert isinstance(caught[0], FirmwareHaltedError), caught
+    halted = steps(pins(fresh))
+    assert steps(pins(fresh)) == halted                 # the steppers stopped at once
+    assert 0 < halted["shoulder"] - before["shoulder"] < 100.0 * SPU["shoulder"] - 100
+    robot.close()
+    with pytest.raises(RobotTimeoutError):              # a killed Marlin answers nothing
+        connect(fresh, boot_timeout_s=0.2, timeout_s=1.0)
+
+
+def test_stop_quick_stops_a_move(fresh):
+    with connect(fresh) as robot:
+        before = steps(pins(fresh))
+        thread, caught = _move_in_thread(robot, 100.0)
+        _wait_for_motion(fresh, before)
+        robot.stop()                                    # M410, answered: no M112 needed
+        thread.join(30.0)
+        assert isinstance(caught[0], RobotStoppedError), caught
+        stopped = steps(pins(fresh))
+        assert steps(pins(fresh)) == stopped
+        assert stopped["shoulder"] - before["shoulder"] < 100.0 * SPU["shoulder"] - 100
+
+
+# ----------------------------------------------------------------------------- ADVANCED_OK off
+
+def test_without_advanced_ok():
+    with _start_board(advanced_ok=False) as plain, connect(plain) as robot:
+        assert robot._advanced_ok is False
+        before = steps(pins(plain))
+        robot.move_joints({"elbow": _unit("elbow", -6.6), "z": _unit("z", 2.2)}, speed=2.0)
+        done = {n: s - before[n] for n, s in steps(pins(plain)).items()}
+        assert abs(done["elbow"] + 6.6 * SPU["elbow"]) <= 1
+        assert abs(done["z"] - 2.2 * SPU["z"]) <= 1
+
+
+# ----------------------------------------------------------------------------- protocol parity
+
+class Host:
+    """A bare G-code host on a port: lines out, lines back."""
+
+    def __init__(self, port: str):
+        self.serial = serial.Serial(port, 250000, timeout=0.05)
+        time.sleep(0.5)                                 # the banner, if any, is not tested here
+        self.serial.reset_input_buffer()
+        self._buffer = b""
+
+    def send(self, text: str, number: int | None = None) -> None:
+        if number is not None:
+            body = f"N{number} {text}"
+            checksum = 0
+            for byte in body.encode():
+                checksum ^= byte
+            text = f"{body}*{checksum}"
+        self.serial.write(text.encode() + b"\n")
+
+    def lines(self, until: str = "ok", timeout: float = 20.0) -> list[str]:
+        """Lines up to and including the first starting with ``until`` (echo: left out)."""
+        out, deadline = [], time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self._buffer += self.serial.read(4096)
+            while b"\n" in self._buffer:
+                raw, self._buffer = self._buffer.split(b"\n", 1)
+                line = raw.decode("latin-1").strip()
+                if line and not (line.startswith("echo:") or line.startswith("//")):
+                    out.append(line)
+                if line.startswith(until):
+                    return out
+        return out
+
+    def close(self) -> None:
+        self.serial.close()
+
+
+@pytest.fixture(params=["fake", "real"])
+def power_up_port(request):
+    """A port of a board just powered up, with ADVANCED_OK: the fake's or the real one's."""
+    if request.param == "fake":
+        sim = SimRig(RIG, seed=0, profile="ideal")
+        with FakeMarlin(sim.arm, time_scale=1.0, reset_on_connect=False, boot_delay_s=0.0,
+                        advanced_ok=True) as fake:
+            yield fake.port
+    else:
+        board = request.getfixturevalue("board")
+        board.restart()
+        yield board.port
+        board.restart()
+
+
+def test_protocol_power_up_position_and_g92(power_up_port):
+    host = Host(power_up_port)
+    try:
+        host.send("M114")
+        assert host.lines() == ["X:-120.00 Y:-140.00 Z:0.00 Count X:-5333 Y:-6222 Z:0",
+                                "ok P15 B3"]
+        host.send("G92 X0 Y90 Z250", 5)                 # out of sequence: refused
+        assert host.lines() == ["Error:Line Number is not Last Line Number+1, Last Line: 0",
+                                "Resend: 1", "ok"]
+        host.send("M110 N0", 0)
+        assert host.lines() == ["ok N0 P15 B3"]
+        host.send("G92 X0 Y90 Z250", 1)                 # workspace offset: Count stays
+        assert host.lines() == ["X:0.00 Y:90.00 Z:250.00 Count X:-5333 Y:-6222 Z:0",
+                                "ok N1 P15 B3"]
+        host.send("N2 M114*7")                          # a wrong checksum
+        assert host.lines() == ["Error:checksum mismatch, Last Line: 1", "Resend: 2", "ok"]
+        host.send("M999")                               # asks for the next line again
+        assert host.lines(until="ok P") == ["Resend: 2", "ok", "ok P15 B3"]
+    finally:
+        host.close()
+
+
+def test_protocol_moves_past_the_soft_endstops_are_not_refused(power_up_port):
+    host = Host(power_up_port)
+    try:
+        host.send("G92 X0")
+        host.lines()
+        host.send("G1 X130 F6000")                      # never homed: nothing stops it
+        assert host.lines()[-1].startswith("ok P")
+        host.send("M400")
+        host.lines()
+        host.send("M114")
+        assert host.lines()[0].startswith("X:130.00 Y:-140.00 Z:0.00 Count X:444")
+        host.send("M112")
+        assert host.lines(until=KILLED, timeout=5.0) == [KILLED]
+        host.send("M114")
+        assert host.lines(timeout=1.0) == []            # halted: nothing more, not even errors
+    finally:
+        host.close()
