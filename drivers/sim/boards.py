@@ -46,7 +46,8 @@ _PACKAGE_PROBES: dict[str, Callable[[], bool]] = {
     "avr-libc": lambda: Path("/usr/lib/avr/include/avr/io.h").is_file(),
     "arduino-core-avr": lambda: Path("/usr/share/arduino/hardware/arduino/avr/cores").is_dir(),
     "libsimavr-dev": lambda: Path("/usr/include/simavr/sim_avr.h").is_file(),
-    "libsimavrparts1": lambda: any(Path("/usr/lib").glob("**/libsimavrparts.so*")),
+    "libsimavrparts1": lambda: any(Path("/usr/lib").glob("*/libsimavrparts.so.1"))
+    or Path("/usr/lib/libsimavrparts.so.1").is_file(),
     "gcc": lambda: shutil.which("gcc") is not None,
     "make": lambda: shutil.which("make") is not None,
     "python3": lambda: shutil.which("python3") is not None,

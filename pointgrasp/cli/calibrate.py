@@ -43,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from pointgrasp.tasks.run import json_ready
 
     with open_rig(args.rig, args.seed, args.profile, port=args.port, camera=args.camera,
+                  firmware=args.firmware,
                   baudrate=args.baudrate) as rig:
         spec = rig.spec
         methods = (("least_squares", "two_step") if spec.kind == "scara"

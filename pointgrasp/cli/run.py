@@ -65,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"pointgrasp: {message}", file=sys.stderr)
 
     with open_rig(args.rig, args.seed, args.profile, port=args.port, camera=args.camera,
+                  firmware=args.firmware,
                   baudrate=args.baudrate, objects=objects, targets=targets) as rig:
         if args.overwrite:
             files.clear()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from drivers.frames import Camera
 from drivers.rigs import RigSpec, load_rig
@@ -19,12 +19,18 @@ class OpenRig:
     robot: Robot
     camera: Camera
     sim: object | None = None
+    also_close: list = field(default_factory=list)
+    """What else the rig holds open (a simulated board, what follows its pins), closed last."""
 
     def close(self) -> None:
         try:
             self.robot.close()
         finally:
-            self.camera.close()
+            try:
+                self.camera.close()
+            finally:
+                for thing in self.also_close:
+                    thing.close()
 
     def __enter__(self) -> OpenRig:
         return self
@@ -41,17 +47,26 @@ class OpenRig:
 
 def open_rig(name: str, seed: int = 0, profile: str = "realistic", *, port: str | None = None,
              camera: str | None = None, baudrate: int | None = None,
-             camera_options: dict | None = None, objects: int = 0, targets: int = 0
-             ) -> OpenRig:
+             camera_options: dict | None = None, objects: int = 0, targets: int = 0,
+             firmware: str | None = None) -> OpenRig:
     """``sim`` / ``sim:dobot`` / ``sim:FILE.yaml``: a simulated rig with ``objects`` random
-    objects and ``targets`` target markers on its table; ``vicra`` / ``dobot`` /
+    objects and ``targets`` target markers on its table (``firmware="marlin"``: driven by
+    the real driver on real Marlin on a simulated board); ``vicra`` / ``dobot`` /
     ``FILE.yaml``: hardware, which needs ``port`` and ``camera``."""
     if name == "sim" or name.startswith("sim:"):
         from drivers.sim import SimRig
 
         sim = SimRig(load_rig(name.partition(":")[2] or "vicra"), seed=seed, profile=profile,
                      objects=objects, targets=targets)
-        return OpenRig(sim.rig, sim.robot, sim.camera, sim)
+        if firmware is None:
+            return OpenRig(sim.rig, sim.robot, sim.camera, sim)
+        try:
+            return _on_firmware(sim, firmware)
+        except BaseException:
+            sim.close()
+            raise
+    if firmware is not None:
+        raise UsageError("--firmware puts real firmware under the simulated rig: use --rig sim")
     spec = load_rig(name)
     if port is None or camera is None:
         raise UsageError(f"--rig {name} drives hardware: give --port and --camera (or use "
@@ -69,3 +84,27 @@ def open_rig(name: str, seed: int = 0, profile: str = "realistic", *, port: str 
     except BaseException:
         robot.close()
         raise
+
+
+def _on_firmware(sim, firmware: str) -> OpenRig:
+    """The simulated rig with the real driver on the real firmware of a simulated board,
+    whose pins turn the simulated arm (:mod:`drivers.sim.pin_follower`)."""
+    if firmware != "marlin" or sim.rig.kind != "scara":
+        raise UsageError(f"--firmware {firmware} does not drive the {sim.rig.name} rig (the "
+                         f"SCARA runs marlin)")
+    from drivers.robots.marlin import MarlinRobot
+    from drivers.robots.marlin_config import marlin_settings, render_settings
+    from drivers.sim.boards import marlin_board
+    from drivers.sim.pin_follower import FollowingCamera, PinFollower
+
+    board = marlin_board(render_settings(marlin_settings(sim.rig)))
+    follower = PinFollower(sim.arm, board)
+    try:
+        # The board starts as the driver connects, as an Arduino resets when its port opens.
+        robot = MarlinRobot(sim.rig, board.port)
+    except BaseException:
+        follower.close()
+        board.close()
+        raise
+    return OpenRig(sim.rig, robot, FollowingCamera(sim.camera, follower), sim,
+                   also_close=[follower, board, sim])

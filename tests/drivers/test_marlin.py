@@ -38,7 +38,6 @@ from drivers.robots.marlin_protocol import (
 from drivers.robots.serial_link import (
     FirmwareError,
     FirmwareHaltedError,
-    FirmwareLimitError,
     FirmwareRestartError,
     RobotFaultedError,
     RobotLimitError,
@@ -253,23 +252,18 @@ def test_move_past_a_soft_limit_is_refused_before_sending_and_nothing_moves(vicr
         assert robot.logical_position()["shoulder"] == pytest.approx(120 * DEG)
 
 
-def test_a_firmware_refusal_is_a_limit_error_and_nothing_moves(vicra):
-    # The driver believes in wider limits than the board: the board refuses.
+def test_the_board_refuses_no_move_past_its_soft_endstops(vicra):
+    # As real Marlin on an arm that never homed: the board takes the move, so the
+    # driver's own check before sending is the only guard. A driver that believes in
+    # wider limits than the board drives past them.
     wide = dataclasses.replace(vicra.rig, joints=tuple(
         dataclasses.replace(j, limits=(-math.pi, math.pi)) if j.unit == "rad" else j
         for j in vicra.rig.joints))
     probe = ArmProbe(vicra.arm)
-    with connected(vicra, arm=probe, rig=wide) as (fw, robot):
-        truth = vicra.joint_positions()
-        with pytest.raises(FirmwareLimitError, match="Move out of range: X 130.00") as caught:
-            robot.move_joints({"shoulder": 130 * DEG})
-        assert isinstance(caught.value, JointLimitError)
-        assert caught.value.port == fw.port and caught.value.command.startswith("G1 X130 F")
-        assert robot.faulted is None and not vicra.arm.halted
-        assert vicra.joint_positions() == truth and probe.moves() == []
-        assert robot.logical_position()["shoulder"] == 0.0
-        robot.move_joints({"shoulder": 5 * DEG}, speed=1.0)          # the link goes on
-        assert len(probe.moves()) == 1
+    with connected(vicra, arm=probe, rig=wide) as (_, robot):
+        robot.move_joints({"shoulder": 130 * DEG}, speed=2.0)
+        assert robot.faulted is None and len(probe.moves()) == 1
+        assert robot.firmware_position()["shoulder"] == pytest.approx(130 * DEG, abs=1e-4)
 
 
 # ----------------------------------------------------------------------------- protocol
@@ -612,7 +606,7 @@ REPLIES = [
     ("Error:Line Number is not Last Line Number+1, Last Line: 3", ReplyKind.LINE_ERROR),
     ("Error:No Checksum with line number, Last Line: 3", ReplyKind.LINE_ERROR),
     ("Error:No Line Number with checksum, Last Line: 3", ReplyKind.LINE_ERROR),
-    ("Error:Move out of range: X 130.00", ReplyKind.LIMIT),
+    ("Error:Move out of range: X 130.00", ReplyKind.ERROR),    # no Marlin 2.1 says it
     ("Error:Printer halted. kill() called!", ReplyKind.HALTED), ("!! Killed", ReplyKind.HALTED),
     ("Error:Thermal runaway", ReplyKind.ERROR),
     ('echo:Unknown command: "G29"', ReplyKind.UNKNOWN_COMMAND), ("start", ReplyKind.START),
