@@ -56,6 +56,7 @@ class PinFollower:
         self._applied = {axis: 0 for axis in self._axes}
         self._servos = {"S0": 0.0, "S1": 0.0}
         self._applied_real = -math.inf     # the harness's clock of the last applied status
+        self._moving = False
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.error: BaseException | None = None
@@ -70,7 +71,8 @@ class PinFollower:
             self._applied_real = -math.inf
 
     def sync(self, timeout: float = SYNC_TIMEOUT_S) -> None:
-        """Wait until a status written after this call has been applied to the arm.
+        """Wait until a status written after this call has been applied to the arm, and the
+        arm has come to rest where the pins have stopped.
 
         Raises
         ------
@@ -85,7 +87,8 @@ class PinFollower:
                 raise DriverError(f"the simulated arm stopped following the board: "
                                   f"{self.error}")
             with self._lock:
-                caught_up = self._applied_real > start_real + 0.1
+                # Applied a status written after the call, and at rest if the pins are.
+                caught_up = self._applied_real > start_real + 0.1 and not self._moving
             if caught_up:
                 return
             time.sleep(POLL_S / 2)
@@ -120,6 +123,11 @@ class PinFollower:
             if any(steps.values()):
                 # One status interval of motion, streamed: no ramp, no settling between.
                 self.arm.move_steps(steps, 0.1, ramp=0.0, settle=False)
+                self._moving = True
+            elif self._moving:
+                # The pins have stopped: let the arm come to rest, as after a whole move.
+                self.arm.move_steps(dict.fromkeys(self.arm.joints, 0), 0.0, settle=True)
+                self._moving = False
             self._apply_servos(status)
             self._applied_real = float(status.get("real", 0.0))
 

@@ -51,6 +51,7 @@ OPTIONS = {"timeout_s": 5.0, "boot_timeout_s": 0.5, "banner_quiet_s": 0.05,
 FAKE, REAL = "fake", "real"
 ALL = [(FAKE, False), (FAKE, True), (REAL, False), (REAL, True)]
 MAIN = [(FAKE, False), (FAKE, True), (REAL, True)]    # the project's default: ADVANCED_OK
+ADVANCED = [(FAKE, True), (REAL, True)]
 
 
 def _ids(param) -> str:
@@ -99,8 +100,7 @@ def _fake_bench(stack: ExitStack, advanced_ok: bool) -> Bench:
     assert proxy.wait_for(lambda p: p.seen(BOARD, rb"^echo:"), WAIT_S)
 
     def pins() -> dict[str, int]:
-        total = dict.fromkeys(sim.rig.joint_names if hasattr(sim.rig, "joint_names")
-                              else [j.name for j in sim.rig.joints], 0)
+        total = dict.fromkeys((j.name for j in sim.rig.joints), 0)
         for steps, _ in probe.moves():
             for name, value in steps.items():
                 total[name] += value
@@ -136,11 +136,17 @@ def _real_bench(stack: ExitStack, advanced_ok: bool) -> Bench:
 def _bench(request):
     kind, advanced_ok = request.param
     with ExitStack() as stack:
-        yield (_fake_bench if kind == FAKE else _real_bench)(stack, advanced_ok)
+        bench = (_fake_bench if kind == FAKE else _real_bench)(stack, advanced_ok)
+        yield bench
+        # Shown with a failure only: what passed the proxy last.
+        for passage in bench.proxy.passages()[-30:]:
+            print(f"{passage.time:.3f} {passage.direction:5} {passage.data!r} "
+                  f"{passage.fault or ''}")
 
 
 bench_all = pytest.fixture(params=ALL, ids=_ids)(_bench)
 bench = pytest.fixture(params=MAIN, ids=_ids)(_bench)
+bench_advanced = pytest.fixture(params=ADVANCED, ids=_ids)(_bench)
 
 
 def _line_number(passage) -> int:
@@ -246,11 +252,10 @@ def test_a_stray_ok_for_an_outstanding_line_is_unexplained(bench_all, after):
 
 
 @pytest.mark.parametrize("after", ["G1", "M400"])
-def test_an_advanced_ok_for_the_outstanding_line_is_caught_at_the_next(bench, after):
+def test_an_advanced_ok_for_the_outstanding_line_is_caught_at_the_next(bench_advanced, after):
     # The worst stray: exactly what the board would say for that line. The driver takes
     # it; the board's own ok then names a line that is no longer outstanding.
-    if not bench.advanced_ok:
-        pytest.skip("an ok that names its line exists only with ADVANCED_OK")
+    bench = bench_advanced
     with bench.connect() as robot:
         before = robot.logical_position()
         number = robot._next_line + (0 if after == "G1" else 1)

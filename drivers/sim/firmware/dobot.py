@@ -1,4 +1,4 @@
-"""The fake open-dobot firmware (FPGA board, firmware 1.2) on a pseudo-terminal.
+"""The fake open-dobot firmware (FPGA board, firmware 1.2.2) on a pseudo-terminal.
 
 The frames are in :mod:`drivers.sim.firmware.dobot_frames`; what the board does
 with them:
@@ -11,9 +11,16 @@ with them:
   short), which then fails its CRC, and every ``0xFF`` after it is dropped as an
   invalid command byte.
 - ``CMD_STEPS`` queues one 20 ms slice, and the arm is turned by the slice's
-  signed steps, as the counters count them. Gripper (208 closed .. 480 open,
-  width linear) and tool (0..1024 for 0..180 deg) are set when their slice
-  runs, and only when they change.
+  steps in the directions of its own direction byte. The counters count them
+  as 1.2.2 does (``prevMotorDirections``): with the slice's own direction byte
+  when another slice follows it at once, and with the byte of the slice before
+  it when the queue ran dry under it (an idle frame follows, which leaves the
+  firmware's record of the directions alone). After power-up that record is 0.
+- Gripper (208 closed .. 480 open, width linear, clamped) and tool (0..1024 for
+  0..180 deg, clamped) take each slice's set-points when it runs; when the
+  queue runs dry they take the idle frames' values: those of the last
+  ``CMD_STEPS`` received (taken or refused) with their bytes swapped, as
+  1.2.2's ``writeSpiRest`` sends them (at power-up 480 and 0).
 - The queue is the firmware's ring buffer of ``CMD_QUEUE_SIZE`` 200 with one
   slot free: 199 entries. A slice leaves it when it starts to run. A full queue
   answers 0, the host resends later. Laser, pump and valve switches go through
@@ -71,9 +78,15 @@ _GARBAGE_BYTES = 5              # line noise a "garbage" fault puts before an an
 class _Slice:
     """One queued 20 ms slice: signed steps per joint and the servo set-points."""
 
-    steps: tuple[int, int, int]
+    counts: tuple[int, ...]       # unsigned steps per joint
+    control: int                  # direction byte
     gripper: int
     tool: int
+
+    @property
+    def steps(self) -> tuple[int, ...]:
+        """Signed steps, as its own direction byte turns the joints."""
+        return frames.signed_counts(self.counts, self.control)
 
 
 @dataclass(frozen=True)
@@ -102,6 +115,7 @@ class _DobotBoard(Board):
         self._counters = list(self._start_counters)
         self._applied_gripper: int | None = None
         self._applied_tool: int | None = None
+        self._reset_firmware_state()
         self.switches = {"laser": False, "pump": False, "valve": False}
         # Fault injection (FakeOpenDobot.inject): what a reset wipes, and the last answer.
         self._epoch = 0                          # resets so far: a slice of an older one is cut
@@ -124,6 +138,11 @@ class _DobotBoard(Board):
             OpenDobotCommand.BOARD_VERSION: self._board_version,
         }
         self._thread = threading.Thread(target=self._run_queue, name="dobot-queue", daemon=True)
+
+    def _reset_firmware_state(self) -> None:
+        """1.2.2's power-up values: direction record 0, servos as its idle frames send them."""
+        self._directions = [0, 0]                # prevMotorDirections, currMotorDirections
+        self._received_servos = (frames.swap16(DOBOT_GRIPPER_RANGE[1]), 0)  # currGripper, ...
 
     # --- board ----------------------------------------------------------------------------
     def start(self) -> None:
@@ -148,6 +167,7 @@ class _DobotBoard(Board):
             self._queue.clear()
             self._counters = list(self._start_counters)
             self._applied_gripper = self._applied_tool = None
+            self._reset_firmware_state()
             self.switches = dict.fromkeys(self.switches, False)
             self._last_answer = None
             self._deaf_until = time.monotonic() + boot_s
@@ -209,11 +229,13 @@ class _DobotBoard(Board):
         self._reply(bytes([frames.READY_MAGIC]), request_crc)
 
     def _steps(self, body: bytes, request_crc: int) -> None:
-        steps, gripper, tool = frames.decode_steps(body)
+        counts, control, gripper, tool = frames.decode_slice(body)
+        with self._cv:
+            self._received_servos = (gripper, tool)  # kept even when the queue is full
         if self._fw._faults.take("drop_slice", command=OpenDobotCommand.STEPS):
             accepted = True                          # acknowledged, never queued
         else:
-            accepted = self._enqueue(_Slice(steps, gripper, tool))
+            accepted = self._enqueue(_Slice(counts, control, gripper, tool))
         self._reply(bytes([1 if accepted else 0]), request_crc)
 
     def _get_accels(self, body: bytes, request_crc: int) -> None:
@@ -266,26 +288,37 @@ class _DobotBoard(Board):
                     switches.append(self._queue.popleft())
                 for switch in switches:
                     self.switches[switch.name] = switch.on
+                if isinstance(entry, _Slice):        # writeSpi: the direction record moves on
+                    self._directions = [self._directions[1], entry.control]
             if not self._pacer.wait(SLICE_S):
                 return
             if isinstance(entry, _Slice) and epoch == self._epoch:   # not cut by a reset
                 self._run_slice(entry)
 
+    def _set_servos(self, gripper: int, tool: int) -> None:
+        """Turn the servos to set-points as a frame carries them, when they change."""
+        arm = self._arm
+        if gripper != self._applied_gripper:
+            lo, hi = DOBOT_GRIPPER_RANGE
+            share = (min(max(gripper, lo), hi) - lo) / (hi - lo)
+            arm.set_gripper(arm.rig.gripper_max_width * share)
+            self._applied_gripper = gripper
+        if tool != self._applied_tool:
+            lo, hi = arm.rig.tool_limits
+            angle = math.pi * min(tool, DOBOT_TOOL_MAX) / DOBOT_TOOL_MAX
+            arm.set_tool(min(max(angle, lo), hi))
+            self._applied_tool = tool
+
+    def _steps_queued(self) -> bool:
+        """Whether a queued slice still has steps: the arm's motion goes on (under _cv)."""
+        return any(isinstance(e, _Slice) and any(e.counts) for e in self._queue)
+
     def _run_slice(self, piece: _Slice) -> None:
         arm = self._arm
         try:
-            if piece.gripper != self._applied_gripper:
-                lo, hi = DOBOT_GRIPPER_RANGE
-                share = (min(max(piece.gripper, lo), hi) - lo) / (hi - lo)
-                arm.set_gripper(arm.rig.gripper_max_width * share)
-                self._applied_gripper = piece.gripper
-            if piece.tool != self._applied_tool:
-                lo, hi = arm.rig.tool_limits
-                angle = math.pi * min(piece.tool, DOBOT_TOOL_MAX) / DOBOT_TOOL_MAX
-                arm.set_tool(min(max(angle, lo), hi))
-                self._applied_tool = piece.tool
+            self._set_servos(piece.gripper, piece.tool)
             with self._cv:
-                last = not any(isinstance(e, _Slice) for e in self._queue)
+                last = not self._steps_queued()
             # Slices stream one motion: no ramps inside it, and a rest only at its end.
             arm.move_steps(dict(zip(self._joints, piece.steps, strict=True)), SLICE_S, ramp=0.0,
                            settle=last)
@@ -297,8 +330,18 @@ class _DobotBoard(Board):
             _log.exception("fake open-dobot failed on %s", piece)
             return
         with self._cv:
-            self._counters = [c + s for c, s in zip(self._counters, piece.steps, strict=True)]
-            ended = not last and not any(isinstance(e, _Slice) for e in self._queue)
+            # Counted with the direction record as the report comes: the slice's own
+            # byte if the next frame carried a slice, else the byte of the one before.
+            followed = bool(self._queue) and isinstance(self._queue[0], _Slice)
+            counted = frames.signed_counts(piece.counts, self._directions[1 if followed else 0])
+            self._counters = [c + s for c, s in zip(self._counters, counted, strict=True)]
+            ended = not last and not self._steps_queued()
+            idle = None if followed else tuple(frames.swap16(v) for v in self._received_servos)
+        if idle is not None:
+            try:
+                self._set_servos(*idle)              # the idle frames' (swapped) set-points
+            except SimHaltedError:
+                pass
         if ended:
             # The stream ended under this slice (an emergency stop cleared the queue): the
             # arm comes to rest instead of staying in mid-motion.

@@ -1,4 +1,4 @@
-"""The open-dobot wire format (FPGA board, firmware 1.2): commands, frames, CRC.
+"""The open-dobot wire format (FPGA board, firmware 1.2.2): commands, frames, CRC.
 
 A frame is a command byte, a payload, and the CRC-16/CCITT of the command byte
 and payload, high byte first (poly 0x1021, init 0xFFFF, no reflection: see
@@ -137,6 +137,34 @@ def decode_steps(body: bytes) -> tuple[tuple[int, ...], int, int]:
         sign * (1 if (control >> i) & 1 else -1) * steps_of_period(body[1 + 4 * i:5 + 4 * i])
         for i, sign in enumerate(_COUNTER_SIGNS))
     return steps, int.from_bytes(body[14:16], "little"), int.from_bytes(body[16:18], "little")
+
+
+def decode_slice(body: bytes) -> tuple[tuple[int, ...], int, int, int]:
+    """A ``CMD_STEPS`` frame without its CRC as the FPGA takes it.
+
+    Returns
+    -------
+    counts : tuple of int
+        Unsigned steps of base, rear arm and forearm in this slice.
+    control : int
+        The direction byte (bit i set: joint i runs the way a set bit means).
+    gripper, tool : int
+        The servo set-points as received, little-endian (16 bits each).
+    """
+    counts = tuple(steps_of_period(body[1 + 4 * i:5 + 4 * i]) for i in range(3))
+    return (counts, body[13], int.from_bytes(body[14:16], "little"),
+            int.from_bytes(body[16:18], "little"))
+
+
+def signed_counts(counts: tuple[int, ...], control: int) -> tuple[int, ...]:
+    """``counts`` signed as the firmware's counters count them under direction byte ``control``."""
+    return tuple(sign * (1 if (control >> i) & 1 else -1) * count
+                 for i, (count, sign) in enumerate(zip(counts, _COUNTER_SIGNS, strict=True)))
+
+
+def swap16(value: int) -> int:
+    """``value`` (16 bits) with its two bytes swapped: how 1.2.2's idle frames carry servos."""
+    return ((value & 0xFF) << 8) | (value >> 8 & 0xFF)
 
 
 def decode_counters(body: bytes) -> list[int]:
