@@ -2,14 +2,16 @@
 
 With ``--firmware marlin`` the VICRA rig's driver is the real
 :class:`~drivers.robots.marlin.MarlinRobot` on the pseudo-terminal of the real
-Marlin running on a simulated RAMPS board (:mod:`drivers.sim.boards`). The
-board's harness counts the STEP pulses (signed by the DIR pin) and measures
-the servo pulses at the pins, and rewrites its status file every 0.1 s of
-real time. :class:`PinFollower` reads that file and turns the arm's steppers
-by the steps the firmware made since the last read, through the stepper model
+Marlin running on a simulated RAMPS board (:mod:`drivers.sim.boards`); with
+``--firmware open-dobot`` the Dobot's is the real
+:class:`~drivers.robots.dobot.DobotRobot` on open-dobot, whose FPGA (a model in
+the board's harness) makes the steps. The harness counts the steps (signed by
+the direction) and the servo set-points, and rewrites its status file every
+0.1 s of real time. :class:`PinFollower` reads that file and turns the arm's
+steppers by the steps made since the last read, through the stepper model
 (lost steps, backlash) as for the simulated robot, and sets the tool and the
-gripper from the servo pulse widths. Nothing of the firmware's belief is used:
-only its pins.
+gripper from the servo signals (:class:`PinMap` says which field is which).
+Nothing of the firmware's belief is used: only its outputs.
 
 A camera read first waits (:meth:`PinFollower.sync`) until a status written
 after the read was asked for has been applied, so that a frame taken after the
@@ -21,6 +23,8 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 
 from drivers.errors import DriverError
 from drivers.frames import Camera, RGBDFrame
@@ -32,9 +36,57 @@ POLL_S = 0.05                 # status reads; the harness writes every 0.1 s
 SYNC_TIMEOUT_S = 10.0         # a status newer than the request, on a loaded machine
 
 
+# open-dobot's servo set-points in the FPGA frames (drivers.robots.dobot_protocol's scale).
+DOBOT_GRIPPER_CLOSED, DOBOT_GRIPPER_OPEN, DOBOT_TOOL_FULL = 208, 480, 1024
+
+
 def servo_degrees(width_us: float) -> float:
     """The angle (deg, 0-180) a hobby servo takes for a pulse of ``width_us`` (us)."""
     return 180.0 * (width_us - SERVO_MIN_US) / (SERVO_MAX_US - SERVO_MIN_US)
+
+
+@dataclass(frozen=True)
+class PinMap:
+    """Which fields of a board's status drive which joint and servo.
+
+    Attributes
+    ----------
+    axes : tuple of (str, str, int)
+        Status field, rig joint, and the sign from the field's steps to the joint's
+        microsteps.
+    tool, gripper : callable
+        From the status to the tool angle (deg, 0-180) and the gripper opening (0-1 of
+        the rig's width), or None while the board has sent no servo signal.
+    """
+
+    axes: tuple[tuple[str, str, int], ...]
+    tool: Callable[[dict], float | None]
+    gripper: Callable[[dict], float | None]
+
+
+def _pulse_degrees(key: str) -> Callable[[dict], float | None]:
+    def read(status: dict) -> float | None:
+        width = float(status.get(key, 0.0))
+        return servo_degrees(width) if width > 0 else None
+    return read
+
+
+def marlin_pins(joints: tuple[str, ...]) -> PinMap:
+    """Marlin on RAMPS: X, Y, Z are the joints in order, the tool on servo 0 (D11) and the
+    gripper on servo 1 (D6), 0-180 deg for 0-100 % open (:mod:`drivers.robots.marlin_config`)."""
+    degrees = _pulse_degrees("S1")
+    return PinMap(tuple((axis, joint, 1) for axis, joint in zip("XYZ", joints, strict=False)),
+                  _pulse_degrees("S0"),
+                  lambda status: None if degrees(status) is None else degrees(status) / 180.0)
+
+
+def dobot_pins() -> PinMap:
+    """open-dobot's FPGA frames: base, rear arm, forearm (whose direction bit counts against
+    the joint angle), and the servo set-points of the frame last sent."""
+    span = DOBOT_GRIPPER_OPEN - DOBOT_GRIPPER_CLOSED
+    return PinMap((("base", "base", 1), ("rear", "rear_arm", 1), ("fore", "forearm", -1)),
+                  lambda status: 180.0 * float(status["tool"]) / DOBOT_TOOL_FULL,
+                  lambda status: (float(status["grip"]) - DOBOT_GRIPPER_CLOSED) / span)
 
 
 class PinFollower:
@@ -45,16 +97,16 @@ class PinFollower:
     arm : drivers.sim.arm.SimArm
         The simulated rig's arm (steppers by microsteps, tool, gripper).
     board : Board
-        A running Marlin board; X, Y, Z are the rig's joints in order, servo 0
-        (``S0``) the tool and servo 1 (``S1``) the gripper, as
-        :mod:`drivers.robots.marlin_config` configures them.
+        A running board.
+    pins : PinMap
+        Which status fields are which joint and servo (:func:`marlin_pins`,
+        :func:`dobot_pins`).
     """
 
-    def __init__(self, arm, board: Board):
-        self.arm, self.board = arm, board
-        self._axes = dict(zip("XYZ", arm.joints, strict=False))
-        self._applied = {axis: 0 for axis in self._axes}
-        self._servos = {"S0": 0.0, "S1": 0.0}
+    def __init__(self, arm, board: Board, pins: PinMap):
+        self.arm, self.board, self.pins = arm, board, pins
+        self._applied = {field: 0 for field, _, _ in pins.axes}
+        self._servos: dict[str, float | None] = {"tool": None, "gripper": None}
         self._applied_real = -math.inf     # the harness's clock of the last applied status
         self._moving = False
         self._lock = threading.Lock()
@@ -66,8 +118,8 @@ class PinFollower:
     def restarted(self) -> None:
         """The board was restarted (a reset): its counters start again from zero."""
         with self._lock:
-            self._applied = {axis: 0 for axis in self._axes}
-            self._servos = {"S0": 0.0, "S1": 0.0}
+            self._applied = dict.fromkeys(self._applied, 0)
+            self._servos = {"tool": None, "gripper": None}
             self._applied_real = -math.inf
 
     def sync(self, timeout: float = SYNC_TIMEOUT_S) -> None:
@@ -116,10 +168,10 @@ class PinFollower:
     def _apply(self, status: dict) -> None:
         with self._lock:
             steps = {}
-            for axis, joint in self._axes.items():
-                now = int(status[axis]["steps"])
-                steps[joint] = now - self._applied[axis]
-                self._applied[axis] = now
+            for field, joint, sign in self.pins.axes:
+                now = int(status[field]["steps"])
+                steps[joint] = sign * (now - self._applied[field])
+                self._applied[field] = now
             if any(steps.values()):
                 # One status interval of motion, streamed: no ramp, no settling between.
                 self.arm.move_steps(steps, 0.1, ramp=0.0, settle=False)
@@ -132,18 +184,14 @@ class PinFollower:
             self._applied_real = float(status.get("real", 0.0))
 
     def _apply_servos(self, status: dict) -> None:
-        for key, setter in (("S0", self._set_tool), ("S1", self._set_gripper)):
-            width = float(status.get(key, 0.0))
-            if width > 0 and width != self._servos[key]:
-                self._servos[key] = width
-                setter(min(max(servo_degrees(width), 0.0), 180.0))
-
-    def _set_tool(self, degrees: float) -> None:
-        lo, hi = self.arm.rig.tool_limits
-        self.arm.set_tool(min(max(math.radians(degrees), lo), hi))
-
-    def _set_gripper(self, degrees: float) -> None:
-        self.arm.set_gripper(self.arm.rig.gripper_max_width * degrees / 180.0)
+        tool, opening = self.pins.tool(status), self.pins.gripper(status)
+        if tool is not None and tool != self._servos["tool"]:
+            self._servos["tool"] = tool
+            lo, hi = self.arm.rig.tool_limits
+            self.arm.set_tool(min(max(math.radians(tool), lo), hi))
+        if opening is not None and opening != self._servos["gripper"]:
+            self._servos["gripper"] = opening
+            self.arm.set_gripper(self.arm.rig.gripper_max_width * min(max(opening, 0.0), 1.0))
 
 
 class FollowingCamera:

@@ -105,9 +105,10 @@ def add_rig_options(parser: argparse.ArgumentParser, rig_help: str) -> None:
     parser.add_argument("--port", help="hardware: the arm's serial port")
     parser.add_argument("--baudrate", type=positive_int, help="hardware: baud rate")
     parser.add_argument("--camera", help="hardware: realsense, astra or orbbec")
-    parser.add_argument("--firmware", choices=("marlin",),
+    parser.add_argument("--firmware", choices=("marlin", "open-dobot"),
                         help="simulated rig: the real firmware on a simulated board under the "
-                             "driver (VICRA: marlin; needs the firmware bundle)")
+                             "driver (VICRA: marlin, Dobot: open-dobot; needs the firmware "
+                             "bundle)")
 
 
 def add_perception_options(parser: argparse.ArgumentParser) -> None:

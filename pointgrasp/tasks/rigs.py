@@ -86,22 +86,32 @@ def open_rig(name: str, seed: int = 0, profile: str = "realistic", *, port: str 
         raise
 
 
+FIRMWARE = {"scara": "marlin", "dobot": "open-dobot"}    # what each kind of rig runs
+
+
 def _on_firmware(sim, firmware: str) -> OpenRig:
     """The simulated rig with the real driver on the real firmware of a simulated board,
-    whose pins turn the simulated arm (:mod:`drivers.sim.pin_follower`)."""
-    if firmware != "marlin" or sim.rig.kind != "scara":
-        raise UsageError(f"--firmware {firmware} does not drive the {sim.rig.name} rig (the "
-                         f"SCARA runs marlin)")
-    from drivers.robots.marlin import MarlinRobot
-    from drivers.robots.marlin_config import marlin_settings, render_settings
-    from drivers.sim.boards import marlin_board
-    from drivers.sim.pin_follower import FollowingCamera, PinFollower
+    whose outputs turn the simulated arm (:mod:`drivers.sim.pin_follower`)."""
+    if FIRMWARE[sim.rig.kind] != firmware:
+        raise UsageError(f"--firmware {firmware} does not drive the {sim.rig.name} rig: it "
+                         f"runs {FIRMWARE[sim.rig.kind]}")
+    from drivers.sim import boards
+    from drivers.sim.pin_follower import FollowingCamera, PinFollower, dobot_pins, marlin_pins
 
-    board = marlin_board(render_settings(marlin_settings(sim.rig)))
-    follower = PinFollower(sim.arm, board)
+    if firmware == "marlin":
+        from drivers.robots.marlin import MarlinRobot as robot_class
+        from drivers.robots.marlin_config import marlin_settings, render_settings
+
+        board = boards.marlin_board(render_settings(marlin_settings(sim.rig)))
+        pins = marlin_pins(sim.arm.joints)
+    else:
+        from drivers.robots.dobot import DobotRobot as robot_class
+
+        board, pins = boards.dobot_board(), dobot_pins()
+    follower = PinFollower(sim.arm, board, pins)
     try:
         # The board starts as the driver connects, as an Arduino resets when its port opens.
-        robot = MarlinRobot(sim.rig, board.port)
+        robot = robot_class(sim.rig, board.port)
     except BaseException:
         follower.close()
         board.close()

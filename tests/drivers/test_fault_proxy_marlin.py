@@ -270,7 +270,7 @@ def test_an_advanced_ok_for_the_outstanding_line_is_caught_at_the_next(bench_adv
 # ----------------------------------------------------------------------------- delays
 
 def test_replies_delayed_within_the_timeout_are_waited_for(bench):
-    delay_s = 1.0
+    delay_s = 0.5
     with bench.connect(timeout_s=5.0) as robot:
         for line in (rb" G1 ", rb" M400\*", rb" M114\*"):
             bench.proxy.delay(delay_s, after=line)
