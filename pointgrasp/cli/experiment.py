@@ -35,6 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="DIR",
                         help="grasp: keep the run folders here (default: a temporary "
                              "folder)")
+    parser.add_argument("--grid", type=options.positive_int, default=DOBOT_GRID, metavar="N",
+                        help=f"dobot: the grid's side (default {DOBOT_GRID})")
+    parser.add_argument("--firmware", choices=("open-dobot",),
+                        help="dobot: the real open-dobot firmware on a simulated board under "
+                             "the driver (needs the firmware bundle)")
     options.add_seed(parser)
     options.add_json(parser)
 
@@ -49,7 +54,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.out} is not empty: choose another --out")
     if args.plot and args.name == "calibration":
         raise UsageError("--plot draws the servo, grasp and dobot experiments")
-    total = DOBOT_GRID * DOBOT_GRID + trials if args.name == "dobot" else trials
+    if args.name != "dobot" and (args.firmware or args.grid != DOBOT_GRID):
+        raise UsageError("--grid and --firmware are the dobot experiment's")
+    total = args.grid * args.grid + trials if args.name == "dobot" else trials
     with output.progress_bar(desc=args.name, unit="trial", total=total) as bar:
         report = _experiment(args, trials, bar.update)
     if args.plot:
@@ -73,7 +80,8 @@ def _experiment(args: argparse.Namespace, trials: int, progress) -> dict:
     if args.name == "grasp":
         return experiments.grasp_experiment(trials, args.seed, folder=args.out,
                                             progress=progress)
-    return experiments.dobot_experiment(args.seed, DOBOT_GRID, trials, progress=progress)
+    return experiments.dobot_experiment(args.seed, args.grid, trials, progress=progress,
+                                        firmware=args.firmware)
 
 
 def _plot(name: str, report: dict, path: str) -> None:

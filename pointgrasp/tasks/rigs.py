@@ -61,7 +61,7 @@ def open_rig(name: str, seed: int = 0, profile: str = "realistic", *, port: str 
         if firmware is None:
             return OpenRig(sim.rig, sim.robot, sim.camera, sim)
         try:
-            return _on_firmware(sim, firmware)
+            return on_firmware(sim, firmware)
         except BaseException:
             sim.close()
             raise
@@ -89,7 +89,7 @@ def open_rig(name: str, seed: int = 0, profile: str = "realistic", *, port: str 
 FIRMWARE = {"scara": "marlin", "dobot": "open-dobot"}    # what each kind of rig runs
 
 
-def _on_firmware(sim, firmware: str) -> OpenRig:
+def on_firmware(sim, firmware: str) -> OpenRig:
     """The simulated rig with the real driver on the real firmware of a simulated board,
     whose outputs turn the simulated arm (:mod:`drivers.sim.pin_follower`)."""
     if FIRMWARE[sim.rig.kind] != firmware:

@@ -36,6 +36,7 @@ from drivers.robots.dobot_protocol import (
     encode_frame,
     encode_steps_payload,
     gripper_value,
+    idle_servo_value,
     period_wire,
     plan_slices,
     slice_steps_of_wire,
@@ -206,16 +207,22 @@ def test_move_joints_slices_the_move_and_the_joints_turn_by_the_requested_amount
         assert robot.counters() == expected
         assert robot.logical_position() == pytest.approx(
             {n: dobot.rig.start[n] + delta[n] for n in delta}, abs=1e-12)
-        # 60 deg/s: at most 106 steps per 20 ms slice; base's 889 steps take 9 slices.
+        # 60 deg/s: at most 106 steps per 20 ms slice; base's 889 steps take 9 slices,
+        # between an empty one with the move's directions (unknown on connection) and
+        # the empty one that sets the idle frames' servos (it may run after the return).
+        assert wait_until(lambda: len(probe.moves()) == robot.stats.slices == 9 + 2)
         moves = probe.moves()
-        assert len(moves) == robot.stats.slices == 9
+        assert not any(moves[0][0].values()) and not any(moves[-1][0].values())
         assert all(duration == 0.020 for _, duration in moves)
         assert all(abs(s) <= 106 for steps, _ in moves for s in steps.values())
         total = {n: sum(steps[n] for steps, _ in moves) for n in robot.joint_names}
         assert total == {n: e - s for n, e, s in zip(robot.joint_names, expected,
                                                      start_steps(dobot.rig), strict=True)}
         robot.move_joints({"base": -10 * DEG}, speed=0.25)             # 26 steps per slice
-        assert len(probe.moves()) == 9 + math.ceil(889 / 26)
+        back = 11 + 1 + math.ceil(889 / 26) + 1                        # base turns back
+        assert wait_until(lambda: len(probe.moves()) == back)
+        robot.move_joints({"base": -1 * DEG}, speed=0.25)              # the same way: no
+        assert wait_until(lambda: len(probe.moves()) == back + 4 + 1)  # empty slice first
 
 
 def test_sub_step_moves_are_remembered_until_they_add_up(dobot):
@@ -237,14 +244,19 @@ def test_servos_and_switches(dobot):
     with connected(dobot, arm=probe) as (fw, robot):
         robot.set_gripper(0.0)
         assert wait_until(lambda: ("set_gripper", 0.0) in probe.calls)
-        assert robot.last_command == f"CMD_STEPS base=+0 rear_arm=+0 forearm=+0 gripper=" \
-                                     f"{GRIPPER_RANGE[0]} tool=0"
+        # The last slice carries the set-points byte-swapped, for 1.2.2's idle frames.
+        assert robot.last_command == f"CMD_STEPS base=+0 rear_arm=+0 forearm=+0 dir=000 " \
+                                     f"gripper={idle_servo_value(GRIPPER_RANGE[0])} tool=0"
         robot.rotate_tool(math.pi / 2)
         assert wait_until(lambda: ("set_tool", math.pi / 2) in probe.calls)
         robot.set_gripper(width)
         assert wait_until(lambda: ("set_gripper", width) in probe.calls)
         robot.move_joints({"base": 1 * DEG})                          # servos ride along
-        assert probe.calls.count(("set_tool", math.pi / 2)) == 1
+        # Each batch's last slice carries them byte-swapped for 1.2.2's idle frames: its
+        # own frame turns the servos away for 20 ms, the idle frames bring them back.
+        assert wait_until(lambda: [c for c in probe.calls if c[0] == "set_tool"][-1]
+                          == ("set_tool", math.pi / 2))
+        assert [c for c in probe.calls if c[0] == "set_gripper"][-1] == ("set_gripper", width)
         with pytest.raises(RobotLimitError, match="gripper width"):
             robot.set_gripper(-0.001)
         with pytest.raises(RobotLimitError, match="tool angle"):
@@ -308,7 +320,7 @@ def test_a_full_queue_is_waited_out_and_the_move_is_exact(dobot):
             _, robot):
         probe.robot = robot
         robot.move_joints({"base": 80 * DEG}, speed=0.25)              # 274 slices
-        assert robot.stats.slices == slices_of(80, 0.25) > DOBOT_QUEUE_SIZE
+        assert robot.stats.slices == slices_of(80, 0.25) + 2 > DOBOT_QUEUE_SIZE
         assert robot.stats.queue_full > 0
         assert robot.counters()[0] == round(80 * DEG * SPU)
     assert dobot.joint_positions()["base"] - start == pytest.approx(80 * DEG, abs=2 / SPU)
@@ -416,7 +428,7 @@ def test_replies_that_never_come_time_out_and_stop_the_arm(dobot):
 
         # Once the board holds the whole move (2.7 s), which it has only begun to run:
         # the driver is waiting for the counters.
-        muter = when(lambda: steps_taken_since(fw, mark) == slices, mute)
+        muter = when(lambda: steps_taken_since(fw, mark) == slices + 2, mute)
         with pytest.raises(RobotTimeoutError, match="no valid reply in 3 tries") as caught:
             robot.move_joints({"base": 80 * DEG}, speed=0.5)
         assert time.monotonic() - muted_at[0] < FAULT_BOUND_S
@@ -774,14 +786,14 @@ def test_a_slice_whose_reply_was_lost_runs_twice_and_that_is_a_fault(dobot, time
     """
     probe = ArmProbe(dobot.arm)
     with faulty(dobot, arm=probe, time_scale=time_scale) as (fw, robot):
-        before, stops = robot.logical_position(), fw.emergency_stops
+        before, stops, moves = robot.logical_position(), fw.emergency_stops, len(probe.moves())
         fw.inject("lose_reply", command=DobotCommand.STEPS)
         error, _ = bounded(lambda: robot.move_joints({"base": 212 / SPU}, speed=1.0))
         assert isinstance(error, RobotProtocolError) and "ran twice" in str(error)
         assert robot.stats.ambiguous == 1
         assert_stopped_and_believed_nothing(fw, robot, stops, before)
     # Two slices of 106, the first run twice: the board did move 318 steps, not 212.
-    assert sum(steps["base"] for steps, _ in probe.moves()[-3:]) == 318
+    assert sum(steps["base"] for steps, _ in probe.moves()[moves:]) == 318
 
 
 @pytest.mark.parametrize("time_scale", [0.0, 1.0])
@@ -824,7 +836,8 @@ def test_a_reset_in_the_middle_of_a_move_is_a_fault(dobot):
     with faulty(dobot, time_scale=1.0) as (fw, robot):
         before, stops, mark = robot.logical_position(), fw.emergency_stops, len(fw.received)
         slices = slices_of(80, 0.5)                                    # 2.7 s
-        resetter = when(lambda: steps_taken_since(fw, mark) == slices,
+        # The same way as faulty()'s first move: no empty slice before, one after.
+        resetter = when(lambda: steps_taken_since(fw, mark) == slices + 1,
                         lambda: fw.inject("reset"))
         error, _ = bounded(lambda: robot.move_joints({"base": 80 * DEG}, speed=0.5),
                            LOAD_FACTOR * slices * SLICE_S)

@@ -28,6 +28,7 @@ from pointgrasp.control.servo import ServoError, ServoParams
 from pointgrasp.errors import ParameterError, PerceptionError
 from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.tasks.calibrate import CartesianCapture, capture_cartesian, measure_marker
+from pointgrasp.tasks.rigs import on_firmware
 
 TOOL_HEIGHT_ABOVE_TABLE = 0.02     # m: the tool tip (the paper's laser pointer) over the table
 TARGET_DRAWS = 5                   # spots tried per servo target until the camera sees it
@@ -148,11 +149,36 @@ def _park(sim: SimRig, target_xy: np.ndarray) -> None:
     robot.move_joints({name: q[name] - robot.logical[name] for name in q})
 
 
-def _dobot_sim(rig, seed: int, pan: float, tilt: float, target_id: int) -> SimRig:
-    """The simulated Dobot (realistic profile) with one target marker, camera re-aimed."""
+class _OnFirmware:
+    """A simulated rig whose robot is the real driver on real firmware, whose outputs move
+    the arm (:func:`~pointgrasp.tasks.rigs.on_firmware`); the rest is the simulator's."""
+
+    def __init__(self, sim: SimRig, firmware: str):
+        self._sim = sim
+        self._opened = on_firmware(sim, firmware)
+        self.robot, self.camera = self._opened.robot, self._opened.camera
+        self.firmware = firmware
+
+    def __getattr__(self, name: str):
+        return getattr(self._sim, name)
+
+    def close(self) -> None:
+        self._opened.close()
+
+
+def _dobot_sim(rig, seed: int, pan: float, tilt: float, target_id: int,
+               firmware: str | None = None) -> SimRig:
+    """The simulated Dobot (realistic profile) with one target marker, camera re-aimed;
+    on ``firmware`` (``"open-dobot"``) the driver runs on it."""
     sim = SimRig(rig, seed=seed, objects=0, targets=[TargetMarker(target_id, (0.23, -0.25))])
     sim.set_camera_pose(rig.camera.pan + pan, rig.camera.tilt + tilt)
-    return sim
+    if firmware is None:
+        return sim
+    try:
+        return _OnFirmware(sim, firmware)
+    except BaseException:
+        sim.close()
+        raise
 
 
 def _dobot_calibrate(sim: SimRig, detector: MarkerDetector
@@ -274,7 +300,8 @@ class _Session:
         old, rig = self.sim, self.sim.rig
         old.close()
         self.sim = _dobot_sim(rig, old.seed, old.camera_pan - rig.camera.pan,
-                              old.camera_tilt - rig.camera.tilt, old.targets[0].id)
+                              old.camera_tilt - rig.camera.tilt, old.targets[0].id,
+                              getattr(old, "firmware", None))
         self.restarts += 1
         self.T_cam_robot = _dobot_calibrate(self.sim, detector)[2]
         self.correction = None
@@ -282,7 +309,7 @@ class _Session:
 
 def dobot_experiment(seed: int = 0, grid: int = 10, servo_targets: int = 30,
                      tolerance: float = 0.001, progress: Callable[[int], None] | None = None,
-                     ) -> dict:
+                     firmware: str | None = None) -> dict:
     """Paper 001's experiments (Tables I-III) on the simulated Dobot (realistic profile).
 
     One rig (seeded), the camera re-aimed by up to 3 degrees in pan and tilt:
@@ -310,6 +337,8 @@ def dobot_experiment(seed: int = 0, grid: int = 10, servo_targets: int = 30,
     JSON-able dict: ``calibration``, ``grid`` (Table I; Table II under ``robot``; the
     3-point calibration's Table I under ``three_point``), ``servo`` (Table III),
     ``failures`` (stage, reason) and ``paper`` (paper 001's figures, same keys).
+    ``firmware="open-dobot"`` runs the real driver on the real firmware of a simulated
+    board, whose outputs move the simulated arm (``report["firmware"]``).
     """
     started = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -321,10 +350,11 @@ def dobot_experiment(seed: int = 0, grid: int = 10, servo_targets: int = 30,
     report: dict = {"rig": "dobot", "seed": seed, "profile": "realistic",
                     "camera_reaimed_deg": [round(math.degrees(pan), 3),
                                            round(math.degrees(tilt), 3)],
-                    "tool_height_above_table_m": TOOL_HEIGHT_ABOVE_TABLE}
+                    "tool_height_above_table_m": TOOL_HEIGHT_ABOVE_TABLE,
+                    "firmware": firmware or "simulated robot"}
     detector = MarkerDetector(rig.marker.dictionary, rig.marker.size,
                               sizes={target_id: TARGET_MARKER_SIZE})
-    session = _Session(_dobot_sim(rig, sim_seed, pan, tilt, target_id))
+    session = _Session(_dobot_sim(rig, sim_seed, pan, tilt, target_id, firmware))
     try:
         calibrations = _dobot_calibrations(session.sim, detector, failures)
         if calibrations is not None:
