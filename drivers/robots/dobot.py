@@ -59,8 +59,11 @@ is told in :mod:`drivers.robots.dobot_link`.
 - Gripper and tool servo set-points ride in every slice (gripper 208 closed ..
   480 open, tool 0..1024 for 0..180 deg, both 16-bit little-endian on the
   wire); :meth:`DobotRobot.set_gripper` and :meth:`DobotRobot.rotate_tool` send
-  a slice without steps. The driver starts with the tool at 0 deg and the
-  gripper open, which the first slice sends.
+  a slice without steps and the byte-swapped one after it. The driver starts
+  with the tool at 0 deg and the gripper open, as a freshly booted 1.2.2 sends
+  them in its idle frames.
+- Never two ``CMD_GET_COUNTERS`` in one FPGA frame: 1.2.2 then misses the next
+  frame and loses its step report (:mod:`drivers.robots.dobot_link`).
 - On a fault (a timeout, a lost link, a babbling line, a garbled reply to a
   queued command, counters that do not reach the target or leave its way,
   counters that are not where the driver left them, which means the board
@@ -473,19 +476,23 @@ class DobotRobot(DobotLink):
         """After a stop: wait for the counters to settle and take them as the position.
 
         The slice that was running finishes (within 20 ms on the board); the counters
-        count as settled once they stay put for :data:`STOP_SETTLE_SLICES` slices.
+        count as settled once two readings :data:`STOP_SETTLE_SLICES` slices apart
+        or more agree.
         They must be where the driver left them or on the way of the move the stop
         cut short: anything else is a reset, and a fault.
         """
-        now, still = self._get_counters(deadline=deadline), 0
-        while still < STOP_SETTLE_SLICES:
+        now, since = self._get_counters(deadline=deadline), time.monotonic()
+        while True:
             if time.monotonic() + SLICE_S >= deadline:
                 raise self._fail(self._error(
                     RobotTimeoutError, f"the counters did not settle within "
                     f"{STOP_BUDGET_S:g} s of the stop (last {now}); position unknown"))
             time.sleep(SLICE_S)
             last, now = now, self._get_counters(deadline=deadline)
-            still = still + 1 if now == last else 0
+            if now != last:
+                since = time.monotonic()
+            elif time.monotonic() - since >= STOP_SETTLE_SLICES * SLICE_S:
+                break
         flight, self._in_flight = self._in_flight, None
         if now == self._counters:
             return

@@ -31,7 +31,9 @@ exchanges frames (:mod:`drivers.robots.dobot_protocol`) with the board:
   miss the next frame, whose step report is then lost from the counters (and
   its slice runs a frame late). Measured on the simulated board: one such
   reply per frame is safe, two miss a frame. The driver sends one at least
-  :data:`LONG_REPLY_GAP_S` after the last one's reply, so never two in a frame.
+  :data:`LONG_REPLY_GAP_S` (five frames) after the last one's reply, so never
+  two in a frame, even on a board that runs at a fraction of real time for a
+  while (a simulated one on a loaded machine: 40 ms was not enough there).
 - On a fault the driver sends ``0xFF x 20`` and ``CMD_EMERGENCY_STOP``, raises a
   typed :class:`~drivers.robots.serial_link.RobotError` naming the port and the last
   command, and then refuses every call until a new one connects.
@@ -76,7 +78,7 @@ WRITE_TIMEOUT_S = 0.2             # a write the port does not take by then: the 
 RESYNC_QUIET_S = 2 * READ_POLL_S  # after a resync, this much silence: the board is done
 DRAIN_LIMIT_S = 0.2               # a board still sending unasked after this babbles: a fault
 _DRAIN_CHUNK = 4096               # a drain's read: more than a healthy board ever owes
-LONG_REPLY_GAP_S = 2 * SLICE_S    # between 14-byte replies: never two in one FPGA frame
+LONG_REPLY_GAP_S = 5 * SLICE_S    # between 14-byte replies: never two in one FPGA frame
 _LONG_REPLIES = (DobotCommand.GET_COUNTERS, DobotCommand.GET_ACCELS)
 
 

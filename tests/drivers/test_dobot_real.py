@@ -75,7 +75,8 @@ def settled(board, expected, hold_s: float = 0.3):
 
 
 def connect(board, **options) -> DobotRobot:
-    return DobotRobot(RIG, board.port, **{"servo_wait_s": 0.0, **options})
+    """The driver on the board; a reply may take 1 s (a loaded machine slows the board)."""
+    return DobotRobot(RIG, board.port, **{"servo_wait_s": 0.0, "timeout_s": 1.0, **options})
 
 
 def check_move(board, robot, start, delta, speed=0.5):
@@ -195,7 +196,95 @@ def test_pointgrasp_jog_on_a_fresh_board_half_a_degree(fresh):
     """The issue's case, as a user runs it."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     run = subprocess.run([sys.executable, "-m", "pointgrasp.cli", "jog", "--rig", "dobot",
-                          "--port", fresh.port, "--joint", "base", "--by", "0.5"],
+                          "--port", fresh.port, "--joint", "base", "--by", "0.5", "--timeout", "1"],
                          capture_output=True, text=True, env=env, timeout=60, check=False)
     assert run.returncode == 0, run.stderr
     settled(fresh, (44, 0, 0))
+
+
+# ----------------------------------------------------------------------------- parity
+#
+# The same wire-level checks against the fake open-dobot and the real 1.2.2: where they
+# differ, the fake is wrong.
+
+@pytest.fixture(params=["fake", "real"])
+def wire(request):
+    """A serial port on a freshly booted board, fake or real, and a raw request()."""
+    import serial
+
+    from drivers.robots.dobot_protocol import check_reply, encode_frame
+
+    if request.param == "real":
+        port, fake = request.getfixturevalue("fresh").port, None
+    else:
+        from drivers.sim import SimRig
+        from drivers.sim.firmware import FakeOpenDobot
+
+        fake = FakeOpenDobot(SimRig(RIG, seed=0, profile="ideal").arm, boot_delay_s=0.05)
+        port = fake.port
+    link = serial.Serial(port, 115200, timeout=0.05)
+
+    def ask(command, payload=b"", size=0):
+        frame, crc = encode_frame(command, payload)
+        link.reset_input_buffer()
+        link.write(frame)
+        deadline, raw = time.monotonic() + 2.0, b""
+        while len(raw) < size + 2 and time.monotonic() < deadline:
+            raw += link.read(size + 2 - len(raw))
+        return check_reply(crc, raw, size)
+
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:           # the fake boots as the port opens
+        try:
+            ask(0, size=1)
+            break
+        except Exception:                        # noqa: BLE001 - still booting
+            time.sleep(0.05)
+    yield ask
+    link.close()
+    if fake is not None:
+        fake.close()
+
+
+def counters_of(ask):
+    payload = ask(8, size=12)
+    return tuple(int.from_bytes(payload[i:i + 4], "big", signed=True) for i in (0, 4, 8))
+
+
+def queue(ask, steps, control, gripper=480, tool=0):
+    from drivers.robots.dobot_protocol import encode_steps_payload
+
+    assert ask(1, encode_steps_payload(steps, gripper, tool, control), 1) == b"\x01"
+
+
+def counted(ask, before, want, timeout_s=2.0):
+    """The counters' change once it stops changing (a few frames after the last slice)."""
+    deadline, last = time.monotonic() + timeout_s, None
+    while time.monotonic() < deadline:
+        time.sleep(0.1)
+        now = tuple(n - b for n, b in zip(counters_of(ask), before, strict=True))
+        if now == last and now in want:
+            return now
+        last = now
+    return last
+
+
+def test_parity_answers(wire):
+    assert wire(0, size=1) == b"\x40"                                  # CMD_READY
+    assert wire(12, size=1) == b"\x00"                                 # FPGA board
+
+
+def test_parity_a_lone_slice_in_a_new_direction_counts_with_the_old_one(wire):
+    """1.2.2 counts a slice followed by idle frames with the previous slice's directions."""
+    before = counters_of(wire)
+    queue(wire, (44, 0, 0), 0b001)             # base +44; the record says 0 since power-up
+    assert counted(wire, before, [(-44, 0, 0), (44, 0, 0)]) == (-44, 0, 0)
+
+
+def test_parity_an_empty_slice_first_carries_the_direction_change(wire):
+    before = counters_of(wire)
+    queue(wire, (0, 0, 0), 0b101)
+    queue(wire, (30, 0, 0), 0b101)
+    time.sleep(0.1)                             # idle frames between: still exact
+    queue(wire, (0, 0, -20), 0b101)             # the forearm's bit clear counts +, so set: -
+    assert counted(wire, before, [(30, 0, -20)]) == (30, 0, -20)

@@ -45,8 +45,9 @@ SMALL_STEPS = {"shoulder": 222, "elbow": 0, "z": 0}
 BOOT_SIM_S = 2.5       # board time by which Marlin 2.1 has booted (its banner ends < 1 s)
 WAIT_S = 60.0          # deadline of a condition that should come true at once
 CLOSE_BOUND_S = 1.0 + 10 * READ_POLL_S    # a vanished port noticed by then (loaded host)
-# Every move here is short; the timeouts only have to outlast a loaded host.
-OPTIONS = {"timeout_s": 5.0, "boot_timeout_s": 0.5, "banner_quiet_s": 0.05,
+# Every move here is short: the timeout only has to outlast a loaded host (the tests of
+# timeouts shorten it once connected, so the handshake is never what times out).
+OPTIONS = {"timeout_s": 30.0, "boot_timeout_s": 0.5, "banner_quiet_s": 0.05,
            "servo_wait_s": 0.0}
 FAKE, REAL = "fake", "real"
 ALL = [(FAKE, False), (FAKE, True), (REAL, False), (REAL, True)]
@@ -73,8 +74,12 @@ class Bench:
         self.proxy = proxy
         self.pins = pins
 
-    def connect(self, **options) -> MarlinRobot:
-        return MarlinRobot(self.rig, self.proxy.port, **{**OPTIONS, **options})
+    def connect(self, timeout_s: float | None = None, **options) -> MarlinRobot:
+        """A MarlinRobot through the proxy; ``timeout_s`` (s) applies once connected."""
+        robot = MarlinRobot(self.rig, self.proxy.port, **{**OPTIONS, **options})
+        if timeout_s is not None:
+            robot.timeout_s = timeout_s
+        return robot
 
     def halted(self) -> bool:
         """Whether the driver's M112 reached the board and the board says it is halted."""
@@ -260,8 +265,10 @@ def test_an_advanced_ok_for_the_outstanding_line_is_caught_at_the_next(bench_adv
         before = robot.logical_position()
         number = robot._next_line + (0 if after == "G1" else 1)
         bench.proxy.stray(f"ok N{number} P15 B3\n".encode(), after=rf" {after}[ *]")
+        # Its ok comes at once, in the same read as the board's own or after it.
         with pytest.raises(UnexplainedReplyError, match=rf"answers line {number}, while "
-                           rf"line {number + 1} is outstanding"):
+                           rf"line {number + 1} is outstanding|'ok N{number} P\d+ B\d+' "
+                           "with no line outstanding"):
             robot.move_joints({"shoulder": 20 * DEG}, speed=1.0)
         assert bench.halted()
         _assert_not_believed(robot, before)
@@ -271,7 +278,7 @@ def test_an_advanced_ok_for_the_outstanding_line_is_caught_at_the_next(bench_adv
 
 def test_replies_delayed_within_the_timeout_are_waited_for(bench):
     delay_s = 0.5
-    with bench.connect(timeout_s=5.0) as robot:
+    with bench.connect(timeout_s=3.0) as robot:
         for line in (rb" G1 ", rb" M400\*", rb" M114\*"):
             bench.proxy.delay(delay_s, after=line)
         started = time.monotonic()

@@ -54,6 +54,19 @@ def start_logical(arm, joint: str) -> float:
     return math.degrees(spec.start) if spec.unit == "rad" else spec.start * 1000
 
 
+def power_up_logical(arm, joint: str) -> float:
+    """Where Marlin believes a joint is at power-up: its lower limit (``X_MIN_POS`` ...)."""
+    low = arm.joint(joint).limits[0]
+    return round(math.degrees(low) if arm.joint(joint).unit == "rad" else low * 1000, 9)
+
+
+def count_at(arm, joint: str, logical: float) -> int:
+    """M114's Count at a logical position, once the host declared the start pose (G92):
+    the native position is the power-up one plus the way travelled from the start."""
+    native = power_up_logical(arm, joint) + logical - start_logical(arm, joint)
+    return round(native * steps_per_logical_unit(arm, joint))
+
+
 # ----------------------------------------------------------------------------- Marlin host
 
 def with_checksum(number: int, command: str) -> str:
@@ -110,8 +123,17 @@ class MarlinHost:
         return position, counts
 
 
+def declare_start(host: MarlinHost, arm) -> None:
+    """``G92`` to the joints' start, as every host does: the board's belief is then the
+    arm's pose (the fake powers up believing the minimum corner, as Marlin does)."""
+    words = " ".join(f"{a}{start_logical(arm, j):g}" for a, j in zip("XYZ", arm.joints,
+                                                                        strict=False))
+    (report,) = host.command(f"G92 {words}")
+    assert report.startswith("X:") and " Count " in report
+
+
 @contextmanager
-def marlin(arm, **options):
+def marlin(arm, declare: bool = True, **options):
     options.setdefault("time_scale", 0.0)
     options.setdefault("boot_delay_s", 0.05)
     # No keepalive unless a test asks for it: on a loaded machine a command could run
@@ -120,7 +142,10 @@ def marlin(arm, **options):
     with FakeMarlin(arm, **options) as fw:
         host = MarlinHost(fw.port)
         try:
-            yield fw, host, host.banner()
+            banner = host.banner()
+            if declare:
+                declare_start(host, arm)
+            yield fw, host, banner
         finally:
             host.close()
 
@@ -144,15 +169,16 @@ def test_banner_firmware_info_and_feedrates(vicra):
         assert fw.boots == 1
 
 
-def test_m114_reports_the_start_belief_in_degrees_and_mm(vicra):
+def test_m114_reports_the_power_up_belief_in_degrees_and_mm(vicra):
+    # As Marlin: at power-up it believes it is at the minimum corner, wherever the arm is.
     arm = vicra.arm
-    with marlin(arm) as (_, host, _banner):
+    with marlin(arm, declare=False) as (_, host, _banner):
         position, counts = host.m114()
     for axis, joint in zip("XYZ", arm.joints, strict=True):
-        start = start_logical(arm, joint)
-        assert position[axis] == pytest.approx(start, abs=0.005)
-        assert counts[axis] == round(start * steps_per_logical_unit(arm, joint))
-    assert position["E"] == 0.0
+        low = power_up_logical(arm, joint)
+        assert position[axis] == pytest.approx(low, abs=0.005)
+        assert counts[axis] == round(low * steps_per_logical_unit(arm, joint))
+    assert set(position) == {"X", "Y", "Z"}                         # EXTRUDERS 0: no E
 
 
 def test_g1_turns_each_joint_by_the_rounded_step_target(vicra):
@@ -164,13 +190,14 @@ def test_g1_turns_each_joint_by_the_rounded_step_target(vicra):
         assert host.command("M400") == []
         position, counts = host.m114()
     target = {"shoulder": 10.0, "elbow": -20.0, "z": 200.0}
-    expected = {j: round(target[j] * spl[j]) - round(start[j] * spl[j]) for j in probe.joints}
+    expected = {j: count_at(probe, j, target[j]) - count_at(probe, j, start[j])
+                for j in probe.joints}
     ((steps, duration),) = probe.moves()
     assert steps == expected
     length = math.sqrt(sum((expected[j] / spl[j]) ** 2 for j in probe.joints))
     assert duration == pytest.approx(length / 20.0, rel=1e-12)   # F1200 = 20 units/s
-    assert counts == {a: round(target[j] * spl[j]) for a, j in zip("XYZ", probe.joints,
-                                                                   strict=True)}
+    assert counts == {a: count_at(probe, j, target[j]) for a, j in zip("XYZ", probe.joints,
+                                                                        strict=True)}
     assert position["X"] == 10.0 and position["Y"] == -20.0 and position["Z"] == 200.0
     truth = vicra.joint_positions()
     assert math.degrees(truth["shoulder"]) == pytest.approx(10.0, abs=0.05)
@@ -190,8 +217,10 @@ def test_small_relative_moves_do_not_drift(vicra):
         host.command("M400")
         position, counts = host.m114()
     assert position["X"] == pytest.approx(1.0, abs=0.005)
-    assert counts["X"] == round(1.0 * spl)                    # 44, not 100 x round(0.44) = 0
-    assert sum(steps["shoulder"] for steps, _ in probe.moves()) == round(1.0 * spl)
+    moved = count_at(probe, "shoulder", 1.0) - count_at(probe, "shoulder", 0.0)
+    assert moved == round(1.0 * spl)                    # 44, not 100 x round(0.44) = 0
+    assert counts["X"] == count_at(probe, "shoulder", 1.0)
+    assert sum(steps["shoulder"] for steps, _ in probe.moves()) == moved
 
 
 def test_no_axis_goes_faster_than_its_max_feedrate(vicra):
@@ -211,7 +240,6 @@ def test_no_axis_goes_faster_than_its_max_feedrate(vicra):
 
 def test_relative_mode_and_g92_rezero(vicra):
     arm = vicra.arm
-    spl = steps_per_logical_unit(arm, "shoulder")
     with marlin(arm) as (_, host, _banner):
         host.command("G91")
         host.command("G1 X5 F3000")
@@ -219,38 +247,29 @@ def test_relative_mode_and_g92_rezero(vicra):
         host.command("G90")
         host.command("M400")
         position, counts = host.m114()
-        assert position["X"] == 10.0 and counts["X"] == round(10 * spl)
+        assert position["X"] == 10.0 and counts["X"] == count_at(arm, "shoulder", 10)
         before = vicra.joint_positions()
-        assert host.command("G92 X0 Z100") == []
+        (report,) = host.command("G92 X0 Z100")             # Marlin 2.1 reports after G92
+        assert report.startswith("X:0.00 Y:90.00 Z:100.00 Count ")
         position, counts = host.m114()
         assert vicra.joint_positions() == before                 # no motion
         # G92 is a workspace offset, as in Marlin: Count (machine steps) stays.
-        assert position["X"] == 0.0 and counts["X"] == round(10 * spl)
-        assert position["Z"] == 100.0 and counts["Z"] == round(250 * 400)
+        assert position["X"] == 0.0 and counts["X"] == count_at(arm, "shoulder", 10)
+        assert position["Z"] == 100.0 and counts["Z"] == count_at(arm, "z", 250)
         host.command("G1 X1")
         host.command("M400")
-        assert host.m114()[1]["X"] == round(11 * spl)
+        assert host.m114()[1]["X"] == count_at(arm, "shoulder", 11)
 
 
-def test_move_beyond_a_soft_limit_is_refused_and_nothing_moves(vicra):
+def test_moves_beyond_the_soft_limits_are_taken(vicra):
+    # As Marlin on an arm that never homed: its software endstops stop nothing, so the
+    # host's own check is the only guard. (Marlin measured: after G92 X0, G1 X300 ran.)
     probe = ArmProbe(vicra.arm)
-    lo, hi = (math.degrees(v) for v in probe.joint("shoulder").limits)
+    hi = math.degrees(probe.joint("shoulder").limits[1])
     with marlin(probe) as (_, host, _banner):
-        before = host.m114()
-        truth = vicra.joint_positions()
-        assert host.command(f"G1 X{hi + 1:.0f} Y10") == [f"Error:Move out of range: X {hi + 1:.2f}"]
-        assert host.command("G91") == []
-        assert host.command("G1 Z-300") == ["Error:Move out of range: Z -50.00"]
-        assert host.command("M400") == []
-        assert host.m114() == before
-        assert vicra.joint_positions() == truth
-        assert probe.moves() == []
-        # G92 moves the logical position, and the limits apply to it.
-        host.command("G90")
-        host.command(f"G92 X{hi - 5:.0f}")
-        assert host.command(f"G1 X{hi + 0.5}") == [f"Error:Move out of range: X {hi + 0.5:.2f}"]
-        assert host.command(f"G1 X{hi:.0f}") == []
+        assert host.command(f"G1 X{hi + 1:.0f}") == []
         host.command("M400")
+        assert host.m114()[0]["X"] == pytest.approx(hi + 1, abs=0.005)
     assert len(probe.moves()) == 1
 
 
@@ -265,8 +284,10 @@ def test_line_numbers_checksums_and_resend(vicra):
             "Error:Line Number is not Last Line Number+1, Last Line: 1", "Resend: 2"]
         assert host.command("N2 G1 X2") == [
             "Error:No Checksum with line number, Last Line: 1", "Resend: 2"]
-        assert host.command("G1 X9*57") == [
-            "Error:No Line Number with checksum, Last Line: 1", "Resend: 2"]
+        assert host.command("G1 X0.5*57") == []      # unnumbered: the checksum is dropped
+        host.send(with_checksum(1, "G1 X9"))         # line 1 again: dropped without a word
+        with pytest.raises(TimeoutError):
+            host.line(timeout=0.5)
         assert host.command(good) == []
         assert host.command(with_checksum(3, "G1 X3") + " ; a comment after the checksum") == []
         assert host.command("M110 N100") == []
@@ -274,6 +295,8 @@ def test_line_numbers_checksums_and_resend(vicra):
         assert host.command(with_checksum(7, "M110 N7")) == []  # M110 needs no sequence
         assert host.command(with_checksum(8, "M400")) == []
         assert host.m114()[0]["X"] == 4.0                         # X9 never ran
+        assert host.command("M999") == ["Resend: 9"]            # and a bare ok, then
+        assert host.reply() == []                                 # M999's own ok
 
 
 def test_unknown_commands_comments_and_broken_input(vicra):
@@ -316,11 +339,11 @@ def test_m400_is_a_barrier_for_the_step_counts(vicra):
         host.command("G1 X10 F600")                             # 1 s, paced on the wall clock
         position, counts = host.m114()                           # a reply: far less than 1 s
         assert position["X"] == 10.0                             # planned at once
-        assert counts["X"] == round(10 * spl)                    # Marlin 2.1: planner steps
+        assert counts["X"] == count_at(arm, "shoulder", 10)      # Marlin 2.1: planner steps
         assert vicra.joint_positions()["shoulder"] == 0.0        # not done yet
         assert host.command("M400") == []
         assert time.monotonic() - t0 >= 1.0                      # M400 waited for the move
-        assert host.m114()[1]["X"] == round(10 * spl)
+        assert host.m114()[1]["X"] == count_at(arm, "shoulder", 10)
         assert math.degrees(vicra.joint_positions()["shoulder"]) == pytest.approx(10, abs=0.05)
 
 
@@ -351,7 +374,7 @@ def test_m280_drives_tool_and_gripper_servos(vicra):
                         "M280 P0 S-20"):
             assert host.command(command) == []
         assert host.command("M280 P1") == ["echo: Servo 1: 180"]
-        assert host.command("M280 P2 S10") == ["echo: Servo 2 out of range"]
+        assert host.command("M280 P2 S10") == ["Error:Servo 2 out of range"]
         assert host.command("M280 S10") == []
     assert probe.calls == [("set_tool", math.pi / 2), ("set_gripper", 0.0),
                            ("set_gripper", width / 2), ("set_gripper", width),
@@ -378,17 +401,16 @@ def test_m112_halts_at_once_even_behind_a_full_planner(vicra):
         host.send("G1 X4 F60")                                   # waits for room: no ok
         time.sleep(0.2)
         host.send("M112")
+        assert host.line() == "echo:M112 Shutdown"
         assert host.line() == KILLED
         # At once: before the first block could end (a queued M112 would wait for it),
         # which probe.moves() == [] below confirms.
         assert time.monotonic() - t0 < block_s
         assert probe.halted
         host.send("M114")
-        assert host.line() == KILLED
         host.send("G1 X5")
-        assert host.line() == KILLED
         with pytest.raises(TimeoutError):
-            host.line(timeout=1.2)                               # no ok, ever
+            host.line(timeout=1.2)                  # a killed Marlin says nothing, ever
     assert probe.moves() == []
     assert ("halt",) in probe.calls
     assert vicra.joint_positions() == truth
@@ -403,7 +425,8 @@ def test_an_arm_halted_elsewhere_kills_the_board(vicra):
             lines.append(host.line())
         assert lines in (["ok", KILLED], [KILLED])
         host.send("M114")
-        assert host.line() == KILLED
+        with pytest.raises(TimeoutError):
+            host.line(timeout=1.0)                  # killed: silent
 
 
 def test_reconnect_reboots_and_without_auto_reset_keeps_state(vicra):
@@ -417,7 +440,7 @@ def test_reconnect_reboots_and_without_auto_reset_keeps_state(vicra):
         host = MarlinHost(fw.port)
         assert host.banner()[0] == "start"
         assert host.command(with_checksum(1, "M400")) == []      # line numbers start again
-        assert host.m114()[0]["X"] == pytest.approx(start_logical(arm, "shoulder"), abs=0.005)
+        assert host.m114()[0]["X"] == power_up_logical(arm, "shoulder")   # G92 forgotten
         host.close()
         assert fw.boots == 2
     with FakeMarlin(arm, time_scale=0, boot_delay_s=0.05, reset_on_connect=False) as fw:

@@ -37,7 +37,6 @@ from drivers.robots.marlin_protocol import (
 )
 from drivers.robots.serial_link import (
     FirmwareError,
-    FirmwareHaltedError,
     FirmwareRestartError,
     RobotFaultedError,
     RobotLimitError,
@@ -68,9 +67,11 @@ class FlakyPort:
 
     ``plan`` holds one entry per numbered line written: None sends it as is, an
     int flips that bit of the line (its newline excepted). A flip that would make
-    a line terminator, which splits the line in two, or an emergency command
+    a line terminator, which splits the line in two, an emergency command
     (``M112``, ``M410``: Marlin's emergency parser acts on those before any
-    checksum), is left out. ``flipped`` counts the lines that went out corrupted so
+    checksum), or one in the ``N<n>`` word, is left out (Marlin drops a line
+    numbered as the last one taken or the one before without a word, and runs a
+    line that no longer starts with ``N`` unchecked). ``flipped`` counts the lines that went out corrupted so
     that Marlin must refuse them; ``harmless`` those that Marlin reads as sent (a
     checksum ``0`` whose digit became a blank or a letter: ``strtol`` still reads 0).
     """
@@ -93,8 +94,9 @@ class FlakyPort:
                 body = bytearray(data[:-1])
                 index = (bit // 8) % len(body)
                 body[index] ^= 1 << (bit % 8)
-                if body[index] not in (0x0A, 0x0D) and (self.emergency or not re.search(
-                        rb"M(112|410)(?![\d.])", bytes(body))):
+                if (body[index] not in (0x0A, 0x0D) and index >= len(data.split(b" ")[0])
+                        and (self.emergency or not re.search(rb"M(112|410)(?![\d.])",
+                                                             bytes(body)))):
                     corrupted = bytes(body) + data[-1:]
                     if marlin_reads(corrupted) == marlin_reads(data):
                         self.harmless += 1
@@ -280,7 +282,9 @@ def test_a_corrupted_line_is_resent_and_runs_once(vicra):
 
 def test_too_many_resends_are_a_fault_and_stop_the_arm(vicra):
     with connected(vicra, max_resends=2) as (_, robot):
-        robot._serial = FlakyPort(robot._serial, [9, 9, 9])
+        # A flip in the command: Marlin refuses the checksum. (One in the line number that
+        # makes it the last line taken, or the one before, is dropped without a word.)
+        robot._serial = FlakyPort(robot._serial, [8 * 3 + 1] * 3)
         with pytest.raises(RobotProtocolError, match="refused 3 times"):
             robot.move_joints({"shoulder": 1 * DEG})
         assert wait_until(lambda: vicra.arm.halted)                  # M112 went out
@@ -316,7 +320,7 @@ def test_an_unknown_command_is_a_fault(vicra):
 def test_a_killed_board_refuses_the_connection(vicra):
     vicra.arm.halt()
     with FakeMarlin(vicra.arm, time_scale=0, boot_delay_s=0.05) as fw:
-        with pytest.raises(FirmwareHaltedError, match="kill\\(\\) called") as caught:
+        with pytest.raises(RobotTimeoutError, match="no answer") as caught:   # killed: silent
             MarlinRobot(vicra.rig, fw.port, timeout_s=1.0, banner_quiet_s=0.05)
         assert caught.value.command == "M110 N0"
 
@@ -327,7 +331,7 @@ def test_a_line_corrupted_into_m410_is_a_lost_move(vicra):
     # '0' -> '1' makes M400 an M410: the emergency parser quick-stops before any checksum.
     with connected(vicra, firmware={"time_scale": 1.0}) as (fw, robot):
         robot._serial = FlakyPort(robot._serial, [None, 8 * 5], emergency=True)
-        with pytest.raises(StepCountError, match=r"shoulder \+0 steps, \+2667 commanded"):
+        with pytest.raises(StepCountError, match=r"shoulder \+0 steps, \+2666\.\.\+2667 commanded"):
             robot.move_joints({"shoulder": 60 * DEG}, speed=1.0)
         assert robot.logical_position()["shoulder"] == 0.0
         assert wait_until(lambda: "M112" in fw.received)
@@ -781,7 +785,7 @@ MOVE = {"shoulder": 10 * DEG}
 FAULTS = {
     "stray_ok": (UnexplainedReplyError, "unexplained"),
     "lost_ok": (RobotTimeoutError, "no answer within"),
-    "dropped_move": (StepCountError, r"shoulder \+0 steps, \+445 commanded"),
+    "dropped_move": (StepCountError, r"shoulder \+0 steps, \+444\.\.\+445 commanded"),
     "restart": (FirmwareRestartError, "restarted"),
     "garbage": (UnexplainedReplyError, "line noise"),
     "silent": (RobotTimeoutError, "no answer within"),

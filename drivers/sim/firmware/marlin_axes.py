@@ -74,7 +74,8 @@ def marlin_axes(arm: SimArm) -> tuple[MarlinAxis, ...]:
         axes.append(MarlinAxis(
             letter=letter, joint=name, unit=unit,
             steps_per_unit=spec.steps_per_unit * per_unit,
-            lo=lo / per_unit, hi=hi / per_unit, start=spec.start / per_unit,
+            # the limits as Configuration.h writes them (X_MIN_POS -120, not -119.99...)
+            lo=round(lo / per_unit, 9), hi=round(hi / per_unit, 9), start=spec.start / per_unit,
             max_feedrate=MAX_FEEDRATE_FACTOR * spec.max_speed / per_unit))
     return tuple(axes)
 
