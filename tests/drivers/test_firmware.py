@@ -333,7 +333,6 @@ def test_full_planner_withholds_ok_until_a_block_finishes(vicra):
 
 def test_m400_is_a_barrier_for_the_step_counts(vicra):
     arm = vicra.arm
-    spl = steps_per_logical_unit(arm, "shoulder")
     with marlin(arm, time_scale=1.0) as (_, host, _banner):
         t0 = time.monotonic()
         host.command("G1 X10 F600")                             # 1 s, paced on the wall clock

@@ -42,6 +42,9 @@ POWER_UP = {"shoulder": -120.0, "elbow": -140.0, "z": 0.0}   # Marlin's minimum 
 SERVO_US = (544.0, 2400.0)      # Marlin's servo pulse at 0 and 180 deg (Servo.h)
 SERVO_TOLERANCE_US = 5.0        # the servo timer's resolution and the harness's sampling
 KILLED = "Error:Printer halted. kill() called!"
+# A reply's wait beyond the work it waits for: only a hang may reach it (a board on a
+# loaded machine runs far slower than real time). Tests of silence pass their own.
+TIMEOUT_S = 30.0
 
 
 def _unit(name: str, value: float) -> float:
@@ -73,6 +76,7 @@ def fresh(board):
 def connect(board, **options) -> MarlinRobot:
     """A driver on ``board``; a board already running prints no banner: wait 1 s for one."""
     options.setdefault("boot_timeout_s", 1.0)
+    options.setdefault("timeout_s", TIMEOUT_S)
     return MarlinRobot(RIG, board.port, **options)
 
 
@@ -115,7 +119,7 @@ def test_connects_to_a_running_board_without_banner(board):
 
 def test_connects_to_a_board_booting_as_the_port_opens(board):
     board.restart()
-    with MarlinRobot(RIG, board.port, boot_timeout_s=5.0) as robot:
+    with MarlinRobot(RIG, board.port, boot_timeout_s=5.0, timeout_s=TIMEOUT_S) as robot:
         if not robot.banner:
             pytest.skip("the harness dropped the banner before the port opened")
         assert robot.banner[0] == "start"
@@ -292,7 +296,7 @@ class Host:
             text = f"{body}*{checksum}"
         self.serial.write(text.encode() + b"\n")
 
-    def lines(self, until: str = "ok", timeout: float = 20.0) -> list[str]:
+    def lines(self, until: str = "ok", timeout: float = 2 * TIMEOUT_S) -> list[str]:
         """Lines up to and including the first starting with ``until`` (echo: left out)."""
         out, deadline = [], time.monotonic() + timeout
         while time.monotonic() < deadline:
