@@ -71,9 +71,10 @@ class FlakyPort:
     (``M112``, ``M410``: Marlin's emergency parser acts on those before any
     checksum), or one in the ``N<n>`` word, is left out (Marlin drops a line
     numbered as the last one taken or the one before without a word, and runs a
-    line that no longer starts with ``N`` unchecked). ``flipped`` counts the lines that went out corrupted so
-    that Marlin must refuse them; ``harmless`` those that Marlin reads as sent (a
-    checksum ``0`` whose digit became a blank or a letter: ``strtol`` still reads 0).
+    line that no longer starts with ``N`` unchecked). ``flipped`` counts the lines
+    that went out corrupted so that Marlin must refuse them; ``harmless`` those that
+    Marlin reads as sent (a checksum ``0`` whose digit became a blank or a letter:
+    ``strtol`` still reads 0).
     """
 
     def __init__(self, port, plan, emergency: bool = False):
