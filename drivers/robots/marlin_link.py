@@ -40,8 +40,10 @@ The host protocol it speaks
   :class:`~drivers.robots.serial_link.RobotLinkError`.
 - Every error above is a fault (Marlin 2.1 refuses no move at its soft endstops: it
   clamps, or on an arm that never homed ignores them, so the driver's own limit check
-  before sending is the guard): the driver sends ``M112``
-  (acted on at once by Marlin's emergency parser), raises the typed
+  before sending is the guard): the driver sends ``M112`` (read at once by Marlin's
+  emergency parser; its ``kill()`` lets the steppers run on for 0.6 s so that its
+  message gets out, then stops every interrupt, and answers nothing more until
+  reset), raises the typed
   :class:`~drivers.robots.serial_link.RobotError` naming the port and the last command,
   and then refuses every call (``RobotFaultedError``) until a new one connects.
 - ``stop()`` (any thread) sends ``M410`` (quick stop: planned moves dropped) and waits

@@ -87,6 +87,7 @@ def open_rig(name: str, seed: int = 0, profile: str = "realistic", *, port: str 
 
 
 FIRMWARE = {"scara": "marlin", "dobot": "open-dobot"}    # what each kind of rig runs
+SIMULATED_BOARD_TIMEOUT_S = {"marlin": 5.0, "open-dobot": 1.0}    # reply timeouts (s)
 
 
 def on_firmware(sim, firmware: str) -> OpenRig:
@@ -111,7 +112,9 @@ def on_firmware(sim, firmware: str) -> OpenRig:
     follower = PinFollower(sim.arm, board, pins)
     try:
         # The board starts as the driver connects, as an Arduino resets when its port opens.
-        robot = robot_class(sim.rig, board.port)
+        # A simulated board runs at 0.5-3x real time on a loaded machine: replies may take
+        # longer than on hardware, so the driver waits longer before it calls one lost.
+        robot = robot_class(sim.rig, board.port, timeout_s=SIMULATED_BOARD_TIMEOUT_S[firmware])
     except BaseException:
         follower.close()
         board.close()

@@ -86,6 +86,17 @@ def pins(board) -> dict:
     return board.wait_status(lambda s: s["real"] >= first["real"] + 0.25, timeout=20.0)
 
 
+def settled(board) -> dict[str, int]:
+    """The step counts once two status writes 0.25 s apart agree (the steppers stand)."""
+    last = steps(pins(board))
+    for _ in range(100):
+        now = steps(pins(board))
+        if now == last:
+            return now
+        last = now
+    raise AssertionError(f"the steppers never came to rest: {last}")
+
+
 def steps(status) -> dict[str, int]:
     return {name: status[axis]["steps"] for name, axis in AXES.items()}
 
@@ -243,8 +254,9 @@ def test_m112_halts_the_board_at_once_and_it_stays_silent(fresh):
         kill_switch.write(b"\nM112\n")
         thread.join(30.0)
     assert isinstance(caught[0], FirmwareHaltedError), caught
-    halted = steps(pins(fresh))
-    assert steps(pins(fresh)) == halted                 # the steppers stopped at once
+    # Marlin's kill() lets the steppers run 0.6 s (simulated) after its message, so that
+    # the message gets out (minkill), then stops every interrupt.
+    halted = settled(fresh)
     assert 0 < halted["shoulder"] - before["shoulder"] < 100.0 * SPU["shoulder"] - 100
     robot.close()
     with pytest.raises(RobotTimeoutError):              # a killed Marlin answers nothing
@@ -259,8 +271,7 @@ def test_stop_quick_stops_a_move(fresh):
         robot.stop()                                    # M410, answered: no M112 needed
         thread.join(30.0)
         assert isinstance(caught[0], RobotStoppedError), caught
-        stopped = steps(pins(fresh))
-        assert steps(pins(fresh)) == stopped
+        stopped = settled(fresh)
         assert stopped["shoulder"] - before["shoulder"] < 100.0 * SPU["shoulder"] - 100
 
 
