@@ -34,6 +34,8 @@ from drivers.sim.boards import Board
 SERVO_MIN_US, SERVO_MAX_US = 544.0, 2400.0
 POLL_S = 0.05                 # status reads; the harness writes every 0.1 s
 SYNC_TIMEOUT_S = 10.0         # a status newer than the request, on a loaded machine
+STATUS_INTERVAL_S = 0.1       # the harness's status period, where its sim time says nothing
+MAX_INTERVAL_S = 1.0          # a longer gap of simulated time is not one stretch of motion
 
 
 # open-dobot's servo set-points in the FPGA frames (drivers.robots.dobot_protocol's scale).
@@ -108,19 +110,13 @@ class PinFollower:
         self._applied = {field: 0 for field, _, _ in pins.axes}
         self._servos: dict[str, float | None] = {"tool": None, "gripper": None}
         self._applied_real = -math.inf     # the harness's clock of the last applied status
+        self._applied_sim = 0.0            # the board's simulated time of that status
         self._moving = False
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="pin-follower", daemon=True)
         self._thread.start()
-
-    def restarted(self) -> None:
-        """The board was restarted (a reset): its counters start again from zero."""
-        with self._lock:
-            self._applied = dict.fromkeys(self._applied, 0)
-            self._servos = {"tool": None, "gripper": None}
-            self._applied_real = -math.inf
 
     def sync(self, timeout: float = SYNC_TIMEOUT_S) -> None:
         """Wait until a status written after this call has been applied to the arm, and the
@@ -167,14 +163,28 @@ class PinFollower:
 
     def _apply(self, status: dict) -> None:
         with self._lock:
+            if float(status.get("real", 0.0)) < self._applied_real:
+                # The harness's clock went back: a restarted board (a reset), whose
+                # counters start again from zero while the arm stays where it is.
+                self._applied = dict.fromkeys(self._applied, 0)
+                self._servos = {"tool": None, "gripper": None}
+                self._applied_sim = 0.0
             steps = {}
             for field, joint, sign in self.pins.axes:
                 now = int(status[field]["steps"])
                 steps[joint] = sign * (now - self._applied[field])
                 self._applied[field] = now
+            sim_s = float(status.get("sim", 0.0))
+            # The steps took the board's own (simulated) time since the last status: the
+            # stepper model sees the firmware's step rate, however late this thread read
+            # the file or fast the board ran (lost steps depend on the rate).
+            interval_s = sim_s - self._applied_sim
+            if not 0.0 < interval_s <= MAX_INTERVAL_S:
+                interval_s = STATUS_INTERVAL_S
+            self._applied_sim = sim_s
             if any(steps.values()):
                 # One status interval of motion, streamed: no ramp, no settling between.
-                self.arm.move_steps(steps, 0.1, ramp=0.0, settle=False)
+                self.arm.move_steps(steps, interval_s, ramp=0.0, settle=False)
                 self._moving = True
             elif self._moving:
                 # The pins have stopped: let the arm come to rest, as after a whole move.

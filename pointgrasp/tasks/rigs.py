@@ -97,6 +97,7 @@ def on_firmware(sim, firmware: str) -> OpenRig:
         raise UsageError(f"--firmware {firmware} does not drive the {sim.rig.name} rig: it "
                          f"runs {FIRMWARE[sim.rig.kind]}")
     from drivers.sim import boards
+    from drivers.sim.arduino_port import ResettingPort
     from drivers.sim.pin_follower import FollowingCamera, PinFollower, dobot_pins, marlin_pins
 
     if firmware == "marlin":
@@ -110,14 +111,18 @@ def on_firmware(sim, firmware: str) -> OpenRig:
 
         board, pins = boards.dobot_board(), dobot_pins()
     follower = PinFollower(sim.arm, board, pins)
+    port = None
     try:
-        # The board starts as the driver connects, as an Arduino resets when its port opens.
+        # The board restarts as the driver opens its port, as an Arduino resets: the driver
+        # sees the boot banner, and a board halted by M112 comes back on the next connection.
+        port = ResettingPort(board)
         # A simulated board runs at 0.5-3x real time on a loaded machine: replies may take
         # longer than on hardware, so the driver waits longer before it calls one lost.
-        robot = robot_class(sim.rig, board.port, timeout_s=SIMULATED_BOARD_TIMEOUT_S[firmware])
+        robot = robot_class(sim.rig, port.port, timeout_s=SIMULATED_BOARD_TIMEOUT_S[firmware])
     except BaseException:
-        follower.close()
-        board.close()
+        for part in (port, follower, board):
+            if part is not None:
+                part.close()
         raise
     return OpenRig(sim.rig, robot, FollowingCamera(sim.camera, follower), sim,
-                   also_close=[follower, board, sim])
+                   also_close=[port, follower, board, sim])

@@ -199,14 +199,18 @@ class Serial:
         self.seen = ""
 
     def read_until(self, pattern: str, timeout: float = REPLY_S) -> str:
+        """The lines up to and including the first whole line matching ``pattern``."""
         deadline = time.monotonic() + timeout
-        while not re.search(pattern, self.seen, re.M):
+        while True:
+            whole = self.seen[:self.seen.rfind("\n") + 1]     # a reply may come in pieces
+            match = re.search(pattern + r".*\n", whole, re.M)
+            if match:
+                text, self.seen = self.seen[:match.end()], self.seen[match.end():]
+                return text
             left = deadline - time.monotonic()
             assert left > 0, f"no {pattern!r} within {timeout} s: {self.seen!r}"
             if select.select([self.fd], [], [], min(left, 0.1))[0]:
                 self.seen += os.read(self.fd, 4096).decode(errors="replace")
-        text, self.seen = self.seen, ""
-        return text
 
     def command(self, line: str) -> str:
         os.write(self.fd, line.encode() + b"\n")

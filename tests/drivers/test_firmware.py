@@ -590,15 +590,22 @@ def test_steps_slice_moves_the_joints_and_counters(dobot):
     with open_dobot(probe) as (_, host):
         assert host.counters() == start
         assert host.request(steps_frame(10, -5, -7, gripper=208, tool=512), 1) == b"\x01"
-        assert host.request(steps_frame(1200, 0, 1, gripper=208, tool=512), 1) == b"\x01"
+        # Each joint keeps its direction, as the driver sends a move: 1.2.2 counts the
+        # last slice of a batch with the directions of the slice before it (a direction
+        # change is tested in test_dobot_real's parity suite).
+        assert host.request(steps_frame(1200, 0, -1, gripper=208, tool=512), 1) == b"\x01"
         # The period is 500000 // 1200 = 416, and 500000 // 416 = 1201 steps (1201.9): the
         # open-dobot driver's actualSteps.
-        expected = (start[0] + 10 + 1201, start[1] - 5, start[2] - 7 + 1)
+        expected = (start[0] + 10 + 1201, start[1] - 5, start[2] - 7 - 1)
         assert host.wait_counters(expected) == expected
-    assert probe.calls == [
+    assert probe.calls[:4] == [
         ("set_gripper", 0.0), ("set_tool", math.pi / 2),
         ("move_steps", {"base": 10, "rear_arm": -5, "forearm": -7}, 0.020),
-        ("move_steps", {"base": 1201, "rear_arm": 0, "forearm": 1}, 0.020)]
+        ("move_steps", {"base": 1201, "rear_arm": 0, "forearm": -1}, 0.020)]
+    # Then the idle frames: the last slice's servo values with their bytes swapped
+    # (writeSpiRest): gripper 208 = 0x00D0 as 0xD000, clamped open; tool 512 as 2.
+    assert probe.calls[4:] == [("set_gripper", 0.06),
+                               ("set_tool", pytest.approx(math.pi * 2 / 1024))]
 
 
 def test_bad_crc_is_dropped_without_reply(dobot):
