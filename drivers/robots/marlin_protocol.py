@@ -52,10 +52,11 @@ axes                                        X = shoulder (deg), Y = elbow (deg),
                                             positive Z lifts, as in the rig file
 ==========================================  =========================================
 
-Marlin's own soft endstops clamp rather than refuse, and may apply only to
-axes it considers homed; this arm never homes, so the driver's own check
-before sending is the guard that counts. (The simulated board,
-:class:`drivers.sim.firmware.FakeMarlin`, refuses such moves with an error.)
+Marlin never refuses a move for its soft endstops: it clamps, and only on axes
+it considers homed. This arm never homes, so nothing stops a move past a limit
+(measured on Marlin 2.1.2.1: after ``G92 X0``, ``G1 X300`` reached X 300 with
+``X_MAX_POS 120``): the driver's own check before sending is the only guard.
+``pointgrasp marlin-config`` prints this configuration from the rig file.
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ if TYPE_CHECKING:
     from drivers.rigs import JointSpec, RigSpec
 
 __all__ = [
-    "FirmwareError", "FirmwareHaltedError", "FirmwareLimitError", "RobotError",
+    "FirmwareError", "FirmwareHaltedError", "RobotError",
     "RobotFaultedError", "RobotLimitError", "RobotLinkError", "RobotProtocolError",
     "RobotStoppedError", "RobotTimeoutError", "SerialArm", "StepCountError",
     "UnexplainedReplyError", "FirmwareRestartError",
@@ -109,10 +109,6 @@ class RobotFaultedError(RobotError):
 
 class RobotLimitError(RobotError, JointLimitError):
     """A move was refused before anything was sent: it would leave a joint's limits."""
-
-
-class FirmwareLimitError(FirmwareError, JointLimitError):
-    """The firmware refused a move past its soft limits; nothing moved."""
 
 
 # ----------------------------------------------------------------------------- helpers

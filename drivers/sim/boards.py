@@ -19,6 +19,8 @@ A board that is not there (no bundle, a Debian package missing) raises
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import fcntl
 import hashlib
 import os
@@ -210,6 +212,21 @@ def parse_status(line: str) -> dict[str, object]:
 
 # ----------------------------------------------------------------------------- a board
 
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the harness's process before exec: SIGTERM when its parent dies (Linux).
+
+    A board whose owner is killed (a test runner's worker, ``kill -9``) would go on
+    running, a whole core each, for ever.
+    """
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
 class Board:
     """One simulated board's process: its serial port (a pty) and its status file.
 
@@ -240,7 +257,8 @@ class Board:
         # stdout into a file, not a pipe, so nothing can block the harness later
         with open(stdout, "wb") as out, open(stderr, "wb") as err:
             self._proc = subprocess.Popen([*self._argv, str(self.status_path)], stdout=out,
-                                          stderr=err, stdin=subprocess.DEVNULL, env=self._env)
+                                          stderr=err, stdin=subprocess.DEVNULL, env=self._env,
+                                          preexec_fn=_die_with_parent)
         deadline = time.monotonic() + _BOOT_TIMEOUT_S
         while time.monotonic() < deadline:
             for line in stdout.read_text(errors="replace").splitlines():

@@ -87,7 +87,10 @@ def open_rig(name: str, seed: int = 0, profile: str = "realistic", *, port: str 
 
 
 FIRMWARE = {"scara": "marlin", "dobot": "open-dobot"}    # what each kind of rig runs
-SIMULATED_BOARD_TIMEOUT_S = {"marlin": 5.0, "open-dobot": 1.0}    # reply timeouts (s)
+# Reply timeouts (s) on a simulated board: it needs a whole core, and on a machine loaded
+# past its cores it runs at a fraction of real time (0.2x seen at a load of 10 on 2 cores).
+# Only a hang waits this long, so a generous bound costs nothing on a healthy run.
+SIMULATED_BOARD_TIMEOUT_S = {"marlin": 30.0, "open-dobot": 5.0}
 
 
 def on_firmware(sim, firmware: str) -> OpenRig:
@@ -116,9 +119,9 @@ def on_firmware(sim, firmware: str) -> OpenRig:
         # The board restarts as the driver opens its port, as an Arduino resets: the driver
         # sees the boot banner, and a board halted by M112 comes back on the next connection.
         port = ResettingPort(board)
-        # A simulated board runs at 0.5-3x real time on a loaded machine: replies may take
-        # longer than on hardware, so the driver waits longer before it calls one lost.
-        robot = robot_class(sim.rig, port.port, timeout_s=SIMULATED_BOARD_TIMEOUT_S[firmware])
+        timeout_s = SIMULATED_BOARD_TIMEOUT_S[firmware]
+        robot = robot_class(sim.rig, port.port, timeout_s=timeout_s,
+                            boot_timeout_s=max(timeout_s, 10.0))   # a boot of about 1 s, slowed
     except BaseException:
         for part in (port, follower, board):
             if part is not None:

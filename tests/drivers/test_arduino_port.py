@@ -77,7 +77,7 @@ def test_open_dobot_boots_on_connection_and_moves():
         pytest.skip(f"real open-dobot unavailable: {error}")
     with board, ResettingPort(board) as port:
         for attempt in (1, 2):
-            with DobotRobot(DOBOT, port.port, timeout_s=1.0) as robot:
+            with DobotRobot(DOBOT, port.port, timeout_s=5.0) as robot:
                 robot.move_joints({"base": math.radians(1.0)})
             assert port.resets == attempt
             # A fresh board each time: the steps the modelled FPGA made start again at 0.
