@@ -97,7 +97,7 @@ class MarlinHost:
 
     def banner(self) -> list[str]:
         lines = [self.line()]
-        while not lines[-1].startswith("echo:Soft endstops"):
+        while not lines[-1].startswith("echo:  M206"):      # Marlin 2.1's last banner line
             lines.append(self.line())
         return lines
 
@@ -155,17 +155,16 @@ def marlin(arm, declare: bool = True, **options):
 def test_banner_firmware_info_and_feedrates(vicra):
     arm = vicra.arm
     with marlin(arm) as (fw, host, banner):
-        assert banner[0] == "start"
-        assert banner[1].startswith("echo:Marlin 2.")
-        assert all(line.startswith("echo:") for line in banner[1:])
+        assert banner[:3] == ["start", "PowerUp", "Marlin 2.1.2.1"]     # as Marlin 2.1.2.1
+        assert all(line.startswith("echo:") for line in banner[3:])
         info = host.command("M115")
         assert info[0].startswith("FIRMWARE_NAME:Marlin ")
-        assert "MACHINE_TYPE:vicra" in info[0]
+        assert "MACHINE_TYPE:3D Printer" in info[0] and "Cap:EMERGENCY_PARSER:1" in info
         caps = [f"{a}{3 * math.degrees(arm.joint(j).max_speed):.2f}"
                 for a, j in zip("XY", ("shoulder", "elbow"), strict=True)]
         caps.append(f"Z{3 * arm.joint('z').max_speed * 1000:.2f}")
-        assert host.command("M203") == ["echo:; Maximum feedrates (units/s):",
-                                        "echo:  M203 " + " ".join(caps)]
+        assert host.command("M203") == ["  M203 " + " ".join(caps)]    # no heading, no echo
+        assert "echo:" + host.command("M203")[0] in banner
         assert fw.boots == 1
 
 
@@ -306,8 +305,9 @@ def test_unknown_commands_comments_and_broken_input(vicra):
         assert host.command("G1 X2 ; to X2, with a G1 X50 in the comment") == []
         host.send("A" * 500)
         assert host.reply() == [f'echo:Unknown command: "{"A" * 95}"']
-        host.send(b"\xff\xfe\x00G1\xc3\x28\n")
-        assert host.reply() == ['echo:Unknown command: "???G1?("']
+        host.send(b"\xff\xfe\x00G1\xc3\x28\n")                 # echoed as sent, up to the NUL
+        assert host.reply() == ['echo:Unknown command: "\xff\xfe"']
+        assert host.command("g1 x50") == ['echo:Unknown command: "g1 x50"']   # upper case only
         host.send(b";only a comment\n\n\r\n")
         assert host.command("M400") == []
         assert host.m114()[0]["X"] == 2.0
@@ -368,16 +368,17 @@ def test_m280_drives_tool_and_gripper_servos(vicra):
     probe = ArmProbe(vicra.arm)
     width = probe.rig.gripper_max_width
     with marlin(probe) as (_, host, _banner):
-        assert host.command("M280 P1") == ["echo: Servo 1: 180"]
+        assert host.command("M280 P1") == ["echo: Servo 1: 93"]        # the 1500 us default
         for command in ("M280 P0 S90", "M280 P1 S0", "M280 P1 S90", "M280 P1 S300",
-                        "M280 P0 S-20"):
+                        "M280 P0 S-20", "M280 P0 S2400"):      # S-20 detaches; 2400 us
             assert host.command(command) == []
         assert host.command("M280 P1") == ["echo: Servo 1: 180"]
+        assert host.command("M280 P0") == ["echo: Servo 0: 180"]
         assert host.command("M280 P2 S10") == ["Error:Servo 2 out of range"]
         assert host.command("M280 S10") == []
     assert probe.calls == [("set_tool", math.pi / 2), ("set_gripper", 0.0),
                            ("set_gripper", width / 2), ("set_gripper", width),
-                           ("set_tool", 0.0)]
+                           ("set_tool", probe.rig.tool_limits[1])]
 
 
 def test_motor_enable_and_disable_are_accepted(vicra):
@@ -388,11 +389,11 @@ def test_motor_enable_and_disable_are_accepted(vicra):
     assert probe.calls == []
 
 
-def test_m112_halts_at_once_even_behind_a_full_planner(vicra):
+def test_m112_acts_at_once_even_behind_a_full_planner(vicra):
     probe = ArmProbe(vicra.arm)
     block_s = 4.0                                                # G1 X4 F60
+    total = round(4 * steps_per_logical_unit(probe, "shoulder"))
     with marlin(probe, time_scale=1.0) as (_, host, _banner):
-        truth = vicra.joint_positions()
         host.command("G91")
         t0 = time.monotonic()
         for _ in range(BLOCK_BUFFER_SIZE - 1):
@@ -402,17 +403,17 @@ def test_m112_halts_at_once_even_behind_a_full_planner(vicra):
         host.send("M112")
         assert host.line() == "echo:M112 Shutdown"
         assert host.line() == KILLED
-        # At once: before the first block could end (a queued M112 would wait for it),
-        # which probe.moves() == [] below confirms.
-        assert time.monotonic() - t0 < block_s
-        assert probe.halted
+        assert time.monotonic() - t0 < block_s    # at once: a queued M112 would wait
         host.send("M114")
         host.send("G1 X5")
         with pytest.raises(TimeoutError):
             host.line(timeout=1.2)                  # a killed Marlin says nothing, ever
-    assert probe.moves() == []
-    assert ("halt",) in probe.calls
-    assert vicra.joint_positions() == truth
+    # As Marlin's kill(): the steppers ran on for 0.6 s after the message, then stopped
+    # for good, inside the first block (the arm got what of it ran).
+    ((steps, duration),) = probe.moves()
+    assert 0.2 + 0.6 <= duration < block_s
+    assert steps == {"shoulder": round(total * duration / block_s), "elbow": 0, "z": 0}
+    assert ("halt",) in probe.calls and probe.halted
 
 
 def test_an_arm_halted_elsewhere_kills_the_board(vicra):
@@ -506,9 +507,11 @@ def frame(command: int, payload: bytes = b"") -> bytes:
     return body + crc16_ccitt(body).to_bytes(2, "big")
 
 
-def steps_frame(base: int, rear: int, fore: int, gripper: int = 480, tool: int = 0) -> bytes:
-    """CMD_STEPS as the driver's Steps(): directions from the counter signs."""
-    control = (base > 0) | ((rear > 0) << 1) | ((fore < 0) << 2)
+def steps_frame(base: int, rear: int, fore: int, gripper: int = 480, tool: int = 0,
+                control: int | None = None) -> bytes:
+    """CMD_STEPS as the driver's Steps(): directions from the counter signs by default."""
+    if control is None:
+        control = (base > 0) | ((rear > 0) << 1) | ((fore < 0) << 2)
     payload = (period_bytes(abs(base)) + period_bytes(abs(rear)) + period_bytes(abs(fore))
                + bytes([control]) + gripper.to_bytes(2, "little") + tool.to_bytes(2, "little"))
     return frame(OpenDobotCommand.STEPS, payload)
@@ -564,7 +567,8 @@ def open_dobot(arm, **options):
 
 
 def start_counters(arm) -> tuple[int, int, int]:
-    return tuple(round(arm.joint(j).start * arm.joint(j).steps_per_unit) for j in arm.joints)
+    """The counters at power-up: 0, as 1.2.2's ``motorPosition*`` (the pose is the host's)."""
+    return (0, 0, 0)
 
 
 # ----------------------------------------------------------------------------- open-dobot tests
@@ -645,15 +649,18 @@ def test_emergency_stop_clears_the_queue_and_motion_stops(dobot):
     arm = dobot.arm
     start = start_counters(arm)
     with open_dobot(arm, time_scale=1.0) as (_, host):
+        # The direction first: 1.2.2 counts a slice with the byte of the one before it
+        # when the host is late with the next (see test_dobot_real's parity suite).
+        assert host.request(steps_frame(0, 0, 0, control=0b001), 1) == b"\x01"
         for _ in range(50):
             assert host.request(steps_frame(10, 0, 0), 1) == b"\x01"   # 1 s of slices
         time.sleep(0.25)
         stop = frame(OpenDobotCommand.EMERGENCY_STOP)
         assert host.silence(stop, wait_s=0.1) == stop[-2:]
-        time.sleep(0.05)
-        stopped = host.counters()
-        time.sleep(0.2)
-        assert host.counters() == stopped
+        stopped, before = host.counters(), None
+        while stopped != before:                  # the slices sent are reported 2 frames on
+            time.sleep(0.2)
+            before, stopped = stopped, host.counters()
     done = stopped[0] - start[0]
     assert done % 10 == 0 and 0 < done < 500
     assert stopped[1:] == start[1:]

@@ -143,7 +143,7 @@ def test_connects_through_the_boot_banner_and_handshake(vicra):
     with connected(vicra) as (fw, robot):
         assert isinstance(robot, Robot)
         assert robot.joint_names == ("shoulder", "elbow", "z")
-        assert robot.banner[0] == "start" and robot.banner[-1].startswith("echo:Soft endstops")
+        assert robot.banner[0] == "start" and robot.banner[-1].startswith("echo:  M206")
         assert robot.firmware_name.startswith("Marlin 2.1")
         assert robot.emergency_parser
         assert robot.stats.lines_sent == 6          # M110, M115, M84 S0, G92, G91, M114
@@ -332,7 +332,9 @@ def test_a_line_corrupted_into_m410_is_a_lost_move(vicra):
     # '0' -> '1' makes M400 an M410: the emergency parser quick-stops before any checksum.
     with connected(vicra, firmware={"time_scale": 1.0}) as (fw, robot):
         robot._serial = FlakyPort(robot._serial, [None, 8 * 5], emergency=True)
-        with pytest.raises(StepCountError, match=r"shoulder \+0 steps, \+2666\.\.\+2667 commanded"):
+        # Marlin's M410 stops the steppers where they are: a few steps of the move ran.
+        with pytest.raises(StepCountError,
+                           match=r"shoulder \+\d{1,3} steps, \+2666\.\.\+2667 commanded"):
             robot.move_joints({"shoulder": 60 * DEG}, speed=1.0)
         assert robot.logical_position()["shoulder"] == 0.0
         assert wait_until(lambda: "M112" in fw.received)
@@ -396,7 +398,11 @@ def test_stop_from_another_thread_cuts_a_move_short(vicra):
         stopper.join()
         assert robot.logical_position()["shoulder"] == 0.0           # not believed
     assert not vicra.arm.halted                                      # M410 sufficed
-    assert probe.moves() == [] and vicra.joint_positions() == truth  # the block never ran
+    # As Marlin's M410: the block stopped where it was (the arm got what of it ran).
+    assert len(probe.moves()) <= 1
+    moved = sum(steps["shoulder"] for steps, _ in probe.moves())
+    assert 0 <= moved < 60 * probe.joint("shoulder").steps_per_unit * DEG / 2
+    assert vicra.joint_positions()["elbow"] == pytest.approx(truth["elbow"], abs=1e-6)
 
 
 @contextmanager

@@ -6,45 +6,41 @@ simulated RAMPS 1.4 whose pins are counted: every step and servo pulse checked h
 is one the firmware made. One board serves the module; a test that needs a fresh one
 (the power-up position known, or a halted board) restarts it. Nothing waits on the
 board's speed (0.8-2x real time) beyond the driver's own timeouts; the pins are read
-once the status file was rewritten after the driver returned.
-
-Protocol tests at the end run against the fake (:class:`~drivers.sim.firmware.FakeMarlin`)
-and the real firmware alike: where they differ, the fake is wrong.
+once the status file was rewritten after the driver returned. The raw-G-code protocol
+tests that run against the fake and the real firmware alike are in
+``test_marlin_parity.py``.
 """
 
 from __future__ import annotations
 
 import math
 import threading
-import time
 
 import pytest
 
 serial = pytest.importorskip("serial")
 
 from drivers.robots.marlin import MarlinRobot  # noqa: E402
-from drivers.robots.marlin_config import marlin_settings, render_settings  # noqa: E402
 from drivers.robots.serial_link import (  # noqa: E402
     FirmwareHaltedError,
     RobotLimitError,
     RobotStoppedError,
     RobotTimeoutError,
 )
-from drivers.sim import SimRig, load_rig  # noqa: E402
-from drivers.sim.boards import BoardUnavailable, marlin_board  # noqa: E402
-from drivers.sim.firmware import FakeMarlin  # noqa: E402
+from tests.drivers.marlin_boards import (  # noqa: E402
+    AXES,
+    RIG,
+    SPU,
+    TIMEOUT_S,
+    pins,
+    settled,
+    start_board,
+    steps,
+)
 
-RIG = load_rig("vicra")
-AXES = {"shoulder": "X", "elbow": "Y", "z": "Z"}
-SPU = {j.name: j.steps_per_unit * (math.pi / 180 if j.unit == "rad" else 1e-3)
-       for j in RIG.joints}                                   # steps per deg or mm
 POWER_UP = {"shoulder": -120.0, "elbow": -140.0, "z": 0.0}   # Marlin's minimum corner
 SERVO_US = (544.0, 2400.0)      # Marlin's servo pulse at 0 and 180 deg (Servo.h)
 SERVO_TOLERANCE_US = 5.0        # the servo timer's resolution and the harness's sampling
-KILLED = "Error:Printer halted. kill() called!"
-# A reply's wait beyond the work it waits for: only a hang may reach it (a board on a
-# loaded machine runs far slower than real time). Tests of silence pass their own.
-TIMEOUT_S = 30.0
 
 
 def _unit(name: str, value: float) -> float:
@@ -52,16 +48,9 @@ def _unit(name: str, value: float) -> float:
     return math.radians(value) if RIG.joint(name).unit == "rad" else value / 1000.0
 
 
-def _start_board(advanced_ok: bool):
-    try:
-        return marlin_board(render_settings(marlin_settings(RIG, advanced_ok=advanced_ok)))
-    except BoardUnavailable as error:
-        pytest.skip(f"real Marlin unavailable: {error}")
-
-
 @pytest.fixture(scope="module")
 def board():
-    with _start_board(advanced_ok=True) as running:
+    with start_board(advanced_ok=True) as running:
         yield running
 
 
@@ -78,27 +67,6 @@ def connect(board, **options) -> MarlinRobot:
     options.setdefault("boot_timeout_s", 1.0)
     options.setdefault("timeout_s", TIMEOUT_S)
     return MarlinRobot(RIG, board.port, **options)
-
-
-def pins(board) -> dict:
-    """The board's status once rewritten after this call (what the pins did so far)."""
-    first = board.status()
-    return board.wait_status(lambda s: s["real"] >= first["real"] + 0.25, timeout=20.0)
-
-
-def settled(board) -> dict[str, int]:
-    """The step counts once two status writes 0.25 s apart agree (the steppers stand)."""
-    last = steps(pins(board))
-    for _ in range(100):
-        now = steps(pins(board))
-        if now == last:
-            return now
-        last = now
-    raise AssertionError(f"the steppers never came to rest: {last}")
-
-
-def steps(status) -> dict[str, int]:
-    return {name: status[axis]["steps"] for name, axis in AXES.items()}
 
 
 def expected_steps(native0: dict[str, float], moved: dict[str, float]) -> dict[str, int]:
@@ -128,14 +96,8 @@ def test_connects_to_a_running_board_without_banner(board):
             assert position[joint.name] == pytest.approx(joint.start, abs=1e-4)
 
 
-def test_connects_to_a_board_booting_as_the_port_opens(board):
-    board.restart()
-    with MarlinRobot(RIG, board.port, boot_timeout_s=5.0, timeout_s=TIMEOUT_S) as robot:
-        if not robot.banner:
-            pytest.skip("the harness dropped the banner before the port opened")
-        assert robot.banner[0] == "start"
-        assert "Marlin 2.1.2.1" in robot.banner
-        robot.move_joints({"shoulder": _unit("shoulder", 2.0)}, speed=2.0)
+# A board that boots as the port opens (an Arduino's reset, the banner seen): see
+# test_arduino_port.py, where the port restarts the board on every open.
 
 
 # ----------------------------------------------------------------------------- moves
@@ -278,104 +240,10 @@ def test_stop_quick_stops_a_move(fresh):
 # ----------------------------------------------------------------------------- ADVANCED_OK off
 
 def test_without_advanced_ok():
-    with _start_board(advanced_ok=False) as plain, connect(plain) as robot:
+    with start_board(advanced_ok=False) as plain, connect(plain) as robot:
         assert robot._advanced_ok is False
         before = steps(pins(plain))
         robot.move_joints({"elbow": _unit("elbow", -6.6), "z": _unit("z", 2.2)}, speed=2.0)
         done = {n: s - before[n] for n, s in steps(pins(plain)).items()}
         assert abs(done["elbow"] + 6.6 * SPU["elbow"]) <= 1
         assert abs(done["z"] - 2.2 * SPU["z"]) <= 1
-
-
-# ----------------------------------------------------------------------------- protocol parity
-
-class Host:
-    """A bare G-code host on a port: lines out, lines back."""
-
-    def __init__(self, port: str):
-        self.serial = serial.Serial(port, 250000, timeout=0.05)
-        time.sleep(0.5)                                 # the banner, if any, is not tested here
-        self.serial.reset_input_buffer()
-        self._buffer = b""
-
-    def send(self, text: str, number: int | None = None) -> None:
-        if number is not None:
-            body = f"N{number} {text}"
-            checksum = 0
-            for byte in body.encode():
-                checksum ^= byte
-            text = f"{body}*{checksum}"
-        self.serial.write(text.encode() + b"\n")
-
-    def lines(self, until: str = "ok", timeout: float = 2 * TIMEOUT_S) -> list[str]:
-        """Lines up to and including the first starting with ``until`` (echo: left out)."""
-        out, deadline = [], time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            self._buffer += self.serial.read(4096)
-            while b"\n" in self._buffer:
-                raw, self._buffer = self._buffer.split(b"\n", 1)
-                line = raw.decode("latin-1").strip()
-                if line and not (line.startswith("echo:") or line.startswith("//")):
-                    out.append(line)
-                if line.startswith(until):
-                    return out
-        return out
-
-    def close(self) -> None:
-        self.serial.close()
-
-
-@pytest.fixture(params=["fake", "real"])
-def power_up_port(request):
-    """A port of a board just powered up, with ADVANCED_OK: the fake's or the real one's."""
-    if request.param == "fake":
-        sim = SimRig(RIG, seed=0, profile="ideal")
-        with FakeMarlin(sim.arm, time_scale=1.0, reset_on_connect=False, boot_delay_s=0.0,
-                        advanced_ok=True) as fake:
-            yield fake.port
-    else:
-        board = request.getfixturevalue("board")
-        board.restart()
-        yield board.port
-        board.restart()
-
-
-def test_protocol_power_up_position_and_g92(power_up_port):
-    host = Host(power_up_port)
-    try:
-        host.send("M114")
-        assert host.lines() == ["X:-120.00 Y:-140.00 Z:0.00 Count X:-5333 Y:-6222 Z:0",
-                                "ok P15 B3"]
-        host.send("G92 X0 Y90 Z250", 5)                 # out of sequence: refused
-        assert host.lines() == ["Error:Line Number is not Last Line Number+1, Last Line: 0",
-                                "Resend: 1", "ok"]
-        host.send("M110 N0", 0)
-        assert host.lines() == ["ok N0 P15 B3"]
-        host.send("G92 X0 Y90 Z250", 1)                 # workspace offset: Count stays
-        assert host.lines() == ["X:0.00 Y:90.00 Z:250.00 Count X:-5333 Y:-6222 Z:0",
-                                "ok N1 P15 B3"]
-        host.send("N2 M114*7")                          # a wrong checksum
-        assert host.lines() == ["Error:checksum mismatch, Last Line: 1", "Resend: 2", "ok"]
-        host.send("M999")                               # asks for the next line again
-        assert host.lines(until="ok P") == ["Resend: 2", "ok", "ok P15 B3"]
-    finally:
-        host.close()
-
-
-def test_protocol_moves_past_the_soft_endstops_are_not_refused(power_up_port):
-    host = Host(power_up_port)
-    try:
-        host.send("G92 X0")
-        host.lines()
-        host.send("G1 X130 F6000")                      # never homed: nothing stops it
-        assert host.lines()[-1].startswith("ok P")
-        host.send("M400")
-        host.lines()
-        host.send("M114")
-        assert host.lines()[0].startswith("X:130.00 Y:-140.00 Z:0.00 Count X:444")
-        host.send("M112")
-        assert host.lines(until=KILLED, timeout=5.0) == [KILLED]
-        host.send("M114")
-        assert host.lines(timeout=1.0) == []            # halted: nothing more, not even errors
-    finally:
-        host.close()

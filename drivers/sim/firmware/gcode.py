@@ -6,8 +6,13 @@ line-number and checksum checks, :func:`parse_command` splits a command into
 its code and words.
 
 - A line ends at LF or CR. Comments after ``;`` are dropped before the checksum
-  is checked, as in Marlin. A line longer than ``MAX_CMD_SIZE`` (96) is cut to
-  95 characters. Bytes are read as Latin-1, so no input can fail to decode.
+  is checked, as in Marlin; a backslash takes the next byte literally (``\\;``
+  is no comment), a backspace (0x08) erases the byte before it, and a NUL ends
+  the line's text (Marlin's buffer is a C string). A line longer than
+  ``MAX_CMD_SIZE`` (96) is cut to 95 characters. Bytes are read as Latin-1, so
+  no input can fail to decode.
+- Codes and words are upper case only (Marlin 2.1's default: no
+  ``GCODE_CASE_INSENSITIVE``, and ``FASTER_GCODE_PARSER`` skips lower-case words).
 - ``N<n> ... *<checksum>``: the checksum is the XOR of every byte before ``*``.
   A bad checksum, a line out of sequence or a numbered line without checksum is
   refused (:class:`LineError`); a line numbered as the last line taken or the one
@@ -26,11 +31,13 @@ MAX_CMD_SIZE = 96               # Marlin's longest line, terminator included
 _LINE_NUMBER_RE = re.compile(r"N\s*([-+]?\d*)", re.IGNORECASE)
 _M110_NUMBER_RE = re.compile(r"M110\s*N\s*([-+]?\d+)", re.IGNORECASE)
 _LEADING_INT_RE = re.compile(r"\s*([-+]?\d+)")
-_WORD_RE = re.compile(r"([A-Za-z])[ \t]*([-+]?(?:\d+(?:\.\d*)?|\.\d+))?")
-_CODE_RE = re.compile(r"([GMTgmt])\s*(\d+)(?![\d.])")
-_EMERGENCY_RE = re.compile(r"(?:N\s*\d*\s*)?M112(?![\d.])", re.IGNORECASE)
-_QUICK_STOP_RE = re.compile(r"(?:N\s*\d*\s*)?M410(?![\d.])", re.IGNORECASE)
-_MOVE_RE = re.compile(r"(?:N\s*[-+]?\d*\s*)?G0*[01](?![\d.])", re.IGNORECASE)
+_WORD_RE = re.compile(r"([A-Z]) *([-+]?(?:\d+(?:\.\d*)?|\.\d+))?")
+_CODE_RE = re.compile(r"([GMT]) *(\d+)")
+# Marlin's emergency parser, byte by byte: blanks, an optional N with digits, '-' and
+# blanks, then M, blanks, and the code; whatever follows up to the line end is ignored.
+_EMERGENCY_RE = re.compile(r" *(?:N[-0-9 ]*)?M *112")
+_QUICK_STOP_RE = re.compile(r" *(?:N[-0-9 ]*)?M *410")
+_MOVE_RE = re.compile(r"(?:N *[-+]?\d* *)?G *0*[01](?![\d.])")
 
 # Marlin's messages for a refused line; the last good line's number follows each.
 ERR_LINE_NO = "Line Number is not Last Line Number+1, Last Line: "
@@ -53,26 +60,41 @@ class LineReader:
 
     def __init__(self):
         self._rx = bytearray()
-        self._in_comment = False
+        self._in_comment = False               # a comment, or the rest of a long line
+        self._escaped = False
 
     def lines(self, data: bytes) -> Iterator[str]:
-        """The lines ``data`` completes, stripped, empty ones left out.
+        """The lines ``data`` completes, stripped; empty ones left out, as Marlin skips
+        them (a line of a NUL and more is not empty: ``Unknown command: ""``).
 
         Bytes after the last line end stay for the next call.
         """
         for byte in data:
             if byte in (0x0A, 0x0D):
-                line = self._rx.decode("latin-1").strip()
+                raw = bytes(self._rx)
                 self._rx.clear()
-                self._in_comment = False
-                if line:
-                    yield line
+                self._in_comment = self._escaped = False
+                if raw:
+                    yield raw.split(b"\0", 1)[0].decode("latin-1").lstrip(" ")
             elif self._in_comment:
                 continue
+            elif self._escaped:
+                self._escaped = False
+                self._take(byte)
+            elif byte == 0x5C:                    # '\\': the next byte is taken as it is
+                self._escaped = True
             elif byte == 0x3B:                    # ';' starts a comment
                 self._in_comment = True
-            elif len(self._rx) < MAX_CMD_SIZE - 1:
-                self._rx.append(byte)             # longer lines are cut, as Marlin does
+            else:
+                self._take(byte)
+
+    def _take(self, byte: int) -> None:
+        if byte == 0x08:                          # backspace
+            del self._rx[-1:]
+            return
+        self._rx.append(byte)
+        if len(self._rx) >= MAX_CMD_SIZE - 1:     # longer lines are cut, as Marlin does
+            self._in_comment = True
 
 
 def is_emergency_stop(line: str) -> bool:
@@ -88,11 +110,6 @@ def is_quick_stop(line: str) -> bool:
 def is_move(line: str) -> bool:
     """Whether ``line`` is a G0 or G1 move."""
     return bool(_MOVE_RE.match(line))
-
-
-def printable(text: str) -> str:
-    """``text`` with everything but printable ASCII replaced by ``?``, for echoing back."""
-    return "".join(c if " " <= c <= "~" else "?" for c in text)
 
 
 def checksum(text: str) -> int:
@@ -136,7 +153,7 @@ def strip_line_number(line: str, last_line: int) -> tuple[str, int]:
         The line repeats the last one taken or the one before: it is to be dropped.
     """
     star = line.rfind("*")
-    if line[0] != "N":                         # Marlin wants a capital N to start the line
+    if line[:1] != "N":                         # Marlin wants a capital N to start the line
         return (line[:star].strip() if star >= 0 else line), last_line
     number_match = _LINE_NUMBER_RE.match(line)
     number_text = number_match.group(1)

@@ -22,8 +22,9 @@ X, Y and Z are the arm's joints in order, in degrees or millimetres
   Marlin's back-pressure.
 - Soft endstops: none in effect. Marlin applies them only to homed axes and
   this arm never homes, so every move is taken (the host's own check is the
-  guard). ``G92`` shifts the logical position (a workspace offset: the native
-  position and ``Count`` stay) and prints M114's report.
+  guard). ``G92`` shifts the logical position at once, queued moves or not (a
+  workspace offset: the native position and ``Count`` stay) and prints M114's
+  report.
 - Host protocol (:mod:`drivers.sim.firmware.gcode`): optional
   ``N<n> ... *<checksum>`` (XOR of every byte before ``*``), ``M110 N<n>``,
   ``Error:...`` + ``Resend: <n>`` + ``ok`` for a bad checksum, a line out of
@@ -32,31 +33,35 @@ X, Y and Z are the arm's joints in order, in degrees or millimetres
   a word; an unnumbered line's checksum is dropped. ``M999`` asks for the next
   line again (``Resend: <n>``, ``ok``, then its own ``ok``). Comments after
   ``;`` are dropped before the checksum is checked, as in Marlin. A line longer
-  than ``MAX_CMD_SIZE`` (96) is cut to 95 characters.
-  Bytes are read as Latin-1, so no input can fail to decode. Unknown commands
-  answer ``echo:Unknown command: "<cmd>"`` and ``ok``.
-- Keepalive: while a command waits (full buffer, ``M400``, ``G4``, ``G92``,
-  ``M84``), ``echo:busy: processing`` is printed every ``M113`` seconds, 2 by
-  default, in wall-clock time.
-- Emergency parser: ``M112`` acts the moment its line arrives, even while
-  another command waits. It halts the arm and prints ``echo:M112 Shutdown`` and
-  ``Error:Printer halted. kill() called!``. From then on the board says nothing
-  at all (a killed Marlin loops in ``kill()`` until it is reset).
+  than ``MAX_CMD_SIZE`` (96) is cut to 95 characters (more in :mod:`.gcode`).
+  Unknown commands (lower case ones too) answer ``echo:Unknown command: "<cmd>"``,
+  the bytes as sent, and ``ok``.
+- Keepalive: while a command waits (full buffer, ``M400``, ``G4``, ``M84``),
+  ``echo:busy: processing`` is printed every ``M113`` seconds, 2 by default, in
+  wall-clock time.
+- Emergency parser: ``M112`` and ``M410`` act the moment their line arrives, even
+  while another command waits. ``M410`` stops the steppers where they are (the
+  running block is cut, the rest dropped; the position becomes what they did).
+  ``M112`` prints ``echo:M112 Shutdown`` and ``Error:Printer halted. kill()
+  called!``; as Marlin's ``kill()``, the steppers run on for ``KILL_OVERRUN_S``
+  (0.6 s, so that the message gets out), then the arm is halted. From then on the
+  board says nothing at all (a killed Marlin loops in ``kill()`` until reset).
 
 Commands: ``G0``/``G1`` X Y Z F, ``G4`` P(ms)/S(s) (waits for the planner,
 then dwells; the arm holds still while simulated time passes), ``G90``/``G91``,
 ``G92`` (waits for the planner, then sets the logical position and the step
-counts, no motion), ``M17`` (accepted), ``M18``/``M84`` (wait for the planner
+counts, no motion), ``M17``, ``T<n>`` (accepted), ``M18``/``M84`` (wait for the planner
 and accepted: a simulated motor keeps its holding torque, so disabling loses
 no position), ``M84 S<s>`` (inactivity timeout, accepted), ``M110``, ``M112``,
-``M113 S<s>``, ``M114`` (``X:.. Y:.. Z:.. E:0.00 Count X:.. Y:.. Z:..``; the
-position is the planned one and the counts are the steps done), ``M115``,
-``M203`` (set or report), ``M999``, ``M280 P0 S<deg>`` (tool servo, 0..180 deg,
+``M113 S<s>``, ``M114`` (``X:.. Y:.. Z:.. Count X:.. Y:.. Z:..``: the planned
+position and steps), ``M115`` (Marlin 2.1.2.1's ``Cap:`` lines), ``M203`` (set
+or report), ``M999``, ``M280 P0 S<deg>`` (tool servo, 0..180 deg,
 :meth:`SimArm.set_tool`), ``M280 P1 S<deg>`` (gripper servo: S0 closed, S180
-fully open, width linear), ``M400``. Servo angles are whole degrees, as
-Marlin's ``value_int`` reads them. ``M280`` acts at once and does not wait for
-queued moves (send ``M400`` first). ``G28`` is not configured: the rig has no
-endstops.
+fully open, width linear), ``M400``, ``M410``. Servo angles are whole degrees,
+as Marlin's ``value_int`` reads them; S from 544 is a pulse width in us, a
+negative S detaches the servo (it stays), and before any S a servo reads 93.
+``M280`` acts at once and does not wait for queued moves (send ``M400`` first).
+``G28`` is not modelled (real Marlin without endstops runs a homing).
 """
 
 from __future__ import annotations
@@ -74,13 +79,16 @@ from drivers.sim.arm import SimHaltedError
 from drivers.sim.firmware import gcode
 from drivers.sim.firmware.marlin_axes import (
     DEFAULT_FEEDRATE,
+    SERVO_MAX_DEG,
     Block,
     banner,
     block_duration,
     feedrate_report,
+    firmware_info,
     marlin_axes,
+    servo_angle,
 )
-from drivers.sim.firmware.pty_server import JOIN_S, Board, Pacer, PtyFirmware
+from drivers.sim.firmware.pty_server import JOIN_S, Board, PtyFirmware
 
 if TYPE_CHECKING:
     from drivers.sim.arm import SimArm
@@ -88,7 +96,8 @@ if TYPE_CHECKING:
 _log = logging.getLogger(__name__)
 
 BLOCK_BUFFER_SIZE = 16          # Marlin's planner ring buffer (holds 15 blocks)
-SERVO_MAX_DEG = 180             # a hobby servo's travel (deg)
+SERVO_POWER_UP_DEG = 93         # M280 P<n> before any S: the 1500 us default pulse, read back
+KILL_OVERRUN_S = 0.6            # kill()'s minkill lets the steppers run on this long (sim s)
 KILLED_MESSAGE = "Error:Printer halted. kill() called!"
 MARLIN_FAULTS = ("stray_ok", "lost_ok", "dropped_move", "restart", "garbage", "silent")
 _LINE_FAULTS = tuple(f for f in MARLIN_FAULTS if f != "restart")   # strike as a move runs
@@ -111,14 +120,11 @@ class _MarlinBoard(Board):
         self._arm = firmware.arm
         self._axes = firmware.axes
         self._stop = threading.Event()        # this boot is over
-        self._abort = threading.Event()       # stop or kill: cut planner waits short
         self._cv = threading.Condition()
         self._blocks: deque[Block] = deque()  # the running block stays until done
         self._killed = bool(self._arm.halted)
-        if self._killed:
-            self._abort.set()
+        self._cut_at: float | None = None     # wall time M410 / kill() stop the steppers
         self._lines: queue.Queue[str] = queue.Queue()
-        self._pacer = Pacer(firmware.time_scale, self._abort)
         self._reader = gcode.LineReader()      # serial thread
         # protocol and motion state (command thread; counts shared under _cv)
         self._last_line = 0
@@ -133,8 +139,7 @@ class _MarlinBoard(Board):
         self._planned_steps = [round(a.lo * a.steps_per_unit) for a in self._axes]
         self._counts = list(self._planned_steps)        # steps done by the arm
         self._running: Block | None = None             # the block the planner waits out
-        self._quick_stopped = False                     # M410 cut the running block
-        self._servo_deg = [0, SERVO_MAX_DEG]  # tool, gripper: as last commanded
+        self._servo_deg = [SERVO_POWER_UP_DEG] * 2      # tool, gripper: as M280 reads back
         self._handlers: dict[str | None, _Handler] = {
             "G0": self._g1_move, "G1": self._g1_move, "G4": self._g4_dwell,
             "G90": self._g90_absolute, "G91": self._g91_relative, "G92": self._g92_set_position,
@@ -142,7 +147,7 @@ class _MarlinBoard(Board):
             "M110": self._m110_line_number, "M112": self._m112_kill, "M113": self._m113_keepalive,
             "M114": self._m114_position, "M115": self._m115_info, "M203": self._m203_feedrate,
             "M280": self._m280_servo, "M400": self._m400_finish_moves,
-            "M410": self._m410_quick_stop, "M999": self._m999_resend,
+            "M410": self._m410_quick_stop, "M999": self._m999_resend, "T0": self._accept,
         }
         self._threads = [
             threading.Thread(target=self._run_commands, name="marlin-commands", daemon=True),
@@ -158,7 +163,6 @@ class _MarlinBoard(Board):
 
     def shutdown(self) -> None:
         self._stop.set()
-        self._abort.set()
         with self._cv:
             self._cv.notify_all()
         for thread in self._threads:
@@ -185,12 +189,8 @@ class _MarlinBoard(Board):
         self._fw._send(line.encode("latin-1", "replace") + b"\n")
 
     def _ok(self, line: str | None = None) -> None:
-        """``ok`` for ``line``: with ADVANCED_OK, ``ok N<n> P<planner> B<buffer>``.
-
-        ``N`` (the line's own number, as sent) only for a numbered line; P the planner
-        blocks free, B the command queue slots free. The ok after a resend request is
-        always a bare ``ok``, as Marlin's is.
-        """
+        """``ok`` for ``line``: with ADVANCED_OK, ``ok N<n> P<planner> B<buffer>`` (N, as
+        sent, only for a numbered line); the ok after a resend request is always bare."""
         if not (self._fw.advanced_ok and line is not None):
             self._say("ok")
             return
@@ -213,28 +213,38 @@ class _MarlinBoard(Board):
 
     # --- kill -----------------------------------------------------------------------------
     def _kill(self, halt_arm: bool = True) -> None:
-        """M112 or a halted arm: stop everything; every line answers the kill error after."""
+        """M112 or a halted arm: nothing more is read or answered. As Marlin's kill(),
+        the steppers run on for ``KILL_OVERRUN_S`` (the planner cuts the motion there
+        and halts the arm); with nothing moving the arm is halted at once."""
         with self._cv:
             self._killed = True
-            self._blocks.clear()
-            self._abort.set()
+            moving = self._running is not None and halt_arm
+            if moving:
+                self._cut_at = time.monotonic() + KILL_OVERRUN_S * self._fw.time_scale
+            else:
+                self._blocks.clear()
+                self._cut_at = time.monotonic() if self._running is not None else None
             self._cv.notify_all()
-        if halt_arm:
-            try:
-                self._arm.halt()
-            except Exception:
-                _log.exception("arm.halt() failed")
+        if halt_arm and not moving:
+            self._halt_arm()
         self._say(KILLED_MESSAGE)
 
+    def _halt_arm(self) -> None:
+        try:
+            self._arm.halt()
+        except Exception:
+            _log.exception("arm.halt() failed")
+
     def _quick_stop(self) -> None:
-        """M410: drop every planned block, the running one too; the position becomes
-        what the steppers did (Marlin's quickstop_stepper)."""
+        """M410: drop every planned block and stop the running one where it is; the
+        position becomes what the steppers did (Marlin's quickstop_stepper)."""
         with self._cv:
-            self._blocks.clear()
-            if self._running is not None:         # the planner syncs once that block ends
-                self._quick_stopped = True
-                self._abort.set()                 # cut the running block's wait short
+            if self._running is not None:         # the planner cuts it and syncs
+                while len(self._blocks) > 1:
+                    self._blocks.pop()
+                self._cut_at = time.monotonic()
             else:
+                self._blocks.clear()
                 self._sync_to_steppers()
             self._cv.notify_all()
 
@@ -304,9 +314,9 @@ class _MarlinBoard(Board):
             self._line_error(str(error))
             return
         code, params = gcode.parse_command(command)
-        handler = self._handlers.get(code)
-        if handler is None:
-            self._say(f'echo:Unknown command: "{gcode.printable(command)}"')
+        handler = self._handlers.get("T0" if code and code[0] == "T" else code)
+        if handler is None:                       # echoed as it came, bytes and all
+            self._say(f'echo:Unknown command: "{command}"')
             self._ok(line)
             return
         fault = self._fw._faults.take(*_LINE_FAULTS) if code in ("G0", "G1") else None
@@ -329,7 +339,7 @@ class _MarlinBoard(Board):
 
     # --- G-code handlers (command thread) -------------------------------------------------
     def _accept(self, command: str, params: gcode.Params) -> None:
-        """M17: motors on. They always are in the simulation."""
+        """M17 (motors are always on here), T<n> (no tools to change)."""
 
     def _g1_move(self, command: str, params: gcode.Params) -> None:
         feedrate = params.get("F")
@@ -374,9 +384,7 @@ class _MarlinBoard(Board):
         self._absolute = False
 
     def _g92_set_position(self, command: str, params: gcode.Params) -> None:
-        if not self._wait(self._planner_empty):
-            return
-        with self._cv:                 # a workspace offset: native position and Count stay
+        with self._cv:                 # a workspace offset, at once: native and Count stay
             for i, axis in enumerate(self._axes):
                 value = params.get(axis.letter)
                 if value is not None:
@@ -413,11 +421,8 @@ class _MarlinBoard(Board):
         self._say(f"{position} Count {count}")          # no E: EXTRUDERS 0
 
     def _m115_info(self, command: str, params: gcode.Params) -> None:
-        rig = self._arm.rig
-        self._say(f"FIRMWARE_NAME:{self._fw.version} SOURCE_CODE_URL:github.com/MarlinFirmware/"
-                  f"Marlin PROTOCOL_VERSION:1.0 MACHINE_TYPE:{rig.name} EXTRUDER_COUNT:0")
-        self._say("Cap:EMERGENCY_PARSER:1")
-        self._say("Cap:SOFTWARE_POWER:0")
+        for line in firmware_info(self._fw.version):
+            self._say(line)
 
     def _m203_feedrate(self, command: str, params: gcode.Params) -> None:
         changed = False
@@ -427,8 +432,7 @@ class _MarlinBoard(Board):
                 self._max_feedrate[i] = value
                 changed = True
         if not changed:
-            for line in feedrate_report(self._axes, self._max_feedrate):
-                self._say(line)
+            self._say(feedrate_report(self._axes, self._max_feedrate))
 
     def _m280_servo(self, command: str, params: gcode.Params) -> None:
         index = params.get("P")
@@ -441,8 +445,10 @@ class _MarlinBoard(Board):
         if params.get("S") is None:
             self._say(f"echo: Servo {index}: {self._servo_deg[index]}")
             return
-        angle_deg = min(max(int(params["S"]), 0), SERVO_MAX_DEG)
-        self._servo_deg[index] = angle_deg
+        angle_deg = servo_angle(int(params["S"]))
+        if angle_deg is None:                     # S-1: the servo is detached, it stays
+            return
+        self._servo_deg[index] = int(angle_deg)
         rig = self._arm.rig
         try:
             if index == 0:
@@ -463,49 +469,69 @@ class _MarlinBoard(Board):
         self._wait(self._planner_empty)
 
     def _m410_quick_stop(self, command: str, params: gcode.Params) -> None:
-        self._quick_stop()           # the emergency parser did it already; again is harmless
+        """The emergency parser stopped the steppers; the ok waits for the position sync."""
+        self._wait(self._planner_empty)
 
     # --- planner thread -------------------------------------------------------------------
     def _run_planner(self) -> None:
         joints = [a.joint for a in self._axes]
+        clock = 0.0                                 # wall time the last block ended
         while True:
             with self._cv:
-                while not (self._stop.is_set() or (self._blocks and not self._killed)):
+                while not (self._stop.is_set() or self._blocks):
                     self._cv.wait(0.5)
                 if self._stop.is_set():
                     return
                 block = self._blocks[0]
                 last = len(self._blocks) == 1      # the arm comes to rest after the last block
                 self._running = block
-            ran = self._pacer.wait(block.duration_s) and not self._quick_stopped
-            if ran:
-                self._run_block(joints, block, last)
+            start = max(clock, time.monotonic())
+            end = start + block.duration_s * self._fw.time_scale
+            cut = self._block_cut(end)
+            fraction = 1.0 if cut is None else \
+                min(max((cut - start) / (end - start), 0.0), 1.0) if end > start else 0.0
+            done = tuple(round(s * fraction) for s in block.steps)
+            clock = end if cut is None else cut
+            if fraction > 0:
+                self._run_block(joints, Block(done, block.duration_s * fraction),
+                                last or cut is not None)
             with self._cv:
                 self._running = None
-                if self._quick_stopped:            # M410: the block is gone, the board goes on
-                    self._quick_stopped = False
-                    self._sync_to_steppers()
-                    if not (self._killed or self._stop.is_set()):
-                        self._abort.clear()
-                        self._pacer = Pacer(self._fw.time_scale, self._abort)
+                self._counts = [c + s for c, s in zip(self._counts, done, strict=True)]
+                if self._blocks and self._blocks[0] is block:
+                    self._blocks.popleft()
+                halt = self._killed and (cut is not None or not self._blocks)
+                if cut is not None or halt:        # M410 or kill(): the rest is dropped
+                    self._blocks.clear()
+                    self._cut_at = None
+                    if not self._killed:
+                        self._sync_to_steppers()
                 self._cv.notify_all()
+            if halt:
+                self._halt_arm()
+
+    def _block_cut(self, end: float) -> float | None:
+        """Wait until the running block's wall-clock ``end``; the wall time the steppers
+        were stopped at before it (M410, kill()), or None when the block ran whole."""
+        with self._cv:
+            while not self._stop.is_set():
+                limit = end if self._cut_at is None else min(end, self._cut_at)
+                remaining = limit - time.monotonic()
+                if remaining <= 0:
+                    return None if self._cut_at is None or self._cut_at >= end else self._cut_at
+                self._cv.wait(remaining)
+            return time.monotonic()
 
     def _run_block(self, joints: list[str], block: Block, last: bool) -> None:
-        """One block on the arm, then the step counts."""
+        """One block (or what of it ran before a stop) on the arm."""
         try:
             self._arm.move_steps(dict(zip(joints, block.steps, strict=True)), block.duration_s,
                                  settle=last)
         except SimHaltedError:
             if not self._killed:
                 self._kill(halt_arm=False)
-            return
         except Exception:
             _log.exception("arm.move_steps failed on %s", block)
-        with self._cv:
-            self._counts = [c + s for c, s in zip(self._counts, block.steps, strict=True)]
-            if self._blocks and self._blocks[0] is block:
-                self._blocks.popleft()
-            self._cv.notify_all()
 
 
 class FakeMarlin(PtyFirmware):
@@ -526,11 +552,6 @@ class FakeMarlin(PtyFirmware):
         Reboot on every connection (auto-reset through DTR), or only on the first.
     keepalive_s : float
         Interval of ``echo:busy: processing`` while a command waits (M113), s.
-
-    Examples
-    --------
-    >>> with FakeMarlin(sim.arm, time_scale=0) as fw:              # doctest: +SKIP
-    ...     port = serial.Serial(fw.port, 115200, timeout=1)
     """
 
     version = "Marlin 2.1.2.1 (pointgrasp simulated RAMPS 1.4)"

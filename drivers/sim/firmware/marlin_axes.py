@@ -11,8 +11,8 @@ Z       ``arm.joints[2]``  mm     ``steps_per_unit`` / 1000 (VICRA: z)
 Any joint in rad is an axis in degrees, any joint in m an axis in mm. A block
 lasts the Euclidean length of the move in mixed units (deg and mm, as Marlin
 computes it) over the feed rate, stretched so no axis exceeds its maximum feed
-rate (:func:`block_duration`). :func:`banner` and :func:`feedrate_report` print
-the axes' settings as the board reports them.
+rate (:func:`block_duration`). :func:`banner`, :func:`feedrate_report` and
+:func:`firmware_info` print what the board reports, as Marlin 2.1.2.1 words it.
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ if TYPE_CHECKING:
     from drivers.sim.arm import SimArm
 
 DEFAULT_FEEDRATE = 25.0         # units/s: Marlin's 1500 units/min at power-up
+SERVO_MAX_DEG = 180             # a hobby servo's travel (deg)
+SERVO_US = (544, 2400)          # Marlin's Servo.h pulse at 0 and 180 deg (us)
 MAX_FEEDRATE_FACTOR = 3.0       # default M203 over the joint's pull-out speed
 
 
@@ -101,24 +103,60 @@ def block_duration(axes: Sequence[MarlinAxis], steps: Sequence[int], feedrate: f
     return duration
 
 
-def feedrate_report(axes: Sequence[MarlinAxis], max_feedrate: Sequence[float]) -> list[str]:
-    """The lines M203 prints without arguments: each axis's feed rate cap (units/s)."""
-    caps = " ".join(f"{a.letter}{f:.2f}" for a, f in zip(axes, max_feedrate, strict=True))
-    return ["echo:; Maximum feedrates (units/s):", f"echo:  M203 {caps}"]
+def servo_angle(value: int) -> float | None:
+    """M280's S as Marlin's Servo.h takes it: an angle (deg, 0..180) below 544, a pulse
+    width in microseconds from there (clamped to 544..2400); None (detach) below 0."""
+    if value < 0:
+        return None
+    if value < SERVO_US[0]:
+        return float(min(value, SERVO_MAX_DEG))
+    return (min(value, SERVO_US[1]) - SERVO_US[0]) * SERVO_MAX_DEG / (SERVO_US[1] - SERVO_US[0])
+
+
+def feedrate_report(axes: Sequence[MarlinAxis], max_feedrate: Sequence[float]) -> str:
+    """The line M203 prints without arguments (units/s); Marlin prints no heading."""
+    return "  M203 " + " ".join(f"{a.letter}{f:.2f}" for a, f in zip(axes, max_feedrate,
+                                                                       strict=True))
 
 
 def banner(version: str, axes: Sequence[MarlinAxis], max_feedrate: Sequence[float]) -> list[str]:
-    """The lines the board prints at boot: its version and the axes' settings."""
+    """The lines the board prints at boot, in Marlin 2.1.2.1's order and format: its
+    version (no ``echo:``), then the settings report up to the home offset."""
     joints = " ".join(f"{a.letter}={a.joint} ({a.unit})" for a in axes)
+    name, _, build = version.partition(" (")
     return [
         "start",
-        f"echo:{version}",
-        "echo: Last Updated: 2023-05-21 | Author: pointgrasp drivers.sim",
+        "PowerUp",
+        name,
+        "echo: Last Updated: 2023-05-16 | Author: (none, default config)",
+        f"echo: Compiled: {build.rstrip(')')}",
         "echo:Hardcoded Default Settings Loaded",
         f"echo:; Joint space, no kinematics: {joints}",
         "echo:; Steps per unit:",
-        "echo:  M92 " + " ".join(f"{a.letter}{a.steps_per_unit:.3f}" for a in axes),
-        *feedrate_report(axes, max_feedrate),
-        "echo:Soft endstops: On  Min: " + " ".join(f"{a.letter}{a.lo:.2f}" for a in axes)
-        + "  Max: " + " ".join(f"{a.letter}{a.hi:.2f}" for a in axes),
+        "echo:  M92 " + " ".join(f"{a.letter}{a.steps_per_unit:.2f}" for a in axes),
+        "echo:; Max feedrates (units/s):",
+        "echo:" + feedrate_report(axes, max_feedrate),
+        "echo:; Home offset:",
+        "echo:  M206 " + " ".join(f"{a.letter}0.00" for a in axes),
     ]
+
+
+# M115 after FIRMWARE_NAME: Marlin 2.1.2.1's capabilities as the VICRA build reports them.
+CAPABILITIES = (
+    "SERIAL_XON_XOFF:0", "BINARY_FILE_TRANSFER:0", "EEPROM:0", "VOLUMETRIC:0",
+    "AUTOREPORT_POS:0", "AUTOREPORT_TEMP:0", "PROGRESS:0", "PRINT_JOB:1", "AUTOLEVEL:0",
+    "RUNOUT:0", "Z_PROBE:0", "LEVELING_DATA:0", "BUILD_PERCENT:0", "SOFTWARE_POWER:0",
+    "TOGGLE_LIGHTS:0", "CASE_LIGHT_BRIGHTNESS:0", "EMERGENCY_PARSER:1", "HOST_ACTION_COMMANDS:0",
+    "PROMPT_SUPPORT:0", "SDCARD:0", "REPEAT:0", "SD_WRITE:0", "AUTOREPORT_SD_STATUS:0",
+    "LONG_FILENAME:0", "LFN_WRITE:0", "CUSTOM_FIRMWARE_UPLOAD:0", "EXTENDED_M20:0",
+    "THERMAL_PROTECTION:1", "MOTION_MODES:0", "ARCS:1", "BABYSTEPPING:0",
+    "CHAMBER_TEMPERATURE:0", "COOLER_TEMPERATURE:0", "MEATPACK:0", "CONFIG_EXPORT:0",
+)
+
+
+def firmware_info(version: str) -> list[str]:
+    """M115's lines before its ``ok``: FIRMWARE_NAME ... UUID, then one ``Cap:`` a line."""
+    return [f"FIRMWARE_NAME:{version} SOURCE_CODE_URL:github.com/MarlinFirmware/Marlin "
+            "PROTOCOL_VERSION:1.0 MACHINE_TYPE:3D Printer EXTRUDER_COUNT:0 "
+            "UUID:cede2a2f-41a2-4748-9b12-c55c62f367ff",
+            *(f"Cap:{cap}" for cap in CAPABILITIES)]
