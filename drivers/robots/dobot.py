@@ -64,11 +64,18 @@ is told in :mod:`drivers.robots.dobot_link`.
   them in its idle frames.
 - Never two ``CMD_GET_COUNTERS`` in one FPGA frame: 1.2.2 then misses the next
   frame and loses its step report (:mod:`drivers.robots.dobot_link`).
+- A stop is never written behind other bytes: 1.2.2 gathers the bytes that come
+  between its serial windows and drops all of them when the first is ``0xFF``,
+  so a stop behind ``0xFF x 20`` in one write was lost 9 times in 25 on the
+  simulated board (:mod:`drivers.robots.dobot_link`). :meth:`DobotRobot.stop`
+  and the fault path write ``CMD_EMERGENCY_STOP`` first and ``0xFF x 20``
+  after it, and send the stop again (to confirm it) only
+  :data:`~drivers.robots.dobot_link.BURST_GAP_S` later.
 - On a fault (a timeout, a lost link, a babbling line, a garbled reply to a
   queued command, counters that do not reach the target or leave its way,
   counters that are not where the driver left them, which means the board
-  reset) the driver sends ``0xFF x 20`` and ``CMD_EMERGENCY_STOP`` and raises a
-  typed
+  reset) the driver sends ``CMD_EMERGENCY_STOP`` and ``0xFF x 20``, the stop
+  again, and raises a typed
   :class:`~drivers.robots.serial_link.RobotError` naming the port and the last
   command; it then refuses every call until a new one connects.
 
@@ -86,7 +93,7 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
-from drivers.robots.dobot_link import READ_POLL_S, WRITE_TIMEOUT_S, DobotLink
+from drivers.robots.dobot_link import BURST_GAP_S, READ_POLL_S, WRITE_TIMEOUT_S, DobotLink
 from drivers.robots.dobot_protocol import (
     BOARD_FPGA,
     BOARD_QUEUE_SLOTS,
@@ -252,10 +259,12 @@ class DobotRobot(DobotLink):
     def stop(self) -> None:
         """Emergency stop (``CMD_EMERGENCY_STOP``), safe from another thread during a move.
 
-        ``0xFF x 20`` and the stop are written first, before anything is read or
-        drained. The queue is cleared and the running slice finishes; the driver then
-        confirms the stop and reads the counters, so the logical position is where
-        the firmware got to, and it stays usable. When the stop cannot be confirmed
+        The stop and ``0xFF x 20`` after it are written first, before anything is
+        read or drained. The queue is cleared and the running slice finishes; the
+        driver then confirms the stop (:data:`~drivers.robots.dobot_link.BURST_GAP_S`
+        after the first: never among the ``0xFF`` bytes, which would drop it) and
+        reads the counters, so the logical position is where the firmware got to,
+        and it stays usable. When the stop cannot be confirmed
         within :data:`STOP_BUDGET_S` (a silent, babbling or vanished port), or the
         counters are not on the way of the move it cut short, the driver is faulted.
         Best effort: problems are logged, not raised, so the error that made the
@@ -266,21 +275,23 @@ class DobotRobot(DobotLink):
             return
         self._stops += 1                           # a move in another thread stops asking
         self._control = None                       # which slices ran is unknown
-        try:
-            self._write(RESYNC + encode_frame(DobotCommand.EMERGENCY_STOP)[0],
+        try:                                       # behind 0xFF it may be dropped with them
+            self._write(encode_frame(DobotCommand.EMERGENCY_STOP)[0] + RESYNC,
                         "CMD_EMERGENCY_STOP")
         except RobotError as error:
             _log.warning("%s: emergency stop not sent: %s", self.port, error)
             return
         if self._fault is not None:
             return                                 # sent; a faulted driver reads nothing more
-        deadline = time.monotonic() + STOP_BUDGET_S
+        sent = time.monotonic()
+        deadline = sent + STOP_BUDGET_S
         if not self._io.acquire(timeout=STOP_BUDGET_S):
             error = self._fail(self._error(RobotTimeoutError, "emergency stop sent, not "
                                            "confirmed: the link stayed busy"))
             _log.warning("%s: %s", self.port, error.reason)
             return
         try:
+            time.sleep(max(0.0, sent + BURST_GAP_S - time.monotonic()))
             self._exchange(DobotCommand.EMERGENCY_STOP, b"", "CMD_EMERGENCY_STOP",
                            repeatable=True, deadline=deadline)
             self._adopt_counters(deadline)

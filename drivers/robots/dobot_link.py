@@ -34,9 +34,22 @@ exchanges frames (:mod:`drivers.robots.dobot_protocol`) with the board:
   :data:`LONG_REPLY_GAP_S` (five frames) after the last one's reply, so never
   two in a frame, even on a board that runs at a fraction of real time for a
   while (a simulated one on a loaded machine: 40 ms was not enough there).
-- On a fault the driver sends ``0xFF x 20`` and ``CMD_EMERGENCY_STOP``, raises a
-  typed :class:`~drivers.robots.serial_link.RobotError` naming the port and the last
-  command, and then refuses every call until a new one connects.
+- Frames never follow other bytes closely unless a reply came between: 1.2.2
+  reads serial bytes at any time but parses them only in ``processSerialBuffer``
+  (about 16 ms of each 20 ms frame on the simulated board). Bytes that come in
+  the gap are gathered together; the first whole frame's handler then resets
+  the buffer (``cmdInBuffIndex = 0``), dropping what came behind it, and a
+  leading ``0xFF`` drops them all. So a frame written right behind ``0xFF x 20``
+  or another frame is lost about one time in three (measured on the simulated
+  board: 19 of 60 ``CMD_READY`` behind ``0xFF x 20``, 9 of 25 emergency stops),
+  while a stop written *before* its ``0xFF`` bytes is always taken (25 of 25). A
+  frame after ``0xFF x 20`` waits at least :data:`RESYNC_QUIET_S` (a resend) or
+  :data:`BURST_GAP_S` (a stop): by then the board has parsed the ``0xFF``.
+- On a fault the driver sends ``CMD_EMERGENCY_STOP`` and ``0xFF x 20``, the stop
+  again :data:`BURST_GAP_S` later (in case a partial frame on the board swallowed
+  the first), raises a typed :class:`~drivers.robots.serial_link.RobotError`
+  naming the port and the last command, and then refuses every call until a new
+  one connects.
 """
 
 from __future__ import annotations
@@ -69,7 +82,7 @@ from drivers.robots.serial_link import (
 if TYPE_CHECKING:
     from drivers.rigs import RigSpec
 
-__all__ = ["DobotLink", "DobotStats", "read_exactly"]
+__all__ = ["BURST_GAP_S", "DobotLink", "DobotStats", "read_exactly"]
 
 _log = logging.getLogger(__name__)
 
@@ -79,6 +92,7 @@ RESYNC_QUIET_S = 2 * READ_POLL_S  # after a resync, this much silence: the board
 DRAIN_LIMIT_S = 0.2               # a board still sending unasked after this babbles: a fault
 _DRAIN_CHUNK = 4096               # a drain's read: more than a healthy board ever owes
 LONG_REPLY_GAP_S = 5 * SLICE_S    # between 14-byte replies: never two in one FPGA frame
+BURST_GAP_S = 2 * SLICE_S         # a stop after 0xFF bytes: never in one gap of the board's
 _LONG_REPLIES = (DobotCommand.GET_COUNTERS, DobotCommand.GET_ACCELS)
 
 
@@ -294,9 +308,11 @@ class DobotLink(SerialArm):
         if self._closed:
             return
         frame, _ = encode_frame(DobotCommand.EMERGENCY_STOP)
-        with self._tx:
-            send_whole(self._serial, self._write_fd, RESYNC + frame,
+        with self._tx:                          # the stop first: 0xFF before it may drop it
+            send_whole(self._serial, self._write_fd, frame + RESYNC,
                        time.monotonic() + WRITE_TIMEOUT_S)
+            time.sleep(BURST_GAP_S)
+            send_whole(self._serial, self._write_fd, frame, time.monotonic() + WRITE_TIMEOUT_S)
 
 
 def _link_errors() -> tuple[type[BaseException], ...]:

@@ -8,7 +8,8 @@ Pure functions and constants, no port, written from the firmware (``dobot.h``) a
   first. A reply is its payload (:data:`REPLY_SIZE` bytes) and a CRC that goes on
   from the request's CRC over the reply's bytes; a reply without payload is the
   request's CRC echoed. The board drops a frame with a bad CRC silently;
-  :data:`RESYNC` finishes any partial frame it holds.
+  :data:`RESYNC` finishes any partial frame it holds (a frame written right
+  behind it may be dropped with it: :mod:`drivers.robots.dobot_link`).
 - ``CMD_STEPS`` queues one 20 ms slice (:data:`SLICE_S`): per joint the FPGA's
   period ``500000 // steps``, a direction byte, and the gripper and tool servo
   set-points (gripper 208 closed .. 480 open, tool 0..1024 for 0..180 deg, both

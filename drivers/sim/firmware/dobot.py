@@ -10,34 +10,49 @@ with them:
   sends 20 bytes of ``0xFF``: they complete any partial frame (at most 19 bytes
   short), which then fails its CRC, and every ``0xFF`` after it is dropped as an
   invalid command byte.
-- ``CMD_STEPS`` queues one 20 ms slice, and the arm is turned by the slice's
-  steps in the directions of its own direction byte. The counters count them
-  as 1.2.2 does (``prevMotorDirections``): with the slice's own direction byte
-  when another slice follows it at once, and with the byte of the slice before
-  it when the queue ran dry under it (an idle frame follows, which leaves the
-  firmware's record of the directions alone). After power-up that record is 0.
+- ``CMD_STEPS`` queues one 20 ms slice; the queue runs as 1.2.2's main loop, one
+  FPGA frame every 20 ms while anything is going on. Each frame takes the step
+  report of the slice sent two frames before (``readSpi``) and counts it with the
+  older byte of the firmware's direction record (``prevMotorDirections``), then
+  sends the next slice (``writeSpi``: the record moves on) or, with the queue
+  empty, an idle frame (``writeSpiRest``: the record stays). So a slice followed
+  by an idle frame is counted with the direction byte of the slice before it.
+  After power-up the record is 0; neither ``CMD_EMERGENCY_STOP`` nor
+  ``CMD_SET_COUNTERS`` touches it. The arm is turned by each slice's steps in the
+  directions of its own byte, as the FPGA turns the motors.
 - Gripper (208 closed .. 480 open, width linear, clamped) and tool (0..1024 for
-  0..180 deg, clamped) take each slice's set-points when it runs; when the
-  queue runs dry they take the idle frames' values: those of the last
-  ``CMD_STEPS`` received (taken or refused) with their bytes swapped, as
-  1.2.2's ``writeSpiRest`` sends them (at power-up 480 and 0).
+  0..180 deg, clamped) take each slice's set-points when it runs; the idle
+  frames carry those of the last ``CMD_STEPS`` received (taken or refused) with
+  their bytes swapped, as ``writeSpiRest`` sends them (at power-up 480 and 0).
 - The queue is the firmware's ring buffer of ``CMD_QUEUE_SIZE`` 200 with one
-  slot free: 199 entries. A slice leaves it when it starts to run. A full queue
+  slot free: 199 entries. A slice leaves it when it is sent. A full queue
   answers 0, the host resends later. Laser, pump and valve switches go through
-  the same queue and take effect when they reach its head (:attr:`laser_on`
-  and so on).
-- ``CMD_EMERGENCY_STOP`` clears the queue. The slice already running finishes,
-  the arm comes to rest, and the board keeps accepting commands (the firmware
-  has no latched stop).
-- ``CMD_GET_COUNTERS`` gives the steps done since power-up (or since
-  ``CMD_SET_COUNTERS``), which start at each joint's ``start`` in steps.
+  the same queue: those right behind a slice run in its frame, one at the head
+  runs in a frame of its own in which the Mega sends the FPGA nothing (``bad``
+  in :meth:`FakeOpenDobot.fpga_status`).
+- ``CMD_EMERGENCY_STOP`` clears the queue and stops a calibration. The slices
+  already sent run and are reported, and the board keeps accepting commands
+  (the firmware has no latched stop).
+- ``CMD_GET_COUNTERS`` gives the steps counted since power-up (from 0) or since
+  ``CMD_SET_COUNTERS``.
 - If the arm is halted (:meth:`SimArm.halt`, by another client), every slice
   fails: the queue empties and the counters stop. The firmware cannot tell, so
   it keeps answering as before.
 - The simulated arm has no accelerometers and no limit switches. Accelerometer
-  reads give six zeros. ``CMD_CALIBRATE_JOINT`` clears the queue and is
-  acknowledged as the firmware does, but no homing motion follows. A joint
-  field of 3 is refused silently, as in the firmware.
+  reads give six zeros (1.2.2 reads only the two X channels, once at boot; the
+  bundle's board gives zeros too). ``CMD_CALIBRATE_JOINT`` clears the queue,
+  answers, and, for a pin below 13, starts 1.2.2's calibrator, which sends its
+  slice every frame instead of the queue's until ``CMD_EMERGENCY_STOP``: the
+  joint at its forward period the way control bit 2 says or, with control bit
+  4 (a low pin is "hit"), backing off with direction byte 0; no switch is ever
+  hit. Its slices carry the servo values as received (``0xe001`` on a fresh
+  board). A joint field of 3 is refused silently.
+- Not modelled (timing): 1.2.2 parses serial bytes only in part of each frame;
+  bytes that come in the gap are gathered, and the first whole frame's handler
+  drops what came behind it (a frame behind ``0xFF`` bytes or behind another
+  frame in one burst is lost about one time in three); two 14-byte replies in
+  one frame make it miss the next frame's step report. The fake parses every
+  byte as it comes and answers at once.
 - The RAMPS port of open-dobot (``CMD_BOARD_VERSION`` = 1, period coefficient
   20000) is not emulated.
 - Faults on request (:meth:`FakeOpenDobot.inject`): garbage before a reply, a
@@ -54,7 +69,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from drivers.sim.arm import SimHaltedError
@@ -74,29 +88,6 @@ DOBOT_TOOL_MAX = 1024           # open-dobot servoRot: 0 .. 1024 for 0 .. 180 de
 _GARBAGE_BYTES = 5              # line noise a "garbage" fault puts before an answer
 
 
-@dataclass(frozen=True)
-class _Slice:
-    """One queued 20 ms slice: signed steps per joint and the servo set-points."""
-
-    counts: tuple[int, ...]       # unsigned steps per joint
-    control: int                  # direction byte
-    gripper: int
-    tool: int
-
-    @property
-    def steps(self) -> tuple[int, ...]:
-        """Signed steps, as its own direction byte turns the joints."""
-        return frames.signed_counts(self.counts, self.control)
-
-
-@dataclass(frozen=True)
-class _Switch:
-    """A queued laser, pump or valve command."""
-
-    name: str
-    on: bool
-
-
 class _DobotBoard(Board):
     """One boot of the fake open-dobot firmware: frame parser, queue, slice executor."""
 
@@ -106,15 +97,17 @@ class _DobotBoard(Board):
         self._joints = tuple(firmware.arm.joints)
         self._stop = threading.Event()
         self._cv = threading.Condition()
-        self._queue: deque[_Slice | _Switch] = deque()
+        self._queue: deque[frames.Slice | frames.Switch] = deque()
         self._pacer = Pacer(firmware.time_scale, self._stop)
         self._rx = bytearray()
-        self._start_counters = [
-            round(firmware.arm.joint(j).start * firmware.arm.joint(j).steps_per_unit)
-            for j in self._joints]
-        self._counters = list(self._start_counters)
+        self._counters = [0, 0, 0]               # motorPosition*: 0 at power-up
         self._applied_gripper: int | None = None
         self._applied_tool: int | None = None
+        self._made = [0, 0, 0]                   # steps made, signed by the direction bits
+        self._unsettled = False                  # the arm is mid-motion (no rest after it yet)
+        self._idle_since: float | None = None    # monotonic time the frames stopped
+        self._fpga = {"move_grip": 0, "move_tool": 0, "frames": 0, "moves": 0, "rests": 0,
+                      "bad": 0}                  # as the harness's FPGA model counts them
         self._reset_firmware_state()
         self.switches = {"laser": False, "pump": False, "valve": False}
         # Fault injection (FakeOpenDobot.inject): what a reset wipes, and the last answer.
@@ -143,6 +136,9 @@ class _DobotBoard(Board):
         """1.2.2's power-up values: direction record 0, servos as its idle frames send them."""
         self._directions = [0, 0]                # prevMotorDirections, currMotorDirections
         self._received_servos = (frames.swap16(DOBOT_GRIPPER_RANGE[1]), 0)  # currGripper, ...
+        self._sent: deque[frames.Sent | None] = deque([None, None], maxlen=2)  # frames k-2, k-1
+        self._calibration: frames.Calibration | None = None
+        self._fpga["grip"], self._fpga["tool"] = (frames.swap16(v) for v in self._received_servos)
 
     # --- board ----------------------------------------------------------------------------
     def start(self) -> None:
@@ -165,7 +161,7 @@ class _DobotBoard(Board):
         with self._cv:
             self._epoch += 1
             self._queue.clear()
-            self._counters = list(self._start_counters)
+            self._counters = [0, 0, 0]
             self._applied_gripper = self._applied_tool = None
             self._reset_firmware_state()
             self.switches = dict.fromkeys(self.switches, False)
@@ -216,7 +212,7 @@ class _DobotBoard(Board):
             data = faults.noise(_GARBAGE_BYTES) + data
         self._fw._send(data)
 
-    def _enqueue(self, entry: _Slice | _Switch) -> bool:
+    def _enqueue(self, entry: frames.Slice | frames.Switch) -> bool:
         with self._cv:
             if len(self._queue) >= DOBOT_QUEUE_SIZE - 1:
                 return False
@@ -235,22 +231,27 @@ class _DobotBoard(Board):
         if self._fw._faults.take("drop_slice", command=OpenDobotCommand.STEPS):
             accepted = True                          # acknowledged, never queued
         else:
-            accepted = self._enqueue(_Slice(counts, control, gripper, tool))
+            accepted = self._enqueue(frames.Slice(counts, control, gripper, tool))
         self._reply(bytes([1 if accepted else 0]), request_crc)
 
     def _get_accels(self, body: bytes, request_crc: int) -> None:
         self._reply(bytes(12), request_crc)          # no accelerometers in the simulation
 
     def _calibrate_joint(self, body: bytes, request_crc: int) -> None:
-        if body[10] & 0x03 == 3:
+        calibration = frames.decode_calibration(body, self._received_servos)
+        if calibration is None:
             return                                   # illegal joint: refused silently
         with self._cv:
             self._queue.clear()
+            if calibration is not frames.NO_CALIBRATION:
+                self._calibration = calibration
+            self._cv.notify_all()
         self._answer(frames.ack(request_crc))
 
     def _emergency_stop(self, body: bytes, request_crc: int) -> None:
         with self._cv:
             self._queue.clear()
+            self._calibration = None
         self._answer(frames.ack(request_crc))
 
     def _set_counters(self, body: bytes, request_crc: int) -> None:
@@ -265,35 +266,100 @@ class _DobotBoard(Board):
 
     def _switch(self, name: str) -> Callable[[bytes, int], None]:
         def queue_switch(body: bytes, request_crc: int) -> None:
-            accepted = self._enqueue(_Switch(name, bool(body[1])))
+            accepted = self._enqueue(frames.Switch(name, bool(body[1])))
             self._reply(bytes([1 if accepted else 0]), request_crc)
         return queue_switch
 
     def _board_version(self, body: bytes, request_crc: int) -> None:
         self._reply(bytes([frames.BOARD_FPGA]), request_crc)
 
-    # --- queue thread ---------------------------------------------------------------------
+    # --- queue thread: one FPGA frame every 20 ms while anything is going on ----------
+    def _busy(self) -> bool:
+        return bool(self._queue or self._calibration or self._unsettled
+                    or any(self._sent))
+
     def _run_queue(self) -> None:
         while True:
             with self._cv:
-                while not (self._stop.is_set() or self._queue):
-                    self._cv.wait(0.5)
+                if not self._busy():
+                    self._idle_since = time.monotonic()
+                    while not (self._stop.is_set() or self._busy()):
+                        self._cv.wait(0.5)
+                    self._fpga["frames"] += self._idle_frames()
+                    self._idle_since = None
                 if self._stop.is_set():
                     return
-                # One 50 Hz window: a slice, or switches, and the switches right after it.
                 epoch = self._epoch
-                entry = self._queue.popleft()
-                switches = [entry] if isinstance(entry, _Switch) else []
-                while self._queue and isinstance(self._queue[0], _Switch):
-                    switches.append(self._queue.popleft())
-                for switch in switches:
-                    self.switches[switch.name] = switch.on
-                if isinstance(entry, _Slice):        # writeSpi: the direction record moves on
-                    self._directions = [self._directions[1], entry.control]
+                frame = self._next_frame()
             if not self._pacer.wait(SLICE_S):
                 return
-            if isinstance(entry, _Slice) and epoch == self._epoch:   # not cut by a reset
-                self._run_slice(entry)
+            if epoch == self._epoch:                 # not cut by a reset
+                self._drive(frame)
+
+    def _idle_frames(self) -> int:
+        """Idle frames the FPGA has clocked while the thread slept (under _cv)."""
+        if self._idle_since is None:
+            return 0
+        if self._fw.time_scale <= 0:
+            return 1000                              # time does not pass: many, at once
+        return int((time.monotonic() - self._idle_since) / (SLICE_S * self._fw.time_scale))
+
+    def _next_frame(self) -> frames.Frame:
+        """One frame as ``fpga.cpp``'s ``main`` makes it (under _cv)."""
+        reported = self._sent[0]                     # readSpi: the slice of two frames ago,
+        if reported is not None and reported.made:   # signed by the record's older byte
+            counted = frames.signed_counts(reported.counts, self._directions[0])
+            self._counters = [c + s for c, s in zip(self._counters, counted, strict=True)]
+        fpga = self._fpga
+        fpga["frames"] += 1
+        piece = None
+        if self._calibration is not None:            # the calibrator, not the queue
+            calibration = self._calibration          # no limit switch: the pin reads low
+            piece = calibration.back if calibration.inverted else calibration.forward
+        elif self._queue:
+            entry = self._queue.popleft()
+            if isinstance(entry, frames.Slice):
+                piece = entry
+            else:
+                self.switches[entry.name] = entry.on
+            while self._queue and isinstance(self._queue[0], frames.Switch):
+                switch = self._queue.popleft()
+                self.switches[switch.name] = switch.on
+            if piece is None:                         # a switch ran: no frame for the FPGA
+                fpga["bad"] += 1
+                self._sent.append(None)
+                return frames.Frame()
+        if piece is None:                             # writeSpiRest: the record stays
+            idle = tuple(frames.swap16(v) for v in self._received_servos)
+            fpga["grip"], fpga["tool"] = idle
+            fpga["rests"] += 1
+            self._sent.append(None)
+            return frames.Frame(idle=idle)
+        self._directions = [self._directions[1], piece.control]    # writeSpi
+        fpga["grip"], fpga["tool"] = piece.gripper, piece.tool
+        if any(piece.counts):
+            fpga["moves"] += 1
+            fpga["move_grip"], fpga["move_tool"] = piece.gripper, piece.tool
+        else:
+            fpga["rests"] += 1
+        sent = frames.Sent(piece.counts)
+        self._sent.append(sent)
+        return frames.Frame(piece, sent, settle=not (self._calibration or self._steps_queued()))
+
+    def _drive(self, frame: frames.Frame) -> None:
+        """The arm does what the frame told the FPGA."""
+        try:
+            if frame.piece is not None:
+                self._run_slice(frame.piece, frame.sent, frame.settle)
+                return
+            if frame.idle is not None:
+                self._set_servos(*frame.idle)        # the idle frames' (swapped) set-points
+            if self._unsettled:                      # the stream ended (a stop cleared it):
+                self._unsettled = False              # the arm comes to rest
+                self._arm.move_steps(dict.fromkeys(self._joints, 0), 0.0, ramp=0.0,
+                                     settle=True)
+        except SimHaltedError:
+            pass
 
     def _set_servos(self, gripper: int, tool: int) -> None:
         """Turn the servos to set-points as a frame carries them, when they change."""
@@ -311,44 +377,35 @@ class _DobotBoard(Board):
 
     def _steps_queued(self) -> bool:
         """Whether a queued slice still has steps: the arm's motion goes on (under _cv)."""
-        return any(isinstance(e, _Slice) and any(e.counts) for e in self._queue)
+        return any(isinstance(e, frames.Slice) and any(e.counts) for e in self._queue)
 
-    def _run_slice(self, piece: _Slice) -> None:
-        arm = self._arm
+    def _run_slice(self, piece: frames.Slice, sent: frames.Sent, settle: bool) -> None:
         try:
             self._set_servos(piece.gripper, piece.tool)
-            with self._cv:
-                last = not self._steps_queued()
             # Slices stream one motion: no ramps inside it, and a rest only at its end.
-            arm.move_steps(dict(zip(self._joints, piece.steps, strict=True)), SLICE_S, ramp=0.0,
-                           settle=last)
+            self._arm.move_steps(dict(zip(self._joints, piece.steps, strict=True)), SLICE_S,
+                                 ramp=0.0, settle=settle)
         except SimHaltedError:
             with self._cv:
                 self._queue.clear()                  # the firmware cannot tell; moves are lost
+                self._calibration = None
             return
         except Exception:
             _log.exception("fake open-dobot failed on %s", piece)
             return
         with self._cv:
-            # Counted with the direction record as the report comes: the slice's own
-            # byte if the next frame carried a slice, else the byte of the one before.
-            followed = bool(self._queue) and isinstance(self._queue[0], _Slice)
-            counted = frames.signed_counts(piece.counts, self._directions[1 if followed else 0])
-            self._counters = [c + s for c, s in zip(self._counters, counted, strict=True)]
-            ended = not last and not self._steps_queued()
-            idle = None if followed else tuple(frames.swap16(v) for v in self._received_servos)
-        if idle is not None:
-            try:
-                self._set_servos(*idle)              # the idle frames' (swapped) set-points
-            except SimHaltedError:
-                pass
-        if ended:
-            # The stream ended under this slice (an emergency stop cleared the queue): the
-            # arm comes to rest instead of staying in mid-motion.
-            try:
-                arm.move_steps(dict.fromkeys(self._joints, 0), 0.0, ramp=0.0, settle=True)
-            except SimHaltedError:
-                pass
+            sent.made = True
+            self._unsettled = not settle
+            self._made = [m + (c if (piece.control >> i) & 1 else -c)
+                          for i, (m, c) in enumerate(zip(self._made, piece.counts, strict=True))]
+
+    def fpga_status(self) -> dict[str, object]:
+        """What the FPGA got, as the bundle's harness reports it (see FakeOpenDobot)."""
+        with self._cv:
+            frames = self._fpga["frames"] + self._idle_frames()
+            return {**self._fpga, "frames": frames, **{
+                axis: {"steps": made}
+                for axis, made in zip(("base", "rear", "fore"), self._made, strict=True)}}
 
 
 class FakeOpenDobot(PtyFirmware):
@@ -481,6 +538,18 @@ class FakeOpenDobot(PtyFirmware):
                 self._send(self._faults.noise(self._BABBLE_CHUNK))
             if self._babble_stop.wait(self._BABBLE_PERIOD_S):
                 return
+
+    def fpga_status(self) -> dict[str, object]:
+        """The FPGA's side, keyed as the bundle's harness reports it (``dobot_sim``'s status).
+
+        ``base``, ``rear``, ``fore``: ``{"steps": N}``, the steps the arm made,
+        signed by the direction bits (+ for a set bit); ``grip``, ``tool``: the servo
+        values of the last frame, ``move_grip``, ``move_tool``: of the last frame
+        with steps; ``frames``, ``moves``, ``rests``, and ``bad``: frames in which the
+        Mega sent nothing (a switch ran). Empty before the first boot.
+        """
+        board = self._board
+        return board.fpga_status() if isinstance(board, _DobotBoard) else {}
 
     def _switch_state(self, name: str) -> bool:
         board = self._board

@@ -35,6 +35,10 @@ count a set bit as +steps for base and rear arm and as -steps for the forearm.
 Gripper and tool are 16-bit values the driver also byte-reverses, so they are
 little-endian on the wire.
 
+Below the wire format, what the fake board queues and sends its FPGA
+(:class:`Slice`, :class:`Switch`, :class:`Sent`, :class:`Calibration`,
+:class:`Frame`).
+
 This is the fake's own reading of the protocol, written apart from the driver
 in :mod:`drivers.robots.dobot` so that the fake does not share the driver's bugs.
 """
@@ -43,6 +47,7 @@ from __future__ import annotations
 
 import binascii
 import enum
+from dataclasses import dataclass
 
 FPGA_STEP_COEFF = 500000        # open-dobot driver: FPGA period = coeff // steps per slice
 READY_MAGIC = 0x40              # CMD_READY's answer
@@ -176,3 +181,97 @@ def encode_counters(counters: list[int]) -> bytes:
     """``CMD_GET_COUNTERS``'s payload: the counters as int32, big-endian."""
     return b"".join((c & 0xFFFFFFFF).to_bytes(4, "big") for c in counters)
 
+
+
+CALIBRATION_PINS = 13           # 1.2.2 starts its calibrator for a pin below this (see below)
+NO_CALIBRATION = ()             # decode_calibration: acknowledged, the calibrator not started
+
+
+def decode_calibration(body: bytes, servos: tuple[int, int]) -> Calibration | tuple | None:
+    """A ``CMD_CALIBRATE_JOINT`` frame without its CRC, as 1.2.2's ``Calibrator::start``.
+
+    Parameters
+    ----------
+    body : bytes
+        Command byte, forward period (4 B), back period (4 B), pin, control.
+    servos : tuple of int
+        The gripper and tool values of the last ``CMD_STEPS`` (``currGripper``...):
+        the calibrator's slices carry them as they are.
+
+    Returns
+    -------
+    None
+        Joint 3 (control bits 0-1): refused, no reply.
+    NO_CALIBRATION
+        A pin of :data:`CALIBRATION_PINS` or more: the firmware checks the pin
+        against ``sizeof(calibrationPins) / 3`` (40 bytes / 3), acknowledges, and
+        starts nothing.
+    Calibration
+        Its forward and back slices, and whether a low pin counts as hit
+        (control bit 4). The forward slice runs the joint the way control bit 2
+        says; the back slice's direction byte is always 0, as 1.2.2 computes it
+        (``(~control & 0x04) >> (5 - joint)``).
+    """
+    pin, control = body[9], body[10]
+    joint = control & 0x03
+    if joint == 3:
+        return None
+    if pin >= CALIBRATION_PINS:
+        return NO_CALIBRATION
+    forward, back = [0, 0, 0], [0, 0, 0]
+    forward[joint] = steps_of_period(body[1:5])
+    back[joint] = steps_of_period(body[5:9])
+    return Calibration(Slice(tuple(forward), (control & 0x04) >> (2 - joint), *servos),
+                       Slice(tuple(back), 0, *servos), bool(control >> 4 & 1))
+
+
+# ----------------------------------------------------------------------------- the board's queue
+
+@dataclass(frozen=True)
+class Slice:
+    """One queued 20 ms slice: signed steps per joint and the servo set-points."""
+
+    counts: tuple[int, ...]       # unsigned steps per joint
+    control: int                  # direction byte
+    gripper: int
+    tool: int
+
+    @property
+    def steps(self) -> tuple[int, ...]:
+        """Signed steps, as its own direction byte turns the joints."""
+        return signed_counts(self.counts, self.control)
+
+
+@dataclass(frozen=True)
+class Switch:
+    """A queued laser, pump or valve command."""
+
+    name: str
+    on: bool
+
+
+@dataclass
+class Sent:
+    """A slice the Mega sent the FPGA: reported two frames later, if the arm made it."""
+
+    counts: tuple[int, ...]
+    made: bool = False
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """1.2.2's calibrator (``calibrator.cpp``): the slice it sends every frame until stopped."""
+
+    forward: Slice
+    back: Slice
+    inverted: bool                # pinMode: a low pin is "hit"
+
+
+@dataclass(frozen=True)
+class Frame:
+    """What one FPGA frame carried: a slice, an idle frame, or nothing (a switch ran)."""
+
+    piece: Slice | None = None
+    sent: Sent | None = None
+    settle: bool = True
+    idle: tuple[int, int] | None = None     # an idle frame's servo values
