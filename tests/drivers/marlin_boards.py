@@ -38,6 +38,15 @@ def start_board(advanced_ok: bool, uart_log: bool = False) -> Board:
         pytest.skip(f"real Marlin unavailable: {error}")
 
 
+BOOT_SIM_S = 3.0        # simulated seconds by which Marlin has printed its whole banner (~1 s)
+
+
+def booted(board: Board) -> None:
+    """Wait until the board has finished booting (its banner printed), however slowly
+    a loaded machine runs it: a driver connecting after this sees no banner."""
+    board.wait_status(lambda status: float(status.get("sim", 0.0)) > BOOT_SIM_S, timeout=120.0)
+
+
 def uart_lines(board: Board) -> list[str]:
     """What the firmware printed since its last (re)start, with the harness's own notes
     between (a board from ``start_board(..., uart_log=True)``)."""

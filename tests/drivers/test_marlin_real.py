@@ -32,6 +32,7 @@ from tests.drivers.marlin_boards import (  # noqa: E402
     RIG,
     SPU,
     TIMEOUT_S,
+    booted,
     pins,
     settled,
     start_board,
@@ -63,7 +64,9 @@ def fresh(board):
 
 
 def connect(board, **options) -> MarlinRobot:
-    """A driver on ``board``; a board already running prints no banner: wait 1 s for one."""
+    """A driver on ``board`` once it has booted: a board already running prints no
+    banner, so the driver waits 1 s for one and goes on."""
+    booted(board)
     options.setdefault("boot_timeout_s", 1.0)
     options.setdefault("timeout_s", TIMEOUT_S)
     return MarlinRobot(RIG, board.port, **options)
