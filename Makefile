@@ -34,7 +34,7 @@ test: $(STAMP)
 
 # Marlin with the project's own settings for VICRA (ADVANCED_OK on and off), and open-dobot, built into the cache
 # (~/.cache/pointgrasp/firmware) that the tests use; rebuilt only when either changes.
-firmware: $(STAMP)
+firmware: $(STAMP) system-packages
 	@mkdir -p out/firmware
 	$(BIN)/pointgrasp marlin-config --rig vicra > out/firmware/vicra-marlin.txt
 	$(BIN)/pointgrasp marlin-config --rig vicra --no-advanced-ok > out/firmware/vicra-marlin-ok.txt
@@ -58,7 +58,8 @@ $(SAMPLE)/truth.json: $(STAMP)
 
 # Installs only what is missing; needs root or sudo on a machine that lacks something.
 system-packages:
-	@missing=$$(for p in $(DEBIAN_PACKAGES); do \
+	@command -v dpkg-query >/dev/null || exit 0; \
+	missing=$$(for p in $(DEBIAN_PACKAGES); do \
 		dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || echo $$p; \
 	done); \
 	if [ -n "$$missing" ]; then \

@@ -89,6 +89,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
@@ -186,6 +187,7 @@ class DobotRobot(DobotLink):
         self._tool = 0
         self._counters = self._steps_of(self.logical)
         self._control: int | None = None          # direction byte of the last slice queued
+        self._control_lock = threading.Lock()     # a stop clears it between check and set
         self._in_flight: tuple[tuple[int, ...], tuple[int, ...]] | None = None
         self._open(READ_POLL_S)
 
@@ -273,8 +275,9 @@ class DobotRobot(DobotLink):
         """
         if self._closed:
             return
-        self._stops += 1                           # a move in another thread stops asking
-        self._control = None                       # which slices ran is unknown
+        with self._control_lock:
+            self._stops += 1                       # a move in another thread stops asking
+            self._control = None                   # which slices ran is unknown
         try:                                       # behind 0xFF it may be dropped with them
             self._write(encode_frame(DobotCommand.EMERGENCY_STOP)[0] + RESYNC,
                         "CMD_EMERGENCY_STOP")
@@ -399,8 +402,9 @@ class DobotRobot(DobotLink):
             if self._request(DobotCommand.STEPS, payload, text, repeatable=False,
                              generation=generation)[0]:
                 self.stats.slices += 1
-                if self._stops == generation:      # a stop since may have cleared it
-                    self._control = control
+                with self._control_lock:           # a stop since may have cleared it
+                    if self._stops == generation:
+                        self._control = control
                 return
             self.stats.queue_full += 1
             if time.monotonic() >= deadline:

@@ -146,8 +146,11 @@ def marlin_settings(rig: RigSpec, advanced_ok: bool = True) -> list[MarlinSettin
     Raises
     ------
     RigError
-        When the rig does not have exactly three joints.
+        When the rig is not a SCARA or does not have exactly three joints.
     """
+    if rig.kind != "scara":
+        raise RigError(f"rig {rig.name!r} is a {rig.kind} arm: it does not run Marlin (only "
+                       f"a SCARA rig such as vicra does)")
     if len(rig.joints) != len(_AXES):
         raise RigError(f"rig {rig.name!r}: Marlin's configuration needs 3 joints (X, Y, Z), "
                        f"not {len(rig.joints)}")

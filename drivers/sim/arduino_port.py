@@ -26,7 +26,6 @@ from drivers.sim.firmware.pty_server import OpenWatch
 _log = logging.getLogger(__name__)
 
 POLL_MS = 50
-JOIN_S = 10.0
 
 
 class ResettingPort:
@@ -74,7 +73,7 @@ class ResettingPort:
         if self._closed.is_set():
             return
         self._closed.set()
-        self._thread.join(JOIN_S)
+        self._thread.join()            # a restart under way finishes first (bounded by Board)
         self._close_board_fd()
         self._watch.close()
         os.close(self._host)
@@ -119,6 +118,8 @@ class ResettingPort:
         """Restart the board and open its new pseudo-terminal before the firmware speaks."""
         self._close_board_fd()
         self.board.restart()
+        if self._closed.is_set():
+            return
         fd = os.open(self.board.port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         tty.setraw(fd, termios.TCSANOW)     # not TCSAFLUSH: that drops the boot's first bytes
         self._board_fd = fd

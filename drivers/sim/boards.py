@@ -20,7 +20,6 @@ A board that is not there (no bundle, a Debian package missing) raises
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import fcntl
 import hashlib
 import os
@@ -215,17 +214,22 @@ def parse_status(line: str) -> dict[str, object]:
 _PR_SET_PDEATHSIG = 1
 
 
+try:                          # loaded here: the child of a threaded parent must not load it
+    _LIBC = ctypes.CDLL(None, use_errno=True)
+except OSError:
+    _LIBC = None
+
+
 def _die_with_parent() -> None:
-    """In the harness's process before exec: SIGTERM when its parent dies (Linux).
+    """In the harness's process before exec: SIGTERM when the thread that started it
+    ends (Linux's ``PR_SET_PDEATHSIG`` is per thread; its owner's threads live as long
+    as the board does).
 
     A board whose owner is killed (a test runner's worker, ``kill -9``) would go on
     running, a whole core each, for ever.
     """
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except (OSError, AttributeError):
-        pass
+    if _LIBC is not None:
+        _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 class Board:
     """One simulated board's process: its serial port (a pty) and its status file.

@@ -92,7 +92,8 @@ def dobot_pins() -> PinMap:
 
 
 class PinFollower:
-    """Turns a simulated arm as the pins of a simulated Marlin board say.
+    """Turns a simulated arm as the pins of a simulated board say (Marlin's, or the
+    Dobot's modelled FPGA).
 
     Parameters
     ----------
@@ -156,8 +157,13 @@ class PinFollower:
     def _run(self) -> None:
         try:
             while not self._stop.wait(POLL_S):
-                if self.board.alive:
-                    self._apply(self.board.status())
+                if not self.board.alive:
+                    continue
+                try:
+                    status = self.board.status()
+                except DriverError:     # no status file yet: a board restarting; sync() waits
+                    continue
+                self._apply(status)
         except BaseException as exc:       # noqa: BLE001 - reported to the next sync()
             self.error = exc
 

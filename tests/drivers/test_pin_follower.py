@@ -15,7 +15,7 @@ import sys
 
 import pytest
 
-from drivers.sim.boards import BoardUnavailable, firmware_bundle
+from drivers.sim.boards import BoardUnavailable, firmware_bundle, missing_packages
 from drivers.sim.pin_follower import servo_degrees
 from pointgrasp.tasks.rigs import open_rig
 
@@ -65,6 +65,8 @@ def test_a_grasp_run_on_real_firmware_places_its_object(tmp_path):
         firmware_bundle()
     except BoardUnavailable as exc:
         pytest.skip(str(exc))
+    if missing_packages():
+        pytest.skip(f"Debian packages missing: {' '.join(missing_packages())}")
     result = subprocess.run(
         [sys.executable, "-m", "pointgrasp.cli", "run", "--rig", "sim", "--firmware", "marlin",
          "--objects", "1", "--seed", "2", "--json", "--quiet", "--out", str(tmp_path / "run")],

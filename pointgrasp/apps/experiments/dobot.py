@@ -391,7 +391,9 @@ def _dobot_servo(session: _Session, detector: MarkerDetector, targets: int, tole
     for _ in range(targets):
         xy = None
         try:
-            if session.sim.arm.halted:
+            # A halted arm, or on real firmware a faulted driver (it refuses every call
+            # until it reconnects): power-cycle, as a user would.
+            if session.sim.arm.halted or getattr(session.sim.robot, "faulted", None):
                 session.restart(detector)
             xy, seen, tried = _dobot_target(session.sim, detector, target_id, rng)
             unseen += tried
