@@ -295,11 +295,12 @@ def test_marlin_config_command_header_and_errors(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "#define NUM_SERVOS 2" in result.stdout
     assert "//#define ADVANCED_OK" in result.stdout
-    for rig in ("nope", str(tmp_path / "bad.yaml")):
+    for rig in ("nope", str(tmp_path / "bad.yaml"), "dobot"):
         (tmp_path / "bad.yaml").write_text("name: [")
         bad = run("marlin-config", "--rig", rig)
         assert bad.returncode == 2 and "Traceback" not in bad.stderr
         assert len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert "does not run Marlin" in bad.stderr            # the Dobot runs open-dobot
 
 
 def test_driver_errors_are_driver_errors():
