@@ -2,7 +2,8 @@
 
 Project layout (see ARCHITECTURE.md)::
 
-    DATASET/camera.json   {"width", "height", "fx", "fy", "cx", "cy", "depth_scale"}
+    DATASET/camera.json   {"width", "height", "fx", "fy", "cx", "cy", "depth_scale",
+                          optional "distortion": [k1, k2, p1, p2, k3]}
     DATASET/color/ID.png|jpg
     DATASET/depth/ID.png  uint16, registered to colour, 0 = no reading
 
@@ -51,8 +52,11 @@ class CameraInfo:
 
     def to_json(self) -> dict:
         k = self.intrinsics
-        return {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy,
-                "cx": k.cx, "cy": k.cy, "depth_scale": self.depth_scale}
+        document = {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy,
+                    "cx": k.cx, "cy": k.cy, "depth_scale": self.depth_scale}
+        if k.distortion:
+            document["distortion"] = list(k.distortion)
+        return document
 
 
 CAMERA_JSON_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
@@ -73,7 +77,18 @@ def read_intrinsics(fields: Fields, prefix: str = "") -> Intrinsics:
     size = {key: fields.integer(prefix + key, low=1, high=MAX_IMAGE_SIDE, integral_floats=True)
             for key in ("width", "height")}
     return Intrinsics(fx=fields.positive(prefix + "fx"), fy=fields.positive(prefix + "fy"),
-                      cx=fields.number(prefix + "cx"), cy=fields.number(prefix + "cy"), **size)
+                      cx=fields.number(prefix + "cx"), cy=fields.number(prefix + "cy"), **size,
+                      distortion=read_distortion(fields, prefix + "distortion"))
+
+
+def read_distortion(fields: Fields, key: str) -> tuple[float, ...]:
+    """The optional lens distortion at ``key``: OpenCV's ``[k1, k2, p1, p2, k3]`` (4, 5
+    or 8 numbers), ``()`` when absent or null."""
+    if fields.get(key, None) is None:
+        return ()
+    value = fields.get(key)
+    length = len(value) if isinstance(value, list) and len(value) in (4, 5, 8) else 5
+    return fields.numbers(key, length, form="[k1, k2, p1, p2, k3] (4, 5 or 8 numbers)")
 
 
 def display_name(name: str) -> str:

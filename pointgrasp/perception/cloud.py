@@ -66,14 +66,11 @@ def organized_cloud(frame: RGBDFrame, stride: int = 2,
     if np.count_nonzero(valid) < 100:
         raise NoDepthError(f"frame {frame.id}: no valid depth between {z_range[0]:g} and "
                            f"{z_range[1]:g} m")
-    rows = np.arange(0, k.height, stride, dtype=np.float32)
-    cols = np.arange(0, k.width, stride, dtype=np.float32)
-    x_over_z = (cols - np.float32(k.cx)) / np.float32(k.fx)
-    y_over_z = (rows - np.float32(k.cy)) / np.float32(k.fy)
+    x_over_z, y_over_z = k.pixel_rays(stride)        # undistorted rays, cached per camera
     z = np.where(valid, z, 0).astype(np.float32)
     points = np.empty(z.shape + (3,), np.float32)
-    points[..., 0] = z * x_over_z[None, :]
-    points[..., 1] = z * y_over_z[:, None]
+    points[..., 0] = z * x_over_z
+    points[..., 1] = z * y_over_z
     points[..., 2] = z
     return OrganizedCloud(points, valid, frame.color[::stride, ::stride], stride)
 

@@ -57,6 +57,9 @@ def write_camera(root, doc):
     ({**CAMERA, "width": 10 ** 30}, "64 bits"),
     ({**CAMERA, "width": 10 ** 6}, "width: must be an integer in 1..65535"),
     ({**CAMERA, "depth_scale": True}, "depth_scale: must be a number, got True"),
+    ({**CAMERA, "distortion": [0.1, 0.2, 0.3]}, r"distortion: must be \[k1, k2, p1, p2, k3\]"),
+    ({**CAMERA, "distortion": "barrel"}, "distortion: must be"),
+    ({**CAMERA, "distortion": [0.1, "x", 0, 0, 0]}, "distortion: must be"),
 ])
 def test_malformed_camera_json(tmp_path, doc, message):
     write_camera(tmp_path, doc)
@@ -67,6 +70,16 @@ def test_malformed_camera_json(tmp_path, doc, message):
 def test_camera_json_takes_a_whole_number_written_as_a_float(tmp_path):
     write_camera(tmp_path, {**CAMERA, "width": 64.0})
     assert read_camera_json(tmp_path / "camera.json").intrinsics == K
+
+
+def test_camera_json_distortion_is_read_and_written_back(tmp_path):
+    write_camera(tmp_path, {**CAMERA, "distortion": [-0.13, 0.09, 0.001, -0.0005, -0.02]})
+    info = read_camera_json(tmp_path / "camera.json")
+    assert info.intrinsics.distortion == (-0.13, 0.09, 0.001, -0.0005, -0.02)
+    assert info.to_json()["distortion"] == [-0.13, 0.09, 0.001, -0.0005, -0.02]
+    write_camera(tmp_path, {**CAMERA, "distortion": None})          # none, as without
+    assert read_camera_json(tmp_path / "camera.json").intrinsics == K
+    assert "distortion" not in read_camera_json(tmp_path / "camera.json").to_json()
 
 
 def test_fields_name_the_dotted_path_and_raise_the_readers_error():

@@ -55,3 +55,47 @@ def test_projection_inverts_back_projection(x_over_z, y_over_z, z):
     u, v = K.project(point)[0]
     assert (u - K.cx) / K.fx * z == pytest.approx(point[0, 0], abs=1e-9)
     assert (v - K.cy) / K.fy * z == pytest.approx(point[0, 1], abs=1e-9)
+
+
+# ----------------------------------------------------------------------------- distortion
+
+# The barrel distortion of the shared ChArUco set's lens (OpenCV's own calibration of it).
+BARREL = Intrinsics(1352.0, 1356.1, 800.0, 600.0, 1600, 1200, (-0.13, 0.09, 0.001, -0.0005, -0.02))
+
+
+def test_distortion_matches_opencv_projection():
+    cv2 = pytest.importorskip("cv2")
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.uniform(-0.5, 0.5, 200), rng.uniform(-0.4, 0.4, 200),
+                              rng.uniform(0.8, 2.0, 200)])
+    ours = BARREL.project(points)
+    theirs, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), BARREL.K, BARREL.D)
+    assert np.max(np.abs(ours - theirs.reshape(-1, 2))) < 1e-9
+
+
+@given(st.floats(0, 1599), st.floats(0, 1199))
+def test_undistort_inverts_the_projection_over_the_image(u, v):
+    xy = BARREL.undistort(np.array([[u, v]]))
+    back = BARREL.project(np.column_stack([xy, np.ones(1)]))
+    assert np.max(np.abs(back - [u, v])) < 1e-6
+
+
+def test_pixel_rays_are_the_undistorted_pixels_and_cached():
+    x_over_z, y_over_z = BARREL.pixel_rays(4)
+    assert x_over_z.shape == y_over_z.shape == (300, 400)
+    expected = BARREL.undistort(np.array([[40.0, 80.0]]))[0]    # column 10, row 20
+    assert (x_over_z[20, 10], y_over_z[20, 10]) == pytest.approx(tuple(expected), abs=1e-6)
+    assert BARREL.pixel_rays(4)[0] is x_over_z                      # computed once
+    plain_x, plain_y = K.pixel_rays(2)
+    assert plain_x.shape == (1, 320) and plain_y.shape == (240, 1)
+    assert plain_x[0, 0] == pytest.approx(-319.5 / 500.0)
+
+
+def test_zero_distortion_is_the_pinhole_model_and_bad_coefficients_are_refused():
+    assert Intrinsics(500.0, 500.0, 320, 240, 640, 480, (0, 0, 0, 0, 0)) == \
+        Intrinsics(500.0, 500.0, 320, 240, 640, 480)
+    assert BARREL.undistorted.distortion == () and BARREL.undistorted.fx == BARREL.fx
+    with pytest.raises(FrameError, match="4, 5 or 8"):
+        Intrinsics(500.0, 500.0, 320, 240, 640, 480, (0.1, 0.2, 0.3))
+    with pytest.raises(FrameError, match="finite"):
+        Intrinsics(500.0, 500.0, 320, 240, 640, 480, (0.1, float("nan"), 0, 0))

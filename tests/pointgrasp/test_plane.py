@@ -89,3 +89,25 @@ def test_supporting_plane_is_the_table_not_the_larger_floor():
     assert plane.offset == pytest.approx(0.8, abs=0.005)           # not the floor, not the box
     assert plane.inliers.sum() == pytest.approx(8000, rel=0.02)
     assert plane.inlier_ratio == pytest.approx(8000 / len(points), rel=0.02)
+
+
+def test_the_cloud_undoes_lens_distortion():
+    """A tilted plane seen through a barrel lens comes back flat; the pinhole model bends it."""
+    from drivers.frames import Intrinsics, RGBDFrame
+    from pointgrasp.perception.cloud import organized_cloud
+
+    lens = Intrinsics(540.0, 542.0, 320.0, 240.0, 640, 480, (-0.13, 0.09, 0.0, 0.0, -0.02))
+    normal = np.array([0.0, -0.5, -1.0]) / np.linalg.norm([0.0, -0.5, -1.0])
+    offset = -0.8                                          # normal . p = offset (m)
+    uu, vv = np.meshgrid(np.arange(640.0), np.arange(480.0))
+    rays = lens.undistort(np.stack([uu.ravel(), vv.ravel()], 1))
+    z = offset / (rays @ normal[:2] + normal[2])
+    depth = z.reshape(480, 640).astype(np.float32)
+    color = np.zeros((480, 640, 3), np.uint8)
+
+    def flatness(k):
+        cloud = organized_cloud(RGBDFrame(color, depth, k, 0.0, "f"), stride=4)
+        return np.max(np.abs(cloud.valid_points() @ normal - offset))
+
+    assert flatness(lens) < 1e-5                            # float32 points
+    assert flatness(lens.undistorted) > 0.01                # 10 mm and more at the corners
