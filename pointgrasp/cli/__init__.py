@@ -20,7 +20,9 @@ import sys
 from pointgrasp.cli import (
     batch,
     bench,
+    board,
     calibrate,
+    calibrate_camera,
     experiment,
     jog,
     marker,
@@ -33,7 +35,8 @@ from pointgrasp.cli.options import EXIT_BAD_INPUT, EXIT_OK, Parser
 from pointgrasp.errors import Interrupted, PointgraspError, UsageError
 
 # In the order ``pointgrasp --help`` lists them.
-COMMANDS = (perceive, batch, marker, synth, record, jog, calibrate, run, experiment, bench)
+COMMANDS = (perceive, batch, marker, synth, record, jog, calibrate, calibrate_camera, board,
+            run, experiment, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:
