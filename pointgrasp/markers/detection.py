@@ -23,6 +23,7 @@ import numpy as np
 
 from drivers.frames import RGBDFrame
 from pointgrasp.errors import ParameterError
+from pointgrasp.markers.refine import PatternRefiner
 
 FUSED, RGB_ONLY = "fused", "rgb_only"
 BORDER_MARGIN_PX = 2          # a marker this close to the image edge may be cut by it
@@ -161,13 +162,18 @@ class MarkerDetector:
         Per-id sizes (m).
     noise : MarkerNoise
         sigma_RGB and sigma_d for the fusion; calibrate it (``calibration.sensor``).
-    refine : {"subpix", "none", "contour", "apriltag"}
-        Corner refinement; ``subpix`` halves ArUco's size bias against the default.
+    refine : {"pattern", "subpix", "none", "contour", "apriltag"}
+        Corner refinement. ``pattern`` (:mod:`pointgrasp.markers.refine`) fits the known
+        pattern with the marker's own blur and intensity response, and removes the
+        threshold bias that makes ArUco's black squares look smaller; the others are
+        OpenCV's (``subpix`` halves that bias).
     distortion : array_like, optional
-        OpenCV distortion coefficients of the colour camera.
+        OpenCV distortion coefficients of the colour camera; by default each frame's
+        intrinsics' (``camera.json``'s ``distortion``, none when absent).
     """
 
-    REFINE = {"none": cv2.aruco.CORNER_REFINE_NONE, "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+    REFINE = {"pattern": cv2.aruco.CORNER_REFINE_NONE,
+              "none": cv2.aruco.CORNER_REFINE_NONE, "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
               "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
               "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG}
 
@@ -194,6 +200,7 @@ class MarkerDetector:
         params.perspectiveRemovePixelPerCell = 8
         params.perspectiveRemoveIgnoredMarginPerCell = 0.2
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
+        self.refiner = PatternRefiner(self.dictionary) if refine == "pattern" else None
 
     def detect_corners(self, image: np.ndarray) -> tuple[list[int], list[np.ndarray]]:
         """ArUco ids and corners (4, 2) px in an RGB (H, W, 3) or grey (H, W) uint8 image."""
@@ -201,8 +208,12 @@ class MarkerDetector:
         corners, ids, _ = self._detector.detectMarkers(grey)
         if ids is None:
             return [], []
-        return [int(i) for i in ids.ravel()], [c.reshape(4, 2).astype(np.float64)
-                                               for c in corners]
+        ids = [int(i) for i in ids.ravel()]
+        corners = [c.reshape(4, 2).astype(np.float64) for c in corners]
+        if self.refiner is not None:
+            corners = [self.refiner.refine(grey, i, c).corners
+                       for i, c in zip(ids, corners, strict=True)]
+        return ids, corners
 
     def measure(self, frame: RGBDFrame, expected_normal: np.ndarray | None = None,
                 previous: dict[int, np.ndarray] | None = None) -> MarkerFrame:
@@ -252,7 +263,8 @@ class MarkerDetector:
         object_points = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0],
                                   [-half, -half, 0]], np.float64)
         count, rvecs, tvecs, errors = cv2.solvePnPGeneric(
-            object_points, quad, k.K, self.distortion, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            object_points, quad, k.K, self.distortion if self.distortion is not None else k.D,
+            flags=cv2.SOLVEPNP_IPPE_SQUARE)
         if count == 0:
             return "no pose"
         poses = [(cv2.Rodrigues(r)[0], t.ravel(), float(e))
@@ -305,7 +317,8 @@ class MarkerDetector:
         depth_z = float(np.mean(values[close]))
         vv, uu = np.nonzero(valid)
         zz = values
-        points = np.stack([(uu + u0 - k.cx) * zz / k.fx, (vv + v0 - k.cy) * zz / k.fy, zz], 1)
+        rays = k.undistort(np.stack([uu + u0, vv + v0], 1).astype(float))  # lens undone
+        points = np.column_stack([rays * zz[:, None], zz])
         normal = None
         if close.sum() >= 12:
             centered = points[close] - points[close].mean(axis=0)
