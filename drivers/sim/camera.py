@@ -1,14 +1,15 @@
 """The simulated RGB-D camera (an Orbbec Astra S by default) behind the ``Camera`` protocol.
 
 A frame is the MuJoCo render seen through the sensor model of the rig's error
-profile: the true intrinsics differ from the nominal ones the frame carries; depth
-has a scale error and a radial bend, then noise growing with distance,
-quantisation, holes at edges and a shift against colour; colour is blurred and
-noisy.
+profile: the true intrinsics differ from the nominal ones the frame carries, and a
+distorting lens (:class:`LensWarp`) bends the pinhole render; depth has a scale
+error and a radial bend, then noise growing with distance, quantisation, holes at
+edges and a shift against colour; colour is blurred and noisy.
 """
 
 from __future__ import annotations
 
+import math
 from contextlib import AbstractContextManager
 from dataclasses import replace
 from typing import Protocol
@@ -34,8 +35,8 @@ class CameraSource(Protocol):
     """Simulated time (s), the frames' timestamp."""
     noise_rng: np.random.Generator
     """Seeds each frame's sensor noise."""
-    padding: int
-    """Pixels rendered beyond the image on each side, room for the principal point offset."""
+    warp: LensWarp
+    """Where each image pixel looks in the padded render."""
 
     def true_intrinsics(self) -> Intrinsics:
         """The camera's true intrinsics."""
@@ -45,6 +46,73 @@ class CameraSource(Protocol):
 
     def close(self) -> None:
         """Free the renderer."""
+
+
+def true_intrinsics(rig: RigSpec, errors: RigErrors) -> Intrinsics:
+    """The true intrinsics (with the lens's distortion) of ``rig``'s camera under
+    ``errors``; the software is given the nominal, pinhole ones."""
+    cam = rig.camera
+    f = cam.focal_px * errors.focal_scale
+    dx, dy = errors.principal_offset_px
+    return Intrinsics(f, f, (cam.width - 1) / 2 - dx, (cam.height - 1) / 2 - dy,
+                      cam.width, cam.height, errors.distortion)
+
+
+class LensWarp:
+    """The image of the true camera from a padded, centred pinhole render.
+
+    The renderer draws a pinhole camera of the true focal length, ``padding`` pixels
+    wider on each side than the image, its principal point at the centre. Cropping it
+    off-centre by the principal offset gives the true principal point; a distorting
+    lens then moves every pixel: image pixel ``(u, v)`` sees along the ray
+    :meth:`~drivers.frames.Intrinsics.pixel_rays` gives it, which meets the render at
+    its ideal (pinhole) pixel. The padding grows to hold the rays of a barrel lens.
+
+    Parameters
+    ----------
+    k : Intrinsics
+        The true intrinsics, distortion included.
+    offset_px : tuple of int
+        The principal offset ``(dx, dy)`` (px): the true principal point is the image
+        centre minus it.
+    min_padding : int
+        Padding for the offset alone (px): the largest offset the profile draws.
+    """
+
+    def __init__(self, k: Intrinsics, offset_px: tuple[int, int], min_padding: int):
+        self.k = k
+        self.width, self.height = k.width, k.height
+        dx, dy = offset_px
+        self.maps = None
+        self.padding = int(min_padding)
+        if k.distortion:
+            x, y = k.pixel_rays()
+            u, v = k.fx * x + k.cx, k.fy * y + k.cy    # ideal pixels, image frame
+            beyond = max(0.0, -float(u.min()), float(u.max()) - (k.width - 1),
+                         -float(v.min()), float(v.max()) - (k.height - 1))
+            # One pixel more for the bilinear neighbours of the outermost rays.
+            self.padding += math.ceil(beyond) + 1
+            self.maps = ((u + self.padding + dx).astype(np.float32),
+                         (v + self.padding + dy).astype(np.float32))
+        self.origin = (self.padding + dx, self.padding + dy)
+
+    @property
+    def render_size(self) -> tuple[int, int]:
+        """(width, height) of the padded render (px)."""
+        return self.width + 2 * self.padding, self.height + 2 * self.padding
+
+    def apply(self, image: np.ndarray, nearest: bool = False, fill: float = 0) -> np.ndarray:
+        """The image-sized view of a padded render ``image`` (H', W'[, C]).
+
+        ``nearest`` for depth and labels (no value that is not in the render), else
+        bilinear; ``fill`` where a ray leaves the render (never, by the padding).
+        """
+        if self.maps is None:
+            x0, y0 = self.origin
+            return image[y0:y0 + self.height, x0:x0 + self.width]
+        flags = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+        return cv2.remap(image, *self.maps, flags, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=fill)
 
 
 class SimCamera:
@@ -80,7 +148,6 @@ class SimCamera:
     def read(self) -> RGBDFrame:
         """Render the scene as it is now and apply the sensor model."""
         sim = self._sim
-        cam = sim.rig.camera
         with sim.lock:
             rgb, depth = sim.render()
             timestamp = sim.time_s
@@ -88,11 +155,10 @@ class SimCamera:
             self._count += 1
             # The noise draws too: frames stay reproducible whichever thread reads them.
             seed = int(sim.noise_rng.integers(2**63))
-        # Cropping the padded render off-centre puts the true principal point off-centre.
-        dx, dy = sim.errors.principal_offset_px
-        x0, y0 = sim.padding + dx, sim.padding + dy
-        rgb = rgb[y0:y0 + cam.height, x0:x0 + cam.width]
-        depth = depth[y0:y0 + cam.height, x0:x0 + cam.width] * self._depth_gain
+        # The pinhole render through the true principal point and lens. Depth is along
+        # the optical axis, so a pixel that sees along a ray keeps that ray's depth.
+        rgb = sim.warp.apply(rgb)
+        depth = sim.warp.apply(depth, nearest=True) * self._depth_gain
         rng = np.random.default_rng(seed)
         depth = apply_depth_noise(depth, self.noise, self._intrinsics, rng)
         profile = sim.profile

@@ -1,9 +1,22 @@
 """Simulated captures: frames of random rig scenes in the dataset layout, with truth.json.
 
-Each frame is a fresh scene (seeded by the run's seed and the frame index): a few
-objects and target markers on the table and the arm in a random pose whose
-marker the camera sees, so perception and batch processing run on simulated
-captures with known truth.
+Each frame is a fresh scene (seeded by the run's seed and the frame index) of the one
+rig the seed draws (its camera and table errors, as ``calibrate --rig sim`` and ``run
+--rig sim`` with that seed have them): a few objects and target markers on the table
+and the arm in a random pose whose marker the camera sees, so perception and batch
+processing run on simulated captures with known truth.
+
+``truth.json``::
+
+    {"rig": NAME, "seed": S,
+     "camera": {"fx", "fy", "cx", "cy", "width", "height", "distortion": [...]},
+     "errors": {...},
+     "frames": {ID: {"plane", "objects", "markers"}}}
+
+``camera`` is the true camera (px; ``distortion`` OpenCV's ``k1 k2 p1 p2 k3``, ``[]``
+for a pinhole lens) where ``camera.json`` holds the nominal one; ``errors`` every
+systematic error drawn (:class:`~drivers.sim.profile.RigErrors`); a frame's truth is
+:meth:`SimRig.truth <drivers.sim.rig.SimRig.truth>`, in the camera frame (m).
 """
 
 from __future__ import annotations
@@ -20,7 +33,8 @@ from drivers.errors import DriverError
 from drivers.frames import Intrinsics
 from drivers.rigs import RigSpec
 from drivers.rigs.kinematics import marker_position, tool_tip
-from drivers.sim.profile import ErrorProfile
+from drivers.sim.camera import true_intrinsics
+from drivers.sim.profile import ErrorProfile, RigErrors
 from drivers.sim.rig import SimRig
 
 POSE_TRIES = 50
@@ -72,6 +86,12 @@ def random_pose(sim: SimRig, rng: np.random.Generator) -> dict[str, float]:
     return {name: 0.0 for name in start}
 
 
+def camera_truth(k: Intrinsics) -> dict:
+    """``truth.json``'s ``camera``: the true intrinsics ``k`` as JSON types."""
+    return {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width,
+            "height": k.height, "distortion": list(k.distortion)}
+
+
 def record_sim(out: Path, rig: RigSpec, seed: int, frames: int,
                profile: ErrorProfile | str = "realistic", objects: int = 3, targets: int = 1,
                progress: Callable[[int], None] | None = None) -> dict:
@@ -83,15 +103,19 @@ def record_sim(out: Path, rig: RigSpec, seed: int, frames: int,
     Returns
     -------
     dict
-        The contents of ``truth.json``: ``{"frames": {ID: truth}}`` in the camera
-        frame (m), see :meth:`SimRig.truth`.
+        The contents of ``truth.json`` (the module's docstring says what it holds).
     """
     out = Path(out)
     truth: dict[str, dict] = {}
+    profile = ErrorProfile.named(profile) if isinstance(profile, str) else profile
+    errors = RigErrors.for_seed(profile, seed)       # every frame's: one rig
+    document = {"rig": rig.name, "seed": seed, "camera": camera_truth(true_intrinsics(rig, errors)),
+                "errors": errors.to_dict(), "frames": truth}
     writer = None
     for index in range(frames):
-        sim = SimRig(rig, seed=int(np.random.SeedSequence([seed, index]).generate_state(1)[0]),
-                     profile=profile, objects=objects, targets=targets)
+        scene = int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+        sim = SimRig(rig, seed=seed, profile=profile, objects=objects, targets=targets,
+                     scene_seed=scene)
         try:
             rng = np.random.default_rng([seed, index, 1])
             sim.robot.move_joints(random_pose(sim, rng), speed=0.4)
@@ -108,10 +132,9 @@ def record_sim(out: Path, rig: RigSpec, seed: int, frames: int,
                 writer = DatasetWriter(out, frame.intrinsics, depth_scale=1000.0)
             writer.write(replace(frame, id=frame_id))
             truth[frame_id] = sim.truth()
-            document = {"rig": rig.name, "seed": seed, "frames": truth}
             writer.owner.write_json(out / "truth.json", document)
         finally:
             sim.close()
         if progress is not None:
             progress(1)
-    return {"frames": truth}
+    return document

@@ -19,7 +19,7 @@ from drivers.frames import Intrinsics
 from drivers.rigs import RigSpec
 from drivers.scene import SceneObject
 from drivers.sim.arm import SimArm
-from drivers.sim.camera import SimCamera
+from drivers.sim.camera import LensWarp, SimCamera, true_intrinsics
 from drivers.sim.profile import ErrorProfile, RigErrors
 from drivers.sim.robot import SimRobot
 from drivers.sim.stepper import Stepper, trapezoid
@@ -45,25 +45,32 @@ class SimRig:
     ----------
     rig : RigSpec
     seed : int
-        Seeds the layout, the systematic errors, the unknown start and all noise.
+        The rig: its systematic errors (:meth:`RigErrors.for_seed
+        <drivers.sim.profile.RigErrors.for_seed>`, the camera's and the table's), and,
+        unless ``scene_seed`` is given, the layout, the unknown start and all noise.
     profile : ErrorProfile or {"realistic", "ideal"}
     objects : int or list of SceneObject
         How many random objects to place, or the objects themselves.
     targets : int or list of TargetMarker
         How many target markers to lay on the table, or the markers themselves.
+    scene_seed : int, optional
+        Seeds the layout, the unknown start and all noise instead of ``seed``: another
+        scene (and session) of the same rig, as each frame of a simulated capture is.
     """
 
     def __init__(self, rig: RigSpec, seed: int = 0,
                  profile: ErrorProfile | str = "realistic",
-                 objects: int | list[SceneObject] = 3, targets: int | list[TargetMarker] = 1):
+                 objects: int | list[SceneObject] = 3, targets: int | list[TargetMarker] = 1,
+                 scene_seed: int | None = None):
         self.rig = rig
         self.seed = seed
         self.profile = ErrorProfile.named(profile) if isinstance(profile, str) else profile
         self.lock = threading.RLock()
-        root = np.random.SeedSequence(seed)
-        layout_rng, error_rng, start_rng, self.noise_rng = (
-            np.random.default_rng(s) for s in root.spawn(4))
-        self.errors = RigErrors.draw(self.profile, error_rng)
+        self.errors = RigErrors.for_seed(self.profile, seed)
+        # The scene's streams: the children of its seed other than the errors' (1).
+        streams = np.random.SeedSequence(seed if scene_seed is None else scene_seed).spawn(4)
+        layout_rng, start_rng, self.noise_rng = (np.random.default_rng(streams[i])
+                                                 for i in (0, 2, 3))
         if isinstance(objects, int) or isinstance(targets, int):
             rand_objects, rand_targets = random_layout(
                 layout_rng, rig, objects if isinstance(objects, int) else 0,
@@ -71,9 +78,10 @@ class SimRig:
             objects = rand_objects if isinstance(objects, int) else objects
             targets = rand_targets if isinstance(targets, int) else targets
         self.objects, self.targets = list(objects), list(targets)
-        self.padding = self.profile.principal_point_error_px
+        self.warp = LensWarp(self.true_intrinsics(), self.errors.principal_offset_px,
+                             self.profile.principal_point_error_px)
+        self.render_size = self.warp.render_size
         cam = rig.camera
-        self.render_size = (cam.width + 2 * self.padding, cam.height + 2 * self.padding)
         builder = ModelBuilder(rig, self.errors, self.objects, self.targets, self.render_size)
         self.model = mujoco.MjModel.from_xml_string(builder.xml(), assets=builder.assets)
         self.data = mujoco.MjData(self.model)
@@ -261,10 +269,10 @@ class SimRig:
             if self._renderer is None:
                 self._renderer = Renderer(self.model, self.render_size)
             ids = self._renderer.geom_ids(self.data)
-        cam = self.rig.camera
-        dx, dy = self.errors.principal_offset_px
-        x0, y0 = self.padding + dx, self.padding + dy
-        ids = ids[y0:y0 + cam.height, x0:x0 + cam.width]
+        if self.warp.maps is not None:     # remap takes no int32: ids are exact in float32
+            ids = self.warp.apply(ids.astype(np.float32), nearest=True, fill=-1).astype(int)
+        else:
+            ids = self.warp.apply(ids)
         counts = np.bincount(ids[ids >= 0].ravel(), minlength=self.model.ngeom)
         names = {}
         for geom in range(self.model.ngeom):
@@ -286,12 +294,9 @@ class SimRig:
         return np.linalg.inv(self.rig.camera.T_robot_cam(self.camera_pan, self.camera_tilt))
 
     def true_intrinsics(self) -> Intrinsics:
-        """The camera's true intrinsics (the software is given the nominal ones)."""
-        cam = self.rig.camera
-        f = cam.focal_px * self.errors.focal_scale
-        dx, dy = self.errors.principal_offset_px
-        return Intrinsics(f, f, (cam.width - 1) / 2 - dx, (cam.height - 1) / 2 - dy,
-                          cam.width, cam.height)
+        """The camera's true intrinsics, with its lens's distortion (the software is
+        given the nominal, pinhole ones)."""
+        return true_intrinsics(self.rig, self.errors)
 
     def marker_center_robot(self) -> np.ndarray:
         """True centre of the end-effector marker in the robot frame (m), shape (3,)."""

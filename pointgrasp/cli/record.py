@@ -11,9 +11,14 @@ from pointgrasp.errors import UsageError
 NAME = "record"
 HELP = "record RGB-D frames into a dataset folder"
 DESCRIPTION = """Record frames in the dataset layout, with the device's intrinsics and
-depth scale. With --camera sim each frame is a new seeded scene of the simulated rig, and
-DATASET/truth.json holds its ground truth (camera frame, metres); --rig, --profile,
---objects and --targets apply to it."""
+depth scale. With --camera sim each frame is a new scene of the simulated rig that --seed
+draws (the camera and table that calibrate --rig sim and run --rig sim with that seed
+have; each frame's scene and noise its own), and DATASET/truth.json holds its ground
+truth (camera frame, metres; "camera" the true intrinsics and distortion, "errors"
+every error drawn); --rig, --profile, --objects and --targets apply to it. With --board
+COLSxROWS it records a ChArUco board held in front of that camera at varied poses
+instead (truth.json: the board and each frame's T_cam_board), for calibrate-camera."""
+BOARD_DEFAULTS = (0.035, 0.026, "DICT_6X6_250")     # a 5x7 board of these fits on A4
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,8 +40,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="{0..5}", help="target markers on the table (default 1)")
     parser.add_argument("--overwrite", action="store_true",
                         help="record into a folder that is not empty")
+    _add_board_options(parser.add_argument_group("simulated calibration board"))
     _add_hardware_options(parser.add_argument_group("hardware cameras"))
     options.add_json(parser)
+
+
+def _add_board_options(board) -> None:
+    """The options of ``--board``, into the argument group ``board``."""
+    square, marker, dictionary = BOARD_DEFAULTS
+    board.add_argument("--board", metavar="COLSxROWS",
+                       help="--camera sim: record a ChArUco board of these squares at "
+                            "varied poses instead of the rig's scenes")
+    board.add_argument("--square", type=options.positive_float, default=square, metavar="M",
+                       help=f"side of a square, m (default {square})")
+    board.add_argument("--marker", type=options.positive_float, default=marker, metavar="M",
+                       help=f"side of a marker, m (default {marker})")
+    board.add_argument("--dictionary", default=dictionary, metavar="NAME",
+                       help=f"OpenCV ArUco dictionary (default {dictionary})")
 
 
 def _add_hardware_options(hardware) -> None:
@@ -65,7 +85,9 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and any(out.iterdir()) and not args.overwrite:
         raise UsageError(f"{out} is not empty (pass --overwrite to record into it anyway)")
     if args.camera == "sim":
-        return _record_sim(args, out)
+        return _record_board(args, out) if args.board else _record_sim(args, out)
+    if args.board:
+        raise UsageError("--board records the simulated camera: use it with --camera sim")
     from drivers.cameras import open_camera
     from drivers.record import record
 
@@ -102,4 +124,29 @@ def _record_sim(args: argparse.Namespace, out: Path) -> int:
                            "frames": len(truth["frames"]), "truth": str(out / "truth.json")})
     else:
         print(f"wrote {len(truth['frames'])} frames of the simulated {rig.name} rig to {out}")
+    return options.EXIT_OK
+
+
+def _record_board(args: argparse.Namespace, out: Path) -> int:
+    from calibration.lens import BoardSpec, BoardSpecError, parse_grid
+    from drivers.rigs import load_rig
+    from drivers.sim.board import CharucoSpec, record_board
+
+    try:
+        cols, rows = parse_grid(args.board)
+        BoardSpec(cols, rows, args.square, args.marker, args.dictionary)
+    except BoardSpecError as exc:
+        raise UsageError(f"--board {args.board}: {exc}") from None
+    spec = CharucoSpec(cols, rows, args.square, args.marker, args.dictionary)
+    rig = load_rig(args.rig)
+    with output.progress_bar(desc="record", total=args.frames) as bar:
+        truth = record_board(out, rig, args.seed, args.frames, spec, profile=args.profile,
+                             progress=bar.update)
+    if args.json:
+        output.print_json({"dataset": str(out), "camera": "sim", "rig": rig.name,
+                           "board": args.board, "frames": len(truth["frames"]),
+                           "truth": str(out / "truth.json")})
+    else:
+        print(f"wrote {len(truth['frames'])} views of a {cols}x{rows} ChArUco board seen by "
+              f"the simulated {rig.name} camera to {out}")
     return options.EXIT_OK
