@@ -16,7 +16,7 @@ camera-frame points (m) or depth images:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -204,3 +204,164 @@ def fit_depth_bend(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float
     if flat <= best.fun:                   # no bend: the search stops within xatol of 0
         return DepthBend(0.0, math.sqrt(flat), math.sqrt(flat))
     return DepthBend(float(best.x), math.sqrt(flat), math.sqrt(best.fun))
+
+
+# --- the depth scale from the arm's commanded displacements -----------------------------------
+DEPTH_OUTLIER_FACTOR = 4.0       # a point this many sigmas off (deleted residual) is dropped
+DEPTH_OUTLIER_FLOOR_M = 0.001    # sigma taken as at least this (sub-mm noise: no outliers)
+
+
+@dataclass(frozen=True)
+class DepthScale:
+    """A depth sensor's scale, ``measured depth = scale x true depth`` (+ ``offset``).
+
+    Attributes
+    ----------
+    scale, std : float
+        The scale and its standard error (from the residuals).
+    n : int
+        Points used (after ``rejected`` outlying ones were dropped).
+    residual_rms : float
+        RMS (m) of the points' 3-D residuals about the fit.
+    offset, offset_std : float
+        Depth offset (m) and its standard error; 0 and NaN when not fitted.
+    """
+
+    scale: float
+    std: float
+    n: int
+    residual_rms: float
+    rejected: int = 0
+    offset: float = 0.0
+    offset_std: float = float("nan")
+
+    def to_dict(self) -> dict:
+        return {"scale": self.scale, "std": self.std, "n": self.n,
+                "residual_rms_mm": 1000 * self.residual_rms, "rejected": self.rejected,
+                "offset_mm": 1000 * self.offset, "offset_std_mm": 1000 * self.offset_std}
+
+
+def fit_depth_scale(measured: np.ndarray, commanded: np.ndarray, with_offset: bool = False,
+                    reject: bool = True) -> DepthScale:
+    """The depth scale from depth-only marker positions at known commanded displacements.
+
+    A depth scale ``s`` scales depth-only points (the pixel's ray times the depth) about
+    the camera centre, so their displacements are ``s`` times the true ones, which the
+    arm commanded. The fit is ``measured_i = a + s R commanded_i`` over all points at
+    once (every pair's displacement enters, each point once), ``R`` the unknown rotation
+    robot -> camera: for a 1-D track (commanded distances along one unknown direction,
+    ``b = s u``) a linear least-squares line, for 3-D steps Umeyama's similarity.
+
+    Parameters
+    ----------
+    measured : ndarray, shape (N, 3)
+        Depth-only marker centres (camera frame, m): ``(x/z, y/z, 1) * depth``.
+    commanded : ndarray, shape (N,) or (N, 3)
+        Where the arm was sent (m): distances along the track, or robot-frame positions.
+    with_offset : bool
+        Also fit a depth offset ``o`` (``measured depth = s true + o``), 1-D tracks only:
+        ``measured_i = a + t_i b + o ray_i``. Displacements see it only through the
+        change of the rays along the track, so it is poorly determined (``offset_std``).
+    reject : bool
+        Drop, one at a time, the point whose leaving out lowers the squared residuals by
+        over ``DEPTH_OUTLIER_FACTOR^2`` times the 3 sigma^2 noise explains (sigma at least
+        ``DEPTH_OUTLIER_FLOOR_M``): a step lost, a marker half hidden. At least 4
+        points are kept.
+
+    Raises
+    ------
+    DegenerateSensorDataError
+        Fewer than 4 points (5 with the offset), or commanded positions that do not spread.
+    """
+    measured = np.asarray(measured, dtype=float)
+    commanded = np.asarray(commanded, dtype=float)
+    if measured.ndim != 2 or measured.shape[1] != 3 or len(commanded) != len(measured):
+        raise SensorCalibrationError(f"need measured (N, 3) and commanded (N,) or (N, 3), got "
+                                     f"{measured.shape} and {commanded.shape}")
+    if not (np.all(np.isfinite(measured)) and np.all(np.isfinite(commanded))):
+        raise SensorCalibrationError("depth-scale points contain NaN or infinite values")
+    if with_offset and commanded.ndim != 1:
+        raise SensorCalibrationError("a depth offset is fitted on a 1-D track only")
+    keep = np.ones(len(measured), bool)
+    while True:
+        fit, residuals = _depth_scale_once(measured[keep], commanded[keep], with_offset)
+        if not reject or keep.sum() <= 4 + with_offset:
+            break
+        # Leave each point out in turn: an outlier at the end of the travel pulls the
+        # line toward itself, but leaving it out drops the squared residuals by far
+        # more than the ~3 sigma^2 (one point's 3 coordinates) that noise explains.
+        total = float(np.sum(residuals ** 2))
+        best, drop = None, 0.0
+        for index in np.flatnonzero(keep):
+            trial = keep.copy()
+            trial[index] = False
+            without = _depth_scale_once(measured[trial], commanded[trial], with_offset)[1]
+            sigma2 = float(np.sum(without ** 2)) / (3 * trial.sum() - 6 - with_offset)
+            gain = (total - float(np.sum(without ** 2))) / max(
+                3 * sigma2, DEPTH_OUTLIER_FLOOR_M ** 2)
+            if gain > drop:
+                best, drop = index, gain
+        if best is None or drop <= DEPTH_OUTLIER_FACTOR ** 2:
+            break
+        keep[best] = False
+    return replace(fit, rejected=int(np.count_nonzero(~keep)))
+
+
+def _depth_scale_once(measured: np.ndarray, commanded: np.ndarray, with_offset: bool
+                      ) -> tuple[DepthScale, np.ndarray]:
+    """One least-squares fit of :func:`fit_depth_scale`: the result and residuals (N, 3)."""
+    n = len(measured)
+    if n < 4 + with_offset:
+        raise DegenerateSensorDataError(f"{n} depth-scale points, fewer than the "
+                                        f"{4 + with_offset} needed")
+    centred_m = measured - measured.mean(axis=0)
+    if commanded.ndim == 1:
+        spread = float(np.sum((commanded - commanded.mean()) ** 2))
+    else:
+        spread = float(np.sum((commanded - commanded.mean(axis=0)) ** 2))
+    if spread < 1e-8:
+        raise DegenerateSensorDataError(f"the commanded positions spread {math.sqrt(spread):.2g}"
+                                        f" m: move the arm further")
+    if commanded.ndim == 1:
+        return _line_scale(measured, commanded, with_offset)
+    # Umeyama: the similarity's scale is trace(S D) / spread of the commanded points.
+    centred_c = commanded - commanded.mean(axis=0)
+    u, singular, vt = np.linalg.svd(centred_m.T @ centred_c)
+    signs = np.array([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
+    scale = float(singular @ signs) / spread
+    rotation = u @ np.diag(signs) @ vt
+    residuals = centred_m - scale * centred_c @ rotation.T
+    dof = 3 * n - 7
+    sigma2 = float(np.sum(residuals ** 2)) / max(dof, 1)
+    rms = math.sqrt(float(np.mean(np.sum(residuals ** 2, axis=1))))
+    return DepthScale(scale, math.sqrt(sigma2 / spread), n, rms), residuals
+
+
+def _line_scale(measured: np.ndarray, t: np.ndarray, with_offset: bool
+                ) -> tuple[DepthScale, np.ndarray]:
+    """The 1-D track's linear fit ``measured_i = a + t_i b (+ o ray_i)``; scale ``|b|``."""
+    n = len(measured)
+    rays = measured / measured[:, 2:3]
+    # Unknowns a (3), b (3)[, o]: the three coordinates' equations stacked.
+    design = np.zeros((3 * n, 7 if with_offset else 6))
+    for axis in range(3):
+        rows = slice(axis, 3 * n, 3)
+        design[rows, axis] = 1.0
+        design[rows, 3 + axis] = t
+        if with_offset:
+            design[rows, 6] = rays[:, axis]
+    target = measured.reshape(-1)
+    solution, *_ = np.linalg.lstsq(design, target, rcond=None)
+    residuals = (target - design @ solution).reshape(n, 3)
+    dof = 3 * n - design.shape[1]
+    sigma2 = float(np.sum(residuals ** 2)) / dof
+    covariance = sigma2 * np.linalg.pinv(design.T @ design)
+    b = solution[3:6]
+    scale = float(np.linalg.norm(b))
+    direction = b / scale
+    std = math.sqrt(float(direction @ covariance[3:6, 3:6] @ direction))
+    rms = math.sqrt(float(np.mean(np.sum(residuals ** 2, axis=1))))
+    if with_offset:
+        return DepthScale(scale, std, n, rms, offset=float(solution[6]),
+                          offset_std=math.sqrt(float(covariance[6, 6]))), residuals
+    return DepthScale(scale, std, n, rms), residuals

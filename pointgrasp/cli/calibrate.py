@@ -63,7 +63,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         truth = ", ".join(f"{k.removeprefix('simulated_')} {v:.3f}" for k, v in summary.items()
                           if k.startswith("simulated_"))
-        print(f"{out}: {summary['method']} calibration ({reason})"
+        depth = (f"; depth scale {summary['depth_scale']:.4f} +- "
+                 f"{summary['depth_scale_std']:.4f}" if "depth_scale_std" in summary else "")
+        print(f"{out}: {summary['method']} calibration ({reason}){depth}"
               + (f"; on the simulated rig it is {truth}" if truth else ""))
     return options.EXIT_OK
 

@@ -28,6 +28,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "pattern with its blur and intensity response: more accurate on "
                              "real photos, about 10 ms a marker)")
     parser.add_argument("--overlay", metavar="DIR", help="write an overlay PNG per frame")
+    parser.add_argument("--calibration", metavar="FILE",
+                        help="a calibration file (pointgrasp calibrate or calibrate-camera): "
+                             "take out the depth bend and scale it measured, use its "
+                             "intrinsics and distortion when it holds a lens")
     options.add_json(parser, "print one JSON document")
 
 
@@ -39,15 +43,18 @@ def run(args: argparse.Namespace) -> int:
     from pointgrasp.markers.detection import MarkerDetector
     from pointgrasp.markers.overlay import draw_markers
     from pointgrasp.perception.overlay import write_image
+    from pointgrasp.tasks.camera_correction import load_correction
 
-    detector = MarkerDetector(args.dictionary, args.size, refine=args.refine)
     camera = DatasetCamera(args.dataset)
+    correction = load_correction(args.calibration, camera.intrinsics)
+    detector = MarkerDetector(args.dictionary, args.size, refine=args.refine,
+                              noise=correction.noise())
     if args.overlay:
         Path(args.overlay).mkdir(parents=True, exist_ok=True)
     frames, failures = [], 0
     for frame_id in output.progress_bar(camera.ids, desc="marker"):
         try:
-            frame = camera.load(frame_id)
+            frame = correction.apply(camera.load(frame_id))
             found = detector.measure(frame)
         except (DriverError, PointgraspError) as exc:   # one bad frame; the others go on
             failures += 1

@@ -18,6 +18,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", help="dataset folder")
     options.add_json(parser, "print one JSON document")
     parser.add_argument("--overlay", metavar="DIR", help="write an overlay PNG per frame")
+    parser.add_argument("--calibration", metavar="FILE",
+                        help="a calibration file (pointgrasp calibrate or calibrate-camera): "
+                             "take out the depth bend and scale it measured, use its "
+                             "intrinsics and distortion when it holds a lens")
     options.add_perception_options(parser)
 
 
@@ -28,15 +32,17 @@ def run(args: argparse.Namespace) -> int:
     from pointgrasp.errors import PointgraspError
     from pointgrasp.perception.overlay import write_overlay
     from pointgrasp.perception.scene import perceive
+    from pointgrasp.tasks.camera_correction import load_correction
 
     params = options.perception_params(args)
     camera = DatasetCamera(args.dataset)
+    correction = load_correction(args.calibration, camera.intrinsics)
     if args.overlay:
         Path(args.overlay).mkdir(parents=True, exist_ok=True)    # fail before any work
     frames, failures = [], 0
     for frame_id in output.progress_bar(camera.ids, desc="perceive"):
         try:
-            frame = camera.load(frame_id)
+            frame = correction.apply(camera.load(frame_id))
             scene = perceive(frame, params, seed=args.seed)
         except (DriverError, PointgraspError) as exc:
             failures += 1

@@ -10,13 +10,17 @@ For each marker seen in a registered RGB-D frame:
    eq 2, the centre scaled by ``s = z / z_RGB``.
 
 ArUco's z comes from the marker's apparent size, so it is 10-30 times noisier than
-x and y, and any error of the printed size biases it; depth measures z directly.
+x and y, and any error of the printed size biases it; depth measures z directly, but
+as wrong as its scale. For absolute positions each sigma holds its source's systematic
+term too (:meth:`MarkerNoise.with_priors`): the printed size's uncertainty for ArUco, the
+depth scale's for depth (measured by ``pointgrasp calibrate``, else a prior), so that a
+calibrated depth carries the fused z and an uncalibrated one shares it with ArUco.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -26,6 +30,13 @@ from pointgrasp.errors import ParameterError
 from pointgrasp.markers.refine import PatternRefiner
 
 FUSED, RGB_ONLY = "fused", "rgb_only"
+DEPTH_SCALE_PRIOR = 0.02
+"""Relative depth-scale uncertainty of an uncalibrated structured-light sensor: their
+scale errs by 1-2 % (the Astra S's and Kinect v1's datasheets give about 1-3 % of range),
+so 2 % is a prior, not a measurement; ``pointgrasp calibrate`` measures it."""
+MARKER_SIZE_PRIOR = 0.015
+"""Relative uncertainty of a marker's printed size, unmeasured: printers and paper
+scale a print by 1-2 %; measuring the print with a ruler replaces it."""
 BORDER_MARGIN_PX = 2          # a marker this close to the image edge may be cut by it
 R_BOARD_MARKER = np.diag([1.0, -1.0, -1.0])
 """Marker axes in the frame of an OpenCV board it is printed on (``R_cam_marker =
@@ -48,6 +59,20 @@ class MarkerNoise:
     depth_floor : float
         Noise (m) that averaging over the neighbourhood does not remove (quantisation,
         correlated noise).
+    depth_scale_std : float
+        Relative standard error of the depth scale: ``depth_scale_std`` of a calibration
+        file, else :data:`DEPTH_SCALE_PRIOR` (:meth:`with_priors`). Adds
+        ``z depth_scale_std`` to sigma_d.
+    size_std : float
+        Relative uncertainty of the marker's printed size (:data:`MARKER_SIZE_PRIOR`
+        unless measured); ArUco's z scales with the size, so it adds ``z size_std``
+        to sigma_RGB.
+
+    Both systematic terms are 0 by default (the paper's weights, by noise alone): right
+    where positions are compared within one session, as the servo loop and the
+    calibrations do, since a depth scale is common to the marker and its target while
+    the arm marker's printed-size error is not. Absolute positions want them
+    (:meth:`with_priors`, or a calibration's measured scale).
     """
 
     corner_sigma_px: float = 0.3
@@ -55,19 +80,29 @@ class MarkerNoise:
     depth_sigma_quadratic: float = 0.0019
     depth_z_ref: float = 0.4
     depth_floor: float = 0.001
+    depth_scale_std: float = 0.0
+    size_std: float = 0.0
+
+    def with_priors(self, depth_scale_std: float | None = None) -> MarkerNoise:
+        """This model with the systematic terms: the measured ``depth_scale_std`` or the
+        uncalibrated sensor's prior, and the printed size's prior."""
+        return replace(self, depth_scale_std=DEPTH_SCALE_PRIOR if depth_scale_std is None
+                       else float(depth_scale_std), size_std=MARKER_SIZE_PRIOR)
 
     def sigma_rgb(self, z: float, focal_px: float, size: float) -> float:
-        """sigma_RGB (m) of ArUco's z at depth ``z`` (m) for a marker of ``size`` (m)."""
-        return self.corner_sigma_px * z * z / (focal_px * size)
+        """sigma_RGB (m) of ArUco's z at depth ``z`` (m) for a marker of ``size`` (m): the
+        corners' noise and the printed size's uncertainty."""
+        return math.hypot(self.corner_sigma_px * z * z / (focal_px * size), self.size_std * z)
 
     def sigma_depth_pixel(self, z: float) -> float:
         """sigma_d (m) of one depth pixel at ``z`` (m)."""
         return self.depth_sigma_0 + self.depth_sigma_quadratic * (z - self.depth_z_ref) ** 2
 
     def sigma_depth(self, z: float, pixels: int) -> float:
-        """sigma_d (m) of the average of ``pixels`` depth readings at ``z`` (m)."""
+        """sigma_d (m) of the average of ``pixels`` depth readings at ``z`` (m): noise,
+        what averaging leaves, and the depth scale's uncertainty."""
         return math.hypot(self.sigma_depth_pixel(z) / math.sqrt(max(pixels, 1)),
-                          self.depth_floor)
+                          self.depth_floor, self.depth_scale_std * z)
 
     @classmethod
     def calibrated(cls, sigma_rgb: float, marker_z: float, sigma_d: float, depth_z: float,
@@ -272,8 +307,7 @@ class MarkerDetector:
         poses = [p for p in poses if p[1][2] > 0 and np.all(np.isfinite(p[1]))]
         if not poses:
             return "pose behind the camera"
-        center_px = _center_px(quad)
-        depth_z, depth_pixels, depth_normal = self._depth_near(frame, center_px, quad)
+        depth_z, depth_pixels, depth_normal = self._depth_near(frame, center_px(quad), quad)
         rotation, position_rgb, error = _choose_pose(poses, expected_normal, depth_normal,
                                                      previous_rotation)
         z_rgb = position_rgb[2]
@@ -328,7 +362,7 @@ class MarkerDetector:
         return depth_z, int(close.sum()), normal
 
 
-def _center_px(quad: np.ndarray) -> np.ndarray:
+def center_px(quad: np.ndarray) -> np.ndarray:
     """Marker centre in the image (px): where its diagonals cross (exact under perspective)."""
     p0, p1, p2, p3 = quad
     d1, d2 = p2 - p0, p3 - p1

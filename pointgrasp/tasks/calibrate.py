@@ -13,6 +13,7 @@ recorded no longer matches the one in view (:func:`plane_moved`).
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, replace
 
@@ -28,6 +29,11 @@ from pointgrasp.errors import ParameterError, PerceptionError
 from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.perception.cloud import organized_cloud
 from pointgrasp.perception.plane import Plane, segment_supporting_plane
+from pointgrasp.tasks.camera_correction import (
+    depth_point,
+    measure_depth_scale,
+    record_depth_correction,
+)
 
 STALE_ANGLE_DEG = 1.0
 SEARCH_STEPS, SEARCH_STEP_DEG = 4, 8.0      # shoulder sweep that looks for the marker
@@ -48,6 +54,11 @@ class ScaraCapture:
         Marker centres while only the vertical joint moved.
     rotation : float
         Shoulder step (rad), signed.
+    track_depth : ndarray, shape (N, 3), optional
+        The track's depth-only centres (centre pixel's ray times depth; NaN where no
+        depth), for the depth scale.
+    track_commanded : ndarray, shape (N,), optional
+        The vertical joint's commanded position at each (m, from the first).
     """
 
     plane_normal: np.ndarray
@@ -55,30 +66,39 @@ class ScaraCapture:
     arcs: list[np.ndarray]
     track: np.ndarray
     rotation: float
+    track_depth: np.ndarray | None = None
+    track_commanded: np.ndarray | None = None
 
     def to_dict(self) -> dict:
+        extra = {} if self.track_depth is None else {
+            "track_depth": self.track_depth.tolist(),
+            "track_commanded": self.track_commanded.tolist()}
         return {"plane_normal": self.plane_normal.tolist(), "plane_offset": self.plane_offset,
                 "arcs": [a.tolist() for a in self.arcs], "track": self.track.tolist(),
-                "rotation_deg": math.degrees(self.rotation)}
+                "rotation_deg": math.degrees(self.rotation), **extra}
 
 
 class BendCorrectedCamera:
     """A camera whose depth is divided by its measured radial bend ``1 + k r^2``
-    (:func:`calibration.sensor.fit_depth_bend`); everything else passes through."""
+    (:func:`calibration.sensor.fit_depth_bend`) and its depth scale ``s``
+    (:func:`calibration.sensor.fit_depth_scale`); everything else passes through."""
 
-    def __init__(self, camera: Camera, bend: float):
-        self.camera, self.bend = camera, float(bend)
+    def __init__(self, camera: Camera, bend: float, depth_scale: float = 1.0):
+        self.camera, self.bend, self.depth_scale = camera, float(bend), float(depth_scale)
         k = camera.intrinsics
-        self._gain = (1.0 + self.bend * radius2_image((k.height, k.width), k.cx, k.cy)
-                      ).astype(np.float32)
+        self._gain = (self.depth_scale * (1.0 + self.bend * radius2_image(
+            (k.height, k.width), k.cx, k.cy))).astype(np.float32)
 
     @property
     def intrinsics(self):
         return self.camera.intrinsics
 
-    def read(self):
-        frame = self.camera.read()
+    def correct(self, frame):
+        """``frame`` (of this camera's size) with the bend and scale taken out of its depth."""
         return replace(frame, depth=(frame.depth / self._gain).astype(frame.depth.dtype))
+
+    def read(self):
+        return self.correct(self.camera.read())
 
     def close(self) -> None:
         self.camera.close()
@@ -100,11 +120,10 @@ def measure_depth_bend(camera: Camera) -> DepthBend:
 
 
 def corrected_camera(camera: Camera, record: CalibrationRecord) -> Camera:
-    """``camera`` with the depth bend a calibration file holds taken out (if any)."""
-    bend = record.result.get("depth_bend")
-    if isinstance(bend, int | float) and not isinstance(bend, bool) and math.isfinite(bend) \
-            and bend != 0:
-        return BendCorrectedCamera(camera, bend)
+    """``camera`` with the depth bend and scale a calibration file holds taken out (if any)."""
+    bend, scale, _ = record_depth_correction(record)
+    if bend != 0 or scale != 1.0:
+        return BendCorrectedCamera(camera, bend, scale)
     return camera
 
 
@@ -114,22 +133,38 @@ def supporting_plane(camera: Camera) -> Plane:
     return segment_supporting_plane(organized_cloud(frame, stride=2).valid_points())
 
 
+def measure_marker_points(camera: Camera, detector: MarkerDetector, marker_id: int,
+                          frames: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean fused centre (3,), mean depth-only centre (3,, NaN without depth) and the last
+    rotation (3, 3) of a marker over ``frames`` frames.
+
+    Raises PerceptionError when the marker is not seen in any of them.
+    """
+    positions, depths, rotation = [], [], None
+    for _ in range(frames):
+        frame = camera.read()
+        seen = detector.measure(frame).markers.get(marker_id)
+        if seen is not None:
+            positions.append(seen.position)
+            rotation = seen.rotation
+            point = depth_point(seen, frame.intrinsics)
+            if point is not None:
+                depths.append(point)
+    if not positions:
+        raise PerceptionError(f"marker {marker_id} not seen: keep it in the camera's view "
+                              f"during calibration")
+    depth = np.mean(depths, axis=0) if depths else np.full(3, np.nan)
+    return np.mean(positions, axis=0), depth, rotation
+
+
 def measure_marker(camera: Camera, detector: MarkerDetector, marker_id: int,
                    frames: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Mean fused centre (3,) and the last rotation (3, 3) of a marker over ``frames`` frames.
 
     Raises PerceptionError when the marker is not seen in any of them.
     """
-    positions, rotation = [], None
-    for _ in range(frames):
-        seen = detector.measure(camera.read()).markers.get(marker_id)
-        if seen is not None:
-            positions.append(seen.position)
-            rotation = seen.rotation
-    if not positions:
-        raise PerceptionError(f"marker {marker_id} not seen: keep it in the camera's view "
-                              f"during calibration")
-    return np.mean(positions, axis=0), rotation
+    position, _, rotation = measure_marker_points(camera, detector, marker_id, frames)
+    return position, rotation
 
 
 def bring_into_view(robot: Robot, camera: Camera, detector: MarkerDetector, marker_id: int,
@@ -187,10 +222,13 @@ def capture_scara(robot: Robot, camera: Camera, detector: MarkerDetector, marker
         for name, value in delta.items():
             moved[name] += value
 
+    depth_track = []
+
     def measure():
-        position, rotation = measure_marker(camera, detector, marker_id)
+        position, depth, rotation = measure_marker_points(camera, detector, marker_id)
         if poses is not None:
             poses.append((dict(moved), rotation))
+        depth_track.append(depth)
         return position
 
     # Bring the marker into view first: the arm may start at the edge of the image.
@@ -212,12 +250,14 @@ def capture_scara(robot: Robot, camera: Camera, detector: MarkerDetector, marker
             move({"shoulder": step})
             arc.append(measure())
         arcs.append(np.array(arc))
+    del depth_track[:]                 # the arcs' depth points are not used
     track = [measure()]
     for _ in range(track_steps):
         move({"z": track_step})
         track.append(measure())
     robot.move_joints({name: -value for name, value in moved.items()})
-    return ScaraCapture(plane.normal, float(plane.offset), arcs, np.array(track), step)
+    return ScaraCapture(plane.normal, float(plane.offset), arcs, np.array(track), step,
+                        np.array(depth_track), track_step * np.arange(track_steps + 1))
 
 
 def calibrate_two_step(capture: ScaraCapture) -> AxisCalibration:
@@ -252,11 +292,15 @@ class CartesianCapture:
     yaw: np.ndarray
     plane_normal: np.ndarray
     plane_offset: float
+    markers_depth: np.ndarray | None = None
+    """Depth-only centres (N, 3) for the depth scale, NaN where no depth."""
 
     def to_dict(self) -> dict:
+        extra = ({} if self.markers_depth is None
+                 else {"markers_depth": self.markers_depth.tolist()})
         return {"markers": self.markers.tolist(), "tool_robot": self.tool_robot.tolist(),
                 "yaw": self.yaw.tolist(), "plane_normal": self.plane_normal.tolist(),
-                "plane_offset": self.plane_offset}
+                "plane_offset": self.plane_offset, **extra}
 
 
 def capture_cartesian(robot: Robot, camera: Camera, detector: MarkerDetector, rig,
@@ -276,18 +320,20 @@ def capture_cartesian(robot: Robot, camera: Camera, detector: MarkerDetector, ri
     offsets = [(0, 0), (step, 0), (step, step)] + [
         (dx, dy) for dx in (-step, 0, step) for dy in (-step, 0, step)
         if (dx, dy) not in ((0, 0), (step, 0), (step, step))]
-    markers, tools, yaws = [], [], []
+    markers, depths, tools, yaws = [], [], [], []
     for dz in heights:
         for dx, dy in offsets:
             target = dobot_ik(rig, tip0 + np.array([dx, dy, dz]), guess=q)
             robot.move_joints({name: target[name] - q[name] for name in target})
             q = target
-            markers.append(measure_marker(camera, detector, rig.marker.id)[0])
+            fused, depth, _ = measure_marker_points(camera, detector, rig.marker.id)
+            markers.append(fused)
+            depths.append(depth)
             tools.append(tool_tip(rig, q))
             yaws.append(q["base"])
     robot.move_joints({name: rig.start[name] - q[name] for name in q})
     return CartesianCapture(np.array(markers), np.array(tools), np.array(yaws), plane.normal,
-                            float(plane.offset))
+                            float(plane.offset), np.array(depths))
 
 
 # --- calibrating an open rig, and checking a stored calibration ---------------------------------
@@ -354,14 +400,30 @@ def calibrate_rig(rig, detector: MarkerDetector, method: str = "least_squares", 
         raise ParameterError(f"method {method}: the {rig.spec.name} rig's methods are "
                              f"{', '.join(methods)}")
     calibrate = _calibrate_scara if rig.spec.kind == "scara" else _calibrate_cartesian
+    # The fits compare positions within one capture, whose systematic errors (depth scale,
+    # printed size) are common to all: weigh ArUco and depth by their noise alone.
+    detector = copy.copy(detector)
+    detector.noise = replace(detector.noise, depth_scale_std=0.0, size_std=0.0)
     return calibrate(rig, detector, method, seed)
+
+
+def _unscaled(capture: ScaraCapture, scale: float) -> ScaraCapture:
+    """``capture`` in true metres: camera-frame points and the plane's offset divided by
+    the measured depth scale, as the corrected camera will see them (and the stored
+    plane's check of staleness compare)."""
+    return replace(capture, arcs=[a / scale for a in capture.arcs], track=capture.track / scale,
+                   track_depth=capture.track_depth / scale,
+                   plane_offset=capture.plane_offset / scale)
 
 
 def _calibrate_scara(rig, detector, method, seed):
     spec = rig.spec
     bend = measure_depth_bend(rig.camera)
     camera = BendCorrectedCamera(rig.camera, bend.k)
-    capture = capture_scara(rig.robot, camera, detector, spec.marker.id)
+    capture = capture_scara(rig.robot, camera, detector, spec.marker.id,
+                            track_steps=DEPTH_TRACK_STEPS)
+    scale = measure_depth_scale(capture.track_depth, capture.track_commanded)
+    capture = _unscaled(capture, scale.scale)
     axis = (calibrate_two_step(capture) if method == "two_step"
             else calibrate_least_squares(capture, seed=seed))
     quality = {"residual_rms_mm": 1000 * axis.residual_rms,
@@ -370,17 +432,26 @@ def _calibrate_scara(rig, detector, method, seed):
                if math.isfinite(axis.axis_sigma_deg) else None}
     quality["plane_rms_mm"] = {"before_bend": 1000 * bend.rms_before,
                                "after_bend": 1000 * bend.rms_after}
+    quality["depth_scale"] = scale.to_dict()
+    depth = {"depth_scale": scale.scale, "depth_scale_std": scale.std}
     record = CalibrationRecord(spec.name, camera_info(rig), axis.method,
-                               {**axis.to_dict(), "depth_bend": bend.k}, capture.to_dict(),
-                               quality)
+                               {**axis.to_dict(), "depth_bend": bend.k, **depth},
+                               capture.to_dict(), quality)
     summary = {"method": axis.method, "z_axis": axis.z_axis.tolist(),
                "point": axis.point.tolist(), "axis_sigma_deg": axis.axis_sigma_deg,
-               "residual_rms_mm": 1000 * axis.residual_rms, "depth_bend": bend.k}
+               "residual_rms_mm": 1000 * axis.residual_rms, "depth_bend": bend.k, **depth}
     if rig.sim is not None:
         true_axis = rig.sim.T_cam_robot[:3, 2]
         summary["simulated_axis_error_deg"] = math.degrees(math.acos(
             min(1.0, float(axis.z_axis @ true_axis))))
+        summary["simulated_depth_scale_error"] = scale.scale / rig.sim.errors.depth_scale - 1
     return record, summary
+
+
+DEPTH_TRACK_STEPS = 6
+"""Steps of the vertical joint (2 cm each, all downward after the backlash is taken up)
+in ``calibrate``'s track: 12 cm of travel give the depth scale to about 0.3 % (the
+capture's default 4 steps, 0.6 %); the simulated vicra's table is about 16 cm below."""
 
 
 def _calibrate_cartesian(rig, detector, method, seed):
@@ -388,6 +459,7 @@ def _calibrate_cartesian(rig, detector, method, seed):
 
     spec = rig.spec
     capture = capture_cartesian(rig.robot, rig.camera, detector, spec)
+    depth = measure_depth_scale(capture.markers_depth, capture.tool_robot)
     offset = np.array([0.0, 0.0, spec.marker.height_above_tool_tip])
     if method == "three_point":
         T, scale, rms = three_point(capture.markers[:3], capture.tool_robot[0], offset), 1.0, None
@@ -395,11 +467,16 @@ def _calibrate_cartesian(rig, detector, method, seed):
         fit = fit_least_squares(capture.markers, capture.tool_robot, capture.yaw, offset,
                                 fit_depth_scale=True)
         T, scale, rms = fit.T_cam_robot, fit.depth_scale, 1000 * fit.rms
-    record = CalibrationRecord(spec.name, camera_info(rig), method,
-                               {"T_cam_robot": T.tolist(), "depth_scale": scale},
-                               capture.to_dict(), {"residual_rms_mm": rms})
-    summary = {"method": method, "T_cam_robot": T.tolist(), "depth_scale": scale,
-               "residual_rms_mm": rms}
+    # fit_scale: the hand-eye fit's scale of the fused markers. The depth scale from the
+    # commanded steps is reported, not applied: an encoder-less Dobot's believed positions
+    # are off by its unknown start through the arm's non-linear kinematics, which biased
+    # it by ~1.4 % (5 of its sigmas) on the simulated rig; a vertical-only track would not.
+    result = {"T_cam_robot": T.tolist(), "fit_scale": scale}
+    record = CalibrationRecord(spec.name, camera_info(rig), method, result,
+                               capture.to_dict(), {"residual_rms_mm": rms,
+                                                   "depth_scale_unapplied": depth.to_dict()})
+    summary = {"method": method, "residual_rms_mm": rms, **result,
+               "depth_scale_unapplied": depth.scale, "depth_scale_unapplied_std": depth.std}
     if rig.sim is not None:
         # How far the calibration puts workspace points from where they are.
         grid = np.stack(np.meshgrid(np.linspace(*spec.workspace_radius, 4),
@@ -409,6 +486,7 @@ def _calibrate_cartesian(rig, detector, method, seed):
                                 - T_true[:3, 3], axis=1)
         summary["simulated_workspace_error_mm"] = float(1000 * np.median(errors))
         summary["simulated_workspace_max_error_mm"] = float(1000 * errors.max())
+        summary["simulated_depth_scale_error"] = depth.scale / rig.sim.errors.depth_scale - 1
     return record, summary
 
 

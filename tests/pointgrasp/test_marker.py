@@ -300,7 +300,9 @@ def test_marker_command_on_a_simulated_capture(tmp_path):
         assert set(marker) >= {"id", "position", "position_rgb", "depth_z", "sigma", "status"}
         assert marker["status"] == "fused"
         expected = next(m for m in truth[frame["id"]]["markers"] if m["id"] == 0)
-        assert np.linalg.norm(np.subtract(marker["position"], expected["center"])) < 0.003
+        # Without --calibration the depth carries the uncalibrated scale's 2 % prior, so
+        # ArUco's noisier z shares the fused one (3 mm when depth alone weighed).
+        assert np.linalg.norm(np.subtract(marker["position"], expected["center"])) < 0.006
     assert sorted(p.name for p in (tmp_path / "ov").iterdir()) == ["000000.png", "000001.png"]
     bad = subprocess.run([sys.executable, "-m", "pointgrasp.cli", "marker", str(out),
                           "--dictionary", "DICT_NOPE"], capture_output=True, text=True, cwd=REPO)

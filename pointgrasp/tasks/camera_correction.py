@@ -1,0 +1,145 @@
+"""The depth sensor's scale, measured on the rig and applied with the rest of a calibration.
+
+``pointgrasp calibrate`` measures the scale from depth-only marker centres
+(:func:`depth_point`) at the arm's commanded positions (:func:`measure_depth_scale`).
+
+``pointgrasp marker --calibration FILE`` and ``pointgrasp perceive --calibration FILE``
+share :func:`load_correction`: the depth bend and scale ``pointgrasp calibrate`` measured
+(depth divided by ``s (1 + k r^2)``), the intrinsics and lens distortion when the file's
+``camera`` holds a measured lens (a ``distortion`` entry, as ``calibrate-camera`` writes),
+and the fusion's noise with the measured depth-scale uncertainty in place of the prior.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from calibration.sensor import (
+    DepthScale,
+    SensorCalibrationError,
+    fit_depth_scale,
+    radius2_image,
+)
+from calibration.store import CalibrationFileError, CalibrationRecord, read_calibration
+from drivers.frames import Intrinsics, RGBDFrame
+from pointgrasp.errors import PerceptionError
+from pointgrasp.markers.detection import MarkerMeasurement, MarkerNoise, center_px
+
+
+# --- measuring the depth scale (pointgrasp calibrate) -------------------------------------
+def depth_point(measurement: MarkerMeasurement, intrinsics) -> np.ndarray | None:
+    """The marker centre from depth alone (3,) m: the ray through its centre pixel (lens
+    undone) times the depth there, or None without depth. A depth scale scales these
+    points about the camera centre; ArUco plays no part but to find the pixel."""
+    if measurement.depth_z is None:
+        return None
+    ray = intrinsics.undistort(center_px(measurement.corners)[None])[0]
+    return np.array([ray[0], ray[1], 1.0]) * measurement.depth_z
+
+
+def measure_depth_scale(depth_points: np.ndarray, commanded: np.ndarray) -> DepthScale:
+    """The depth scale from depth-only centres at commanded positions (1-D track or 3-D),
+    points without depth left out; PerceptionError when too few remain."""
+    depth_points = np.asarray(depth_points, float)
+    valid = np.all(np.isfinite(depth_points), axis=1)
+    try:
+        return fit_depth_scale(depth_points[valid], np.asarray(commanded, float)[valid])
+    except SensorCalibrationError as exc:
+        raise PerceptionError(f"the depth scale cannot be measured: {exc}") from None
+
+
+# --- applying a calibration -----------------------------------------------------------------
+def _finite(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def record_depth_correction(record: CalibrationRecord) -> tuple[float, float, float | None]:
+    """The depth bend ``k``, scale ``s`` and the scale's standard error a calibration holds
+    (0, 1 and None where it holds none). A depth scale counts only with its
+    ``depth_scale_std``: older Dobot files stored the hand-eye fit's scale under that name."""
+    bend = record.result.get("depth_bend")
+    scale, std = record.result.get("depth_scale"), record.result.get("depth_scale_std")
+    measured = _finite(scale) and scale > 0 and _finite(std) and std >= 0
+    return (float(bend) if _finite(bend) else 0.0, float(scale) if measured else 1.0,
+            float(std) if measured else None)
+
+
+@dataclass(frozen=True)
+class FrameCorrection:
+    """A calibration's corrections for frames of one camera.
+
+    Attributes
+    ----------
+    bend, depth_scale : float
+        The depth bend ``k`` and scale ``s`` taken out (0 and 1: none).
+    depth_scale_std : float or None
+        The scale's standard error, None when the file did not measure it.
+    intrinsics : Intrinsics or None
+        The file's intrinsics (with distortion) replacing the frames', or None.
+    """
+
+    bend: float = 0.0
+    depth_scale: float = 1.0
+    depth_scale_std: float | None = None
+    intrinsics: Intrinsics | None = None
+
+    def apply(self, frame: RGBDFrame) -> RGBDFrame:
+        """``frame`` with its depth divided by ``s (1 + k r^2)`` (``r`` about the frame's own
+        principal point, as ``calibrate`` measured the bend) and the file's intrinsics."""
+        if self.bend != 0 or self.depth_scale != 1.0:
+            k = frame.intrinsics
+            gain = self.depth_scale * (1.0 + self.bend * radius2_image((k.height, k.width),
+                                                                       k.cx, k.cy))
+            frame = replace(frame, depth=(frame.depth / gain).astype(frame.depth.dtype))
+        if self.intrinsics is not None:
+            frame = replace(frame, intrinsics=self.intrinsics)
+        return frame
+
+    def noise(self, base: MarkerNoise | None = None) -> MarkerNoise:
+        """``base`` (default :class:`MarkerNoise`) with the systematic terms of absolute
+        measurement: the measured depth-scale uncertainty, else the uncalibrated prior,
+        and the printed size's prior."""
+        return (base or MarkerNoise()).with_priors(self.depth_scale_std)
+
+    def to_dict(self) -> dict:
+        return {"depth_bend": self.bend, "depth_scale": self.depth_scale,
+                "depth_scale_std": self.depth_scale_std,
+                "intrinsics": self.intrinsics is not None}
+
+
+def correction_from_record(record: CalibrationRecord, intrinsics: Intrinsics,
+                           source: str = "calibration") -> FrameCorrection:
+    """The corrections ``record`` holds for frames with ``intrinsics``.
+
+    Raises
+    ------
+    CalibrationFileError
+        The file's camera has another image size than the frames.
+    """
+    bend, scale, std = record_depth_correction(record)
+    camera = record.camera
+    if (camera.get("width"), camera.get("height")) != (intrinsics.width, intrinsics.height):
+        raise CalibrationFileError(f"{source}: calibrated for {camera.get('width')}x"
+                                   f"{camera.get('height')} images, these are "
+                                   f"{intrinsics.width}x{intrinsics.height}")
+    lens = None
+    if isinstance(camera.get("distortion"), list):
+        try:
+            lens = Intrinsics(float(camera["fx"]), float(camera["fy"]), float(camera["cx"]),
+                              float(camera["cy"]), intrinsics.width, intrinsics.height,
+                              tuple(float(v) for v in camera["distortion"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CalibrationFileError(f"{source}: malformed camera intrinsics ({exc})"
+                                       ) from None
+    return FrameCorrection(bend, scale, std, lens)
+
+
+def load_correction(path: str | None, intrinsics: Intrinsics) -> FrameCorrection:
+    """The corrections the calibration file at ``path`` holds for frames with ``intrinsics``
+    (none when ``path`` is None)."""
+    if path is None:
+        return FrameCorrection()
+    return correction_from_record(read_calibration(path), intrinsics, str(path))
