@@ -22,9 +22,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=options.positive_float, default=0.04,
                         help="side of the black square in metres (default 0.04)")
     parser.add_argument("--id", type=int, default=None, help="only this marker id")
-    parser.add_argument("--refine", choices=("subpix", "none", "contour", "apriltag"),
-                        default="subpix", help="corner refinement (default subpix)")
+    parser.add_argument("--refine", choices=("pattern", "subpix", "none", "contour", "apriltag"),
+                        default="subpix",
+                        help="corner refinement (default subpix; pattern fits the marker's "
+                             "pattern with its blur and intensity response: more accurate on "
+                             "real photos, about 10 ms a marker)")
     parser.add_argument("--overlay", metavar="DIR", help="write an overlay PNG per frame")
+    parser.add_argument("--calibration", metavar="FILE",
+                        help="a calibration file (pointgrasp calibrate or calibrate-camera): "
+                             "take out the depth bend and scale it measured, use its "
+                             "intrinsics and distortion when it holds a lens")
     options.add_json(parser, "print one JSON document")
 
 
@@ -36,15 +43,18 @@ def run(args: argparse.Namespace) -> int:
     from pointgrasp.markers.detection import MarkerDetector
     from pointgrasp.markers.overlay import draw_markers
     from pointgrasp.perception.overlay import write_image
+    from pointgrasp.tasks.camera_correction import load_correction
 
-    detector = MarkerDetector(args.dictionary, args.size, refine=args.refine)
     camera = DatasetCamera(args.dataset)
+    correction = load_correction(args.calibration, camera.intrinsics)
+    detector = MarkerDetector(args.dictionary, args.size, refine=args.refine,
+                              noise=correction.noise())
     if args.overlay:
         Path(args.overlay).mkdir(parents=True, exist_ok=True)
     frames, failures = [], 0
     for frame_id in output.progress_bar(camera.ids, desc="marker"):
         try:
-            frame = camera.load(frame_id)
+            frame = correction.apply(camera.load(frame_id))
             found = detector.measure(frame)
         except (DriverError, PointgraspError) as exc:   # one bad frame; the others go on
             failures += 1
