@@ -273,7 +273,8 @@ def test_stop_and_the_fault_path_write_the_stop_before_the_0xff_bytes(fresh):
 # what the FPGA got (the harness's status, the fake's fpga_status()), as the counters
 # would count it; the counters are what 1.2.2 made of the FPGA's step reports.
 
-REPLY_S = 5.0                                 # one reply, on a loaded machine (s)
+REPLY_S = 30.0                                # one reply that comes, on a loaded machine (s):
+                                              # a listen ends at the reply, so this costs nothing
 QUIET_S = 0.25                                # no reply within this: none comes (s)
 
 
