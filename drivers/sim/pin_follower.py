@@ -35,7 +35,6 @@ SERVO_MIN_US, SERVO_MAX_US = 544.0, 2400.0
 POLL_S = 0.05                 # status reads; the harness writes every 0.1 s
 SYNC_TIMEOUT_S = 10.0         # a status newer than the request, on a loaded machine
 STATUS_INTERVAL_S = 0.1       # the harness's status period, where its sim time says nothing
-MAX_INTERVAL_S = 1.0          # a longer gap of simulated time is not one stretch of motion
 
 
 # open-dobot's servo set-points in the FPGA frames (drivers.robots.dobot_protocol's scale).
@@ -184,8 +183,10 @@ class PinFollower:
             # The steps took the board's own (simulated) time since the last status: the
             # stepper model sees the firmware's step rate, however late this thread read
             # the file or fast the board ran (lost steps depend on the rate).
+            # A long gap (this thread starved) is used whole: the steps may have come at
+            # any time within it, and a shorter guess would make them look fast.
             interval_s = sim_s - self._applied_sim
-            if not 0.0 < interval_s <= MAX_INTERVAL_S:
+            if not interval_s > 0.0:
                 interval_s = STATUS_INTERVAL_S
             self._applied_sim = sim_s
             if any(steps.values()):
