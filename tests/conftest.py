@@ -62,3 +62,20 @@ def synthetic_dataset(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synthetic")
     write_synthetic_dataset(root, frames=3, seed=7)
     return root
+
+
+# Test files that run simulated boards of the real firmware (each needs a whole core):
+# one xdist worker runs them all, one after the other, so that at most one board runs
+# while the other worker's timing-bound driver tests run beside it. Every other file
+# is a group of its own, as ``--dist loadfile`` would make it.
+BOARD_FILES = frozenset({
+    "test_boards.py", "test_marlin_real.py", "test_marlin_parity.py", "test_dobot_real.py",
+    "test_fault_proxy_marlin.py", "test_arduino_port.py", "test_pin_follower.py"})
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group("boards" if name in BOARD_FILES
+                                                else str(item.path)))
+

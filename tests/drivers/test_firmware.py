@@ -412,7 +412,9 @@ def test_m112_acts_at_once_even_behind_a_full_planner(vicra):
     # for good, inside the first block (the arm got what of it ran).
     ((steps, duration),) = probe.moves()
     assert 0.2 + 0.6 <= duration < block_s
-    assert steps == {"shoulder": round(total * duration / block_s), "elbow": 0, "z": 0}
+    # Within a step of the share of the block that ran: the cut lands between two steps.
+    assert abs(steps["shoulder"] - total * duration / block_s) <= 1
+    assert steps["elbow"] == steps["z"] == 0
     assert ("halt",) in probe.calls and probe.halted
 
 
