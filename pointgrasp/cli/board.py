@@ -47,7 +47,9 @@ def run(args: argparse.Namespace) -> int:
     kind = out.suffix.lower()
     if kind not in (".png", ".pdf"):
         raise UsageError(f"--out {out}: the board is written as .png or .pdf")
-    spec = _spec(args)
+    from pointgrasp.cli.calibrate_camera import board_spec
+
+    spec = board_spec(args)
     image, px_per_metre = board_page(spec, args.dpi, args.margin)
     data = (pdf_document(image, px_per_metre) if kind == ".pdf"
             else png_document(image, px_per_metre))
@@ -56,19 +58,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {out}: {spec.describe()}, {1000 * width / px_per_metre:.1f} x "
           f"{1000 * height / px_per_metre:.1f} mm at {args.dpi} dpi; print at 100 %")
     return options.EXIT_OK
-
-
-def _spec(args: argparse.Namespace):
-    from calibration.lens import BoardSpec, BoardSpecError, parse_grid
-
-    try:
-        cols, rows = parse_grid(args.charuco)
-    except BoardSpecError as exc:
-        raise UsageError(f"--charuco {args.charuco}: {exc}") from None
-    try:
-        return BoardSpec(cols, rows, args.square, args.marker, args.dictionary)
-    except BoardSpecError as exc:
-        raise UsageError(str(exc)) from None
 
 
 def board_page(spec, dpi: int, margin: float):

@@ -72,7 +72,7 @@ def board_spec(args: argparse.Namespace):
     from calibration.lens import BoardSpec, BoardSpecError, parse_grid
 
     option, text = (("--charuco", args.charuco) if args.charuco is not None
-                    else ("--chessboard", args.chessboard))
+                    else ("--chessboard", getattr(args, "chessboard", None)))
     if option == "--charuco" and (args.marker is None or args.dictionary is None):
         raise UsageError("--charuco needs --marker and --dictionary")
     if option == "--chessboard" and (args.marker is not None or args.dictionary is not None):
