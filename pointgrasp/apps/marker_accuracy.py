@@ -147,7 +147,7 @@ def time_per_frame(detector: MarkerDetector, colors: list[np.ndarray], K: np.nda
 
 def report(realdata: Path) -> dict:
     """Every figure of the module docstring, as one JSON-ready dict."""
-    detectors = {"pattern": MarkerDetector("DICT_6X6_250", CHARUCO["marker"]),
+    detectors = {"edges": MarkerDetector("DICT_6X6_250", CHARUCO["marker"]),
                  "subpix": MarkerDetector("DICT_6X6_250", CHARUCO["marker"], refine="subpix")}
     result = charuco_errors(realdata / "charuco-eye-to-hand", detectors)
     medians = {name: statistics.median(e) for name, e in result["common"].items()}
@@ -155,7 +155,7 @@ def report(realdata: Path) -> dict:
                "ratio_to_opencv": {n: m / medians["opencv"] for n, m in medians.items()},
                "found": {n: len(e) for n, e in result["errors"].items()},
                "truth_rms_px": [f.get("rms_px") for f in result["truth"]]}
-    gold = gold_corner_errors(realdata / "aruco-photos", detectors["pattern"])
+    gold = gold_corner_errors(realdata / "aruco-photos", detectors["edges"])
     summary["gold_corner_error_px"] = {
         image: {"median": statistics.median(g["errors"]), "max": max(g["errors"]),
                 "found": f"{g['found']}/{g['markers']}"} for image, g in gold.items()}

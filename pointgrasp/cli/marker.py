@@ -22,11 +22,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=options.positive_float, default=0.04,
                         help="side of the black square in metres (default 0.04)")
     parser.add_argument("--id", type=int, default=None, help="only this marker id")
-    parser.add_argument("--refine", choices=("pattern", "subpix", "none", "contour", "apriltag"),
-                        default="subpix",
-                        help="corner refinement (default subpix; pattern fits the marker's "
-                             "pattern with its blur and intensity response: more accurate on "
-                             "real photos, about 10 ms a marker)")
+    parser.add_argument("--refine", choices=("edges", "subpix", "none", "contour", "apriltag"),
+                        default="edges",
+                        help="corner refinement (default edges: fits the black square's "
+                             "edges with their own blur and levels; the others are OpenCV's)")
     parser.add_argument("--overlay", metavar="DIR", help="write an overlay PNG per frame")
     parser.add_argument("--calibration", metavar="FILE",
                         help="a calibration file (pointgrasp calibrate or calibrate-camera): "

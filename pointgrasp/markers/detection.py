@@ -2,7 +2,7 @@
 
 For each marker seen in a registered RGB-D frame:
 
-1. ArUco corners (``cv2.aruco.ArucoDetector``, subpixel refinement) and the pose by
+1. ArUco corners (``cv2.aruco.ArucoDetector``, edges refined by :mod:`.refine`), the pose by
    IPPE_SQUARE, whose two-fold ambiguity is resolved by the marker normal the depth
    shows (or a normal the caller expects, or the previous pose of a track);
 2. ``z_d``, a robust average of the valid depth in a square around the centre;
@@ -27,7 +27,7 @@ import numpy as np
 
 from drivers.frames import RGBDFrame
 from pointgrasp.errors import ParameterError
-from pointgrasp.markers.refine import PatternRefiner
+from pointgrasp.markers.refine import EdgeRefiner
 
 FUSED, RGB_ONLY = "fused", "rgb_only"
 DEPTH_SCALE_PRIOR = 0.02
@@ -197,24 +197,24 @@ class MarkerDetector:
         Per-id sizes (m).
     noise : MarkerNoise
         sigma_RGB and sigma_d for the fusion; calibrate it (``calibration.sensor``).
-    refine : {"pattern", "subpix", "none", "contour", "apriltag"}
-        Corner refinement. ``pattern`` (:mod:`pointgrasp.markers.refine`) fits the known
-        pattern with the marker's own blur and intensity response, and removes the
-        threshold bias that makes ArUco's black squares look smaller; the others are
-        OpenCV's (``subpix`` halves that bias).
+    refine : {"edges", "subpix", "none", "contour", "apriltag"}
+        Corner refinement. ``edges`` (:mod:`pointgrasp.markers.refine`) fits the black
+        square's four edges with their own blur and levels, censoring clipped whites, and
+        removes the threshold bias that makes ArUco's black squares look smaller; the
+        others are OpenCV's.
     distortion : array_like, optional
         OpenCV distortion coefficients of the colour camera; by default each frame's
         intrinsics' (``camera.json``'s ``distortion``, none when absent).
     """
 
-    REFINE = {"pattern": cv2.aruco.CORNER_REFINE_NONE,
+    REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE,
               "none": cv2.aruco.CORNER_REFINE_NONE, "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
               "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
               "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG}
 
     def __init__(self, dictionary: str | cv2.aruco.Dictionary = "DICT_4X4_50",
                  size: float = 0.04, sizes: dict[int, float] | None = None,
-                 noise: MarkerNoise | None = None, refine: str = "subpix",
+                 noise: MarkerNoise | None = None, refine: str = "edges",
                  distortion=None):
         if not (isinstance(size, int | float) and math.isfinite(size) and size > 0):
             raise ParameterError(f"marker size must be a positive length in metres, got {size}")
@@ -235,7 +235,7 @@ class MarkerDetector:
         params.perspectiveRemovePixelPerCell = 8
         params.perspectiveRemoveIgnoredMarginPerCell = 0.2
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
-        self.refiner = PatternRefiner(self.dictionary) if refine == "pattern" else None
+        self.refiner = EdgeRefiner(self.dictionary) if refine == "edges" else None
 
     def detect_corners(self, image: np.ndarray) -> tuple[list[int], list[np.ndarray]]:
         """ArUco ids and corners (4, 2) px in an RGB (H, W, 3) or grey (H, W) uint8 image."""
@@ -246,8 +246,7 @@ class MarkerDetector:
         ids = [int(i) for i in ids.ravel()]
         corners = [c.reshape(4, 2).astype(np.float64) for c in corners]
         if self.refiner is not None:
-            corners = [self.refiner.refine(grey, i, c).corners
-                       for i, c in zip(ids, corners, strict=True)]
+            corners = [r.corners for r in self.refiner.refine_all(grey, ids, corners)]
         return ids, corners
 
     def measure(self, frame: RGBDFrame, expected_normal: np.ndarray | None = None,

@@ -1,29 +1,43 @@
-"""Marker corners refined by fitting the known pattern, blur and intensity response.
+"""Marker corners from the four edges of the black square, fitted where the edges are.
 
-ArUco's corners come from thresholded contours (and ``cornerSubPix`` treats a marker's
-convex corner as if it were a saddle): both place them on the level halfway between
-black and white. On real photos that level is not the edge. The camera's response is
-non-linear (gamma, or white clipped at 255) and the optics blur the edge, so the black
-square looks smaller than it is: on the ChArUco photos of ``../shared/realdata`` its
-corners sit about 1 px inside along the diagonal, which biases the distance that
-IPPE derives from the marker's apparent size by 2-4 %.
+ArUco's corners come from a thresholded contour (and ``cornerSubPix`` treats a marker's
+convex corner as if it were a saddle): both sit on a level between black and white
+that is not the edge. On real photos the white is often clipped at 255 and the optics
+blur the edge by a pixel or two, so the black square looks smaller than it is: on the
+ChArUco photos of ``../shared/realdata`` the corners sit about 1 px inside along the
+diagonal, which biases the distance that IPPE derives from the marker's apparent size
+by 2-4 %.
 
-:class:`PatternRefiner` fits, by Levenberg-Marquardt on one patch per marker, the
-forward model of what the camera saw:
+:class:`EdgeRefiner` fits each side's edge on its own, from the pixels across it and
+away from the corners, then intersects the four lines. Across a side, at distance
+``x`` (px, outward) from the edge line, the camera sees a blurred step
 
-``I(x) = min(255, A (beta + (1 - beta) B(x))^p)``, ``B = box_1px * G_sigma * T(H^-1 x)``
+``I(x) = min(255, b + (w - b) Phi((x - o - t s) / sigma))``
 
-``T`` is the marker's reflectance (the dictionary's bits in a black border, a white
-quiet zone around it), ``H`` the homography of its four corners (the 8 unknowns that
-matter), ``G_sigma`` an isotropic Gaussian blur in the image (sigma in px, fitted),
-``box_1px`` the pixel's area, and ``A, beta, p`` the response: white level, black level
-relative to white (linear) and the inverse gamma. Every parameter comes from the
-marker's own pixels; nothing is tuned per camera. Pixels at 255 are censored (they
-only say that the model reaches 255). The interior bits fix the response's shape: a
-uniform erosion of the black cells cannot be absorbed by moving the corners.
+from the black border (level ``b``) to the white quiet zone (``w``); ``o`` is the
+edge's offset and ``t`` its tilt along the side (``s`` from -0.5 to 0.5). ``b``, ``w``
+and the blur ``sigma`` are the side's own, so uneven lighting and defocus cost
+nothing, and nothing is tuned per camera. A sample that mixes a clipped pixel in
+(255) is censored: it is only a lower bound, which the model has to reach; that
+recovers an edge whose white is clipped. A symmetric blur leaves the edge where the
+step is, whatever its width.
 
-A fit that fails, fits badly or moves a corner more than ``max_shift_px`` keeps the
-detector's corners; :attr:`PatternRefiner.stats` counts both outcomes.
+The band reaches 0.9 of a cell inside, within the black border. Where the first row
+of bits is white, blur of more than a fifth of a cell brings some of it into the
+band's inner end (up to 0.15 px of error on synthetic renders). Modelling those bits,
+or leaving those samples out, made synthetic renders exact but the real photos worse
+(0.29x OpenCV's error instead of 0.24x on the ChArUco photos, 4.0 mm instead of 3.7 on
+the webcam's): real small white cells do not look like the quiet zone.
+
+Measured on the ChArUco photos (``python -m pointgrasp.apps.marker_accuracy``):
+corners 1.08 px inside along the diagonal with plain OpenCV, 0.31 px with this fit
+(0.03-0.10 px on the photos whose white is not clipped).
+
+All sides of all markers of a frame are fitted together, as one batch of small
+Levenberg-Marquardt problems (5 unknowns each), in two passes: the second samples
+around the first pass's corners. A marker whose fit fails, fits badly or moves a
+corner implausibly far keeps the detector's corners; :attr:`EdgeRefiner.stats` counts
+both outcomes.
 """
 
 from __future__ import annotations
@@ -33,10 +47,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-SATURATED = 254.5         # uint8 values above this are clipped: censored in the fit
-SIGMA_RANGE = (0.25, 6.0)       # px
-P_RANGE = (0.2, 2.0)            # inverse gamma
-BETA_RANGE = (0.002, 0.8)
+SATURATED = 254.5               # uint8 values above this are clipped: censored in the fit
+SIGMA_RANGE_PX = (0.1, 6.0)     # blur of the edge (a pixel's own width alone is 0.29)
+MIN_CONTRAST = 12.0             # grey levels between black and white
+MAX_RMS = 0.2                   # of the contrast: beyond it the edge is not a blurred step
+SAMPLE_STEP_PX = (1.0, 0.5)     # along and across each side, at most...
+MAX_SAMPLES = (20, 14)          # ...until these many: a large marker needs no more
+MIN_SAMPLES = (6, 6)
 
 
 @dataclass(frozen=True)
@@ -50,281 +67,293 @@ class Refinement:
     accepted : bool
     reason : str
         Why the detector's corners were kept ("" when accepted).
-    sigma_px, gamma : float
-        Fitted blur (px) and gamma (1 / p).
+    sigma_px : ndarray, shape (4,)
+        Fitted blur of each side (px).
     shift_px : float
         Largest corner move (px).
     rms : float
-        RMS residual relative to the black-white contrast.
+        Largest side's RMS residual relative to its black-white contrast.
     """
 
     corners: np.ndarray
     accepted: bool
     reason: str = ""
-    sigma_px: float = float("nan")
-    gamma: float = float("nan")
+    sigma_px: np.ndarray | None = None
     shift_px: float = 0.0
     rms: float = float("nan")
 
 
-class PatternRefiner:
-    """Refines ArUco corners against the dictionary's pattern (see the module docstring).
+class EdgeRefiner:
+    """Refines ArUco corners by fitting the black square's edges (see the module docstring).
 
     Parameters
     ----------
     dictionary : cv2.aruco.Dictionary
-    margin_cells : float
-        Width of the white quiet zone used around the black border, in cells; ArUco
-        markers need at least one cell of it to be detected reliably.
+    inside_cells, outside_cells : float
+        Depth of the band fitted across each edge, in cells of the marker: inside,
+        within the black border; outside, the white quiet zone that ArUco markers need
+        (at least a cell) to be detected.
+    end_fraction : float
+        Fraction of each side left out at either end, where the other edge's blur mixes in.
     max_shift_px : float
-        Largest plausible corner move (px), or 5 % of the marker's side if more; beyond
-        it the fit is distrusted.
+        Largest plausible corner move (px), or half a cell if more.
     iterations : int
-        Levenberg-Marquardt iterations at most.
-    supersample : int
-        Sub-pixel samples per pixel side when rendering the model.
+        Levenberg-Marquardt iterations per pass.
     """
 
-    def __init__(self, dictionary: cv2.aruco.Dictionary, margin_cells: float = 0.8,
-                 max_shift_px: float = 2.0, iterations: int = 10, supersample: int = 2):
+    def __init__(self, dictionary: cv2.aruco.Dictionary, inside_cells: float = 0.9,
+                 outside_cells: float = 1.0, end_fraction: float = 0.15,
+                 max_shift_px: float = 3.0, iterations: int = 5):
         self.dictionary = dictionary
         self.cells = dictionary.markerSize + 2
-        self.margin = float(margin_cells)
+        self.inside, self.outside = float(inside_cells), float(outside_cells)
+        self.end_fraction = float(end_fraction)
         self.max_shift_px = float(max_shift_px)
         self.iterations = int(iterations)
-        self.supersample = int(supersample)
         self.stats = {"refined": 0, "kept": 0}
-        self._templates: dict[tuple[int, int], np.ndarray] = {}
 
     def refine(self, grey: np.ndarray, marker_id: int, corners: np.ndarray) -> Refinement:
         """Refine one marker's corners (4, 2) px, ArUco order, in a uint8 grey image."""
-        try:
-            result = self._fit(grey, marker_id, np.asarray(corners, np.float64))
-        except (cv2.error, np.linalg.LinAlgError, ValueError) as exc:
-            result = Refinement(np.asarray(corners, np.float64), False, f"fit failed: {exc}")
-        self.stats["refined" if result.accepted else "kept"] += 1
-        return result
+        return self.refine_all(grey, [marker_id], [corners])[0]
+
+    def refine_all(self, grey: np.ndarray, marker_ids: list[int],
+                   corners: list[np.ndarray]) -> list[Refinement]:
+        """Refine every marker of one image together.
+
+        Parameters
+        ----------
+        grey : ndarray, shape (H, W), uint8
+        marker_ids : list of int
+        corners : list of ndarray, shape (4, 2)
+            The detector's corners (px), ArUco order (clockwise from top-left).
+
+        Returns
+        -------
+        list of Refinement, one per marker, in order.
+        """
+        if not marker_ids:
+            return []
+        # grey and where it is clipped, sampled together: a sample that mixes a clipped
+        # pixel in is only a lower bound of what the camera saw there
+        image = np.dstack([grey.astype(np.float32), (grey > SATURATED).astype(np.float32)])
+        start = np.array([np.asarray(c, np.float64).reshape(4, 2) for c in corners])
+        current = start
+        with np.errstate(all="ignore"):
+            for _ in range(2):
+                params, residual_rms, sides = self._fit_sides(image, current)
+                current = _intersect_sides(sides, params)
+        results = [self._verdict(start[m], current[m], params[4 * m:4 * m + 4],
+                                 residual_rms[4 * m:4 * m + 4]) for m in range(len(start))]
+        for result in results:
+            self.stats["refined" if result.accepted else "kept"] += 1
+        return results
 
     # --- the model ------------------------------------------------------------------------
-    def _template(self, marker_id: int, per_cell: int) -> np.ndarray:
-        """Reflectance (0 black, 1 white) at ``per_cell`` px per cell, with 2 white cells
-        around the marker, float32."""
-        key = (marker_id, per_cell)
-        if key not in self._templates:
-            bits = cv2.aruco.generateImageMarker(self.dictionary, marker_id, self.cells)
-            bits = np.pad(bits.astype(np.float32) / 255.0, 2, constant_values=1.0)
-            self._templates[key] = np.kron(bits, np.ones((per_cell, per_cell), np.float32))
-        return self._templates[key]
+    def _fit_sides(self, image: np.ndarray, corners: np.ndarray):
+        """Fit every side's edge. Returns parameters (S, 5) ``b, w, sigma, offset, tilt``,
+        relative RMS residuals (S,) and the sides' sampling geometry."""
+        sides = _Sides(corners, self.cells, self.inside, self.outside, self.end_fraction)
+        count = len(sides.length)
+        points = sides.points.reshape(-1, 1, 2).astype(np.float32)
+        sampled = cv2.remap(image, points, None, cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=(-1.0, -1.0))
+        values = sampled[..., 0].reshape(count, -1)
+        clipped = sampled[..., 1].reshape(count, -1) > 1e-3
+        valid = values >= 0                                    # inside the image
+        problem = _EdgeProblem(values, valid, clipped, sides.x.reshape(count, -1),
+                               sides.s.reshape(count, -1))
+        params = problem.solve(self.iterations)
+        return params, problem.relative_rms(params), sides
 
-    def _fit(self, grey: np.ndarray, marker_id: int, start: np.ndarray) -> Refinement:
-        side = float(np.mean(np.linalg.norm(start - np.roll(start, 1, axis=0), axis=1)))
-        patch = _Patch(grey, start, self.cells, self.margin, side)
-        per_cell = max(2, int(round(self.supersample * side / self.cells)))
-        model = _Model(patch, self._template(marker_id, per_cell), per_cell, self.cells,
-                       self.supersample)
-        model.side = side
-        params = model.initial(start)
-        cost, residual, jacobian = model.evaluate(params)
-        damping = 1e-3
-        for _ in range(self.iterations):
-            normal = jacobian.T @ jacobian
-            gradient = jacobian.T @ residual
-            scale = np.diag(normal) + 1e-12
-            step = np.linalg.lstsq(normal + damping * np.diag(scale), gradient, rcond=None)[0]
-            trial = model.clamp(params + step)
-            trial_cost, trial_residual, trial_jacobian = model.evaluate(trial)
-            if trial_cost < cost:
-                converged = cost - trial_cost < 1e-6 * cost
-                params, cost, residual, jacobian = trial, trial_cost, trial_residual, \
-                    trial_jacobian
-                damping = max(damping / 3, 1e-6)
-                if converged:
-                    break
-            else:
-                damping *= 8
-                if damping > 1e4:
-                    break
-        return self._verdict(start, params, cost, model)
-
-    def _verdict(self, start: np.ndarray, params: np.ndarray, cost: float,
-                 model: _Model) -> Refinement:
-        corners = params[:8].reshape(4, 2)
-        shift = float(np.max(np.linalg.norm(corners - start, axis=1)))
-        white, beta, p, sigma = params[8], params[9], params[10], params[11]
-        contrast = white * (1 - beta ** p)
-        rms = float(np.sqrt(cost / max(model.count, 1))) / max(contrast, 1e-9)
-        figures = {"sigma_px": float(sigma), "gamma": float(1 / p), "shift_px": shift,
-                   "rms": rms}
-        if not np.all(np.isfinite(params)):
+    def _verdict(self, start: np.ndarray, corners: np.ndarray, params: np.ndarray,
+                 rms: np.ndarray) -> Refinement:
+        sigma = params[:, 2]
+        figures = {"sigma_px": sigma, "rms": float(np.max(rms))}
+        if not np.all(np.isfinite(corners)) or not np.all(np.isfinite(params)):
             return Refinement(start, False, "fit diverged", **figures)
-        limit = max(self.max_shift_px, 0.05 * model.side)
+        shift = float(np.max(np.linalg.norm(corners - start, axis=1)))
+        figures["shift_px"] = shift
+        side = float(np.mean(np.linalg.norm(start - np.roll(start, 1, axis=0), axis=1)))
+        limit = max(self.max_shift_px, 0.5 * side / self.cells)
         if shift > limit:
             return Refinement(start, False, f"corner moved {shift:.1f} px", **figures)
-        if rms > 0.15 or contrast < 10:
-            return Refinement(start, False, f"poor fit (rms {rms:.2f} of the contrast)",
+        if np.any(params[:, 1] - params[:, 0] < MIN_CONTRAST):
+            return Refinement(start, False, "too little contrast", **figures)
+        if np.any(sigma <= SIGMA_RANGE_PX[0]) or np.any(sigma >= SIGMA_RANGE_PX[1]):
+            return Refinement(start, False, "implausible blur", **figures)
+        if np.max(rms) > MAX_RMS:
+            return Refinement(start, False, f"poor fit (rms {np.max(rms):.2f} of the contrast)",
                               **figures)
-        return Refinement(corners.copy(), True, "", **figures)
+        return Refinement(corners, True, "", **figures)
 
 
-class _Patch:
-    """The pixels around one marker: values, centres and which of them the fit uses."""
+class _Sides:
+    """Where each side of each marker is sampled: ``P`` positions along it, ``O`` offsets
+    across it (staggered by position, so that the offsets interleave finely); the
+    counts follow the frame's largest marker, the same for all so that one batch fits.
 
-    def __init__(self, grey: np.ndarray, corners: np.ndarray, cells: int, margin: float,
-                 side: float):
-        reach = (margin + 1.0) * side / cells + 3     # the quiet zone plus blur, px
-        lo = np.floor(corners.min(axis=0) - reach).astype(int)
-        hi = np.ceil(corners.max(axis=0) + reach).astype(int)
-        lo = np.maximum(lo, 0)
-        hi = np.minimum(hi, np.array(grey.shape[::-1]) - 1)
-        if np.any(hi - lo < 8):
-            raise ValueError("marker too close to the image border")
-        self.origin = lo.astype(np.float64)
-        self.values = grey[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1].astype(np.float32)
-        h, w = self.values.shape
-        yy, xx = np.mgrid[0:h, 0:w]
-        self.points = np.stack([xx.ravel() + lo[0], yy.ravel() + lo[1]], 1).astype(np.float64)
-        self.shape = (h, w)
-        self.cells, self.margin = cells, margin
+    Attributes
+    ----------
+    points : ndarray, shape (S, P, O, 2)
+        Image points (px), S = 4 sides per marker.
+    x : ndarray, shape (S, P, O)
+        Signed distance from the side (px), outward.
+    s : ndarray, shape (S, P, O)
+        Position along the side, -0.5 to 0.5 from its first corner to its second.
+    cell_px : ndarray, shape (S, 1)
+        A cell's width across the side (px).
+    origin, along, normal : ndarray, shape (S, 2)
+        The side's first corner and unit vectors.
+    length : ndarray, shape (S,)
+    """
+
+    def __init__(self, corners: np.ndarray, cells: int, inside: float, outside: float,
+                 end_fraction: float):
+        first = corners.reshape(-1, 2)                              # (S, 2)
+        second = np.roll(corners, -1, axis=1).reshape(-1, 2)
+        self.origin = first
+        vector = second - first
+        self.length = np.linalg.norm(vector, axis=1)
+        self.along = vector / self.length[:, None]
+        self.normal = np.stack([self.along[:, 1], -self.along[:, 0]], 1)
+        centre = np.repeat(corners.mean(axis=1), 4, axis=0)
+        flip = np.sum(self.normal * ((first + second) / 2 - centre), axis=1) < 0
+        self.normal[flip] *= -1                                     # outward
+        side_px = np.repeat(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=1),
+                                                   axis=2), axis=1), 4)
+        self.cell_px = (side_px / cells)[:, None]
+        spans = ((1 - 2 * end_fraction) * self.length.max(),
+                 (inside + outside) * self.cell_px.max())
+        positions, offsets = (int(np.clip(np.ceil(span / step), low, high)) for span, step,
+                              low, high in zip(spans, SAMPLE_STEP_PX, MIN_SAMPLES, MAX_SAMPLES,
+                                               strict=True))
+        fractions = end_fraction + (1 - 2 * end_fraction) * (np.arange(positions) + 0.5) \
+            / positions                                             # (P,)
+        stagger = (np.arange(positions) % 4) / 4.0
+        steps = (np.arange(offsets)[None, :] + 0.5 + stagger[:, None] - 0.375) / offsets
+        x = (-inside + (inside + outside) * steps)[None] * self.cell_px[:, :, None]
+        self.x = x                                                  # (S, P, O)
+        t = fractions[None, :] * self.length[:, None]               # (S, P)
+        on_edge = self.origin[:, None, :] + t[..., None] * self.along[:, None, :]
+        self.points = on_edge[:, :, None, :] + x[..., None] * self.normal[:, None, None, :]
+        self.s = np.broadcast_to((fractions - 0.5)[None, :, None], x.shape)
 
 
-class _Model:
-    """Renders the forward model on a patch and its Jacobian in the 12 parameters
-    ``corners (8), A, beta, p, sigma``."""
 
-    def __init__(self, patch: _Patch, template: np.ndarray, per_cell: int, cells: int,
-                 supersample: int):
-        self.patch, self.template, self.cells, self.s = patch, template, cells, supersample
-        n = cells
-        self.canonical = np.array([[0, 0], [n, 0], [n, n], [0, n]], np.float32)
-        # template px -> canonical cells (the marker spans [0, n]; the template adds 2 cells)
-        self.from_template = np.array([[1 / per_cell, 0, 0.5 / per_cell - 2],
-                                       [0, 1 / per_cell, 0.5 / per_cell - 2], [0, 0, 1]])
-        s, (ox, oy) = supersample, patch.origin
-        # super-sampled px -> image px (pixel centres on integers)
-        self.to_image = np.array([[1 / s, 0, ox - 0.5 + 0.5 / s],
-                                  [0, 1 / s, oy - 0.5 + 0.5 / s], [0, 0, 1]])
-        self.from_image = np.linalg.inv(self.to_image)
-        values = patch.values.ravel().astype(np.float64)
-        self.values = values
-        self.saturated = values > SATURATED
-        self.count = 0
-        self.side = 0.0
-        dark, light = np.percentile(patch.values, [5, 95])
-        self.robust_px = max(0.1 * float(light - dark), 2.0)
+class _EdgeProblem:
+    """Batched Levenberg-Marquardt on every side's ``b, w, sigma, offset, tilt``."""
 
-    def initial(self, corners: np.ndarray) -> np.ndarray:
-        """Start: the detector's corners, response from the patch's dark and light ends."""
-        dark, light = np.percentile(self.patch.values, [5, 95])
-        white = max(float(light), 1.0)
-        beta = float(np.clip(dark / white, *BETA_RANGE))
-        return np.concatenate([corners.ravel(), [white, beta, 1.0, 1.0]])
+    def __init__(self, values, valid, clipped, x, s):
+        # float32 where the work is: twice as fast, and ample for grey levels
+        self.values, self.x, self.s = (a.astype(np.float32) for a in (values, x, s))
+        self.saturated = clipped & valid
+        self.weight = valid.astype(np.float32)
+        inner = x < 0.5 * x.min(axis=1, keepdims=True)         # the band's deeper halves
+        outer = x > 0.5 * x.max(axis=1, keepdims=True)
+        self.start = np.zeros((len(values), 5))
+        self.start[:, 0] = _masked_percentile(values, valid & inner, 10)
+        self.start[:, 1] = _masked_percentile(values, valid & outer, 90)
+        self.start[:, 2] = 1.0
+        # where the white is clipped it lies above 255: start a third of the way beyond
+        high = np.any(self.saturated, axis=1)
+        self.start[high, 1] += 0.3 * (self.start[high, 1] - self.start[high, 0])
+        self.robust = np.maximum(0.15 * (self.start[:, 1] - self.start[:, 0]), 2.0)[:, None]
 
-    @staticmethod
-    def clamp(params: np.ndarray) -> np.ndarray:
-        params = params.copy()
-        params[8] = max(params[8], 1.0)
-        params[9] = np.clip(params[9], *BETA_RANGE)
-        params[10] = np.clip(params[10], *P_RANGE)
-        params[11] = np.clip(params[11], *SIGMA_RANGE)
+    def model(self, params):
+        """Model values (S, N) and their Jacobian (S, N, 5)."""
+        black, white, sigma, offset, tilt = (params[:, k:k + 1].astype(np.float32)
+                                             for k in range(5))
+        u = (self.x - offset - tilt * self.s) / sigma
+        step, slope = _normal_cdf_pdf(u)
+        contrast = white - black
+        jacobian = np.empty((*u.shape, 5), np.float32)
+        jacobian[..., 0] = 1 - step
+        jacobian[..., 1] = step
+        jacobian[..., 2] = -contrast * slope * u / sigma
+        jacobian[..., 3] = -contrast * slope / sigma
+        jacobian[..., 4] = jacobian[..., 3] * self.s
+        return black + contrast * step, jacobian
+
+    def residuals(self, params):
+        """Weighted residuals (S, N) and Jacobian; samples of clipped pixels censored: the
+        model only has to reach them."""
+        model, jacobian = self.model(params)
+        residual = model - self.values
+        censored = self.saturated & (model >= self.values)     # a bound that holds
+        residual = np.where(censored, 0.0, residual)
+        weight = self.weight * _huber(residual, self.robust) * ~censored
+        return residual * weight, jacobian * weight[..., None]
+
+    def solve(self, iterations: int) -> np.ndarray:
+        params = self.start.copy()
+        residual, jacobian = self.residuals(params)
+        cost = np.sum(residual.astype(np.float64) ** 2, axis=1)
+        damping = np.full(len(params), 1e-3)
+        for _ in range(iterations):
+            transposed = jacobian.transpose(0, 2, 1)
+            normal = (transposed @ jacobian).astype(np.float64)
+            gradient = (transposed @ residual[..., None])[..., 0].astype(np.float64)
+            diagonal = np.diagonal(normal, axis1=1, axis2=2) + 1e-9
+            system = normal + np.eye(5)[None] * (damping[:, None] * diagonal + 1e-6)[:, None, :]
+            step = -np.linalg.solve(system, gradient[..., None])[..., 0]
+            trial = params + step
+            trial[:, 2] = np.clip(np.abs(trial[:, 2]), *SIGMA_RANGE_PX)
+            trial_residual, trial_jacobian = self.residuals(trial)
+            trial_cost = np.sum(trial_residual.astype(np.float64) ** 2, axis=1)
+            better = trial_cost < cost
+            params[better] = trial[better]
+            residual[better], jacobian[better] = trial_residual[better], trial_jacobian[better]
+            cost[better] = trial_cost[better]
+            damping = np.where(better, np.maximum(damping / 3, 1e-7), damping * 8)
         return params
 
-    def _blurred(self, homography: np.ndarray, sigma: float):
-        """B, dB/dx, dB/dy and dB/dsigma on the patch's pixels, flattened.
-
-        The pattern is warped onto a grid ``s`` times finer than the pixels, blurred
-        there (isotropic in the image, as optics blur) and averaged over each pixel.
-        """
-        h, w = self.patch.shape
-        s = self.s
-        warp = self.from_image @ homography @ self.from_template
-        sharp = cv2.warpPerspective(self.template, warp, (w * s, h * s), flags=cv2.INTER_LINEAR,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
-        delta = 0.05 * sigma
-        out = []
-        for sig in (sigma, sigma + delta):
-            blurred = cv2.GaussianBlur(sharp, (0, 0), sig * s, borderType=cv2.BORDER_REPLICATE)
-            out.append(cv2.resize(blurred, (w, h), interpolation=cv2.INTER_AREA))
-        b = out[0]
-        dx = cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=1, scale=0.5,
-                       borderType=cv2.BORDER_REPLICATE)
-        dy = cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=1, scale=0.5,
-                       borderType=cv2.BORDER_REPLICATE)
-        dsigma = (out[1] - b) / delta
-        return (b.ravel().astype(np.float64), dx.ravel().astype(np.float64),
-                dy.ravel().astype(np.float64), dsigma.ravel().astype(np.float64))
-
-    def _geometry(self, corners: np.ndarray):
-        """Homography, the used-pixel mask and d(point)/d(corners), shape (P, 2, 8).
-
-        Points move with the homography's 8 entries in closed form; the entries move with
-        the corners by a small 8x8 Jacobian (finite differences on 4 points).
-        """
-        homography = cv2.getPerspectiveTransform(self.canonical, corners.astype(np.float32))
-        homography = homography / homography[2, 2]
-        points = self.patch.points
-        u = _apply(np.linalg.inv(homography), points)
-        lo, hi = -self.patch.margin, self.cells + self.patch.margin
-        used = np.all((u >= lo) & (u <= hi), axis=1)
-        uu, vv = u[used, 0], u[used, 1]
-        x, y = points[used, 0], points[used, 1]
-        w = homography[2, 0] * uu + homography[2, 1] * vv + 1.0
-        zero = np.zeros_like(uu)
-        one = 1.0 / w
-        by_h = np.empty((len(uu), 2, 8))
-        by_h[:, 0] = np.stack([uu * one, vv * one, one, zero, zero, zero,
-                               -x * uu * one, -x * vv * one], 1)
-        by_h[:, 1] = np.stack([zero, zero, zero, uu * one, vv * one, one,
-                               -y * uu * one, -y * vv * one], 1)
-        h_by_c = np.empty((8, 8))
-        eps = 1e-3
-        for k in range(8):
-            shifted = corners.astype(np.float64).ravel().copy()
-            shifted[k] += eps
-            hk = cv2.getPerspectiveTransform(self.canonical,
-                                             shifted.reshape(4, 2).astype(np.float32))
-            h_by_c[:, k] = ((hk / hk[2, 2]) - homography).ravel()[:8] / eps
-        return homography, used, by_h @ h_by_c
-
-    def evaluate(self, params: np.ndarray):
-        """Weighted cost, residuals (P,) and Jacobian (P, 12) of ``params``."""
-        corners = params[:8].reshape(4, 2)
-        white, beta, p, sigma = params[8:]
-        homography, used, moved = self._geometry(corners)
-        b, bx, by, bs = (a[used] for a in self._blurred(homography, sigma))
-        level = beta + (1 - beta) * np.clip(b, 0.0, 1.0)
-        powered = level ** p
-        model = white * powered
-        slope = white * p * level ** (p - 1)                 # dI/dlevel
-        values, saturated = self.values[used], self.saturated[used]
-        residual = values - model
-        # Censoring: a clipped pixel only says that the model reaches the clip level.
-        censored = saturated & (model >= SATURATED)
-        keep = ~censored
-        residual = np.where(saturated & ~censored, SATURATED - model, residual)
-        jacobian = np.empty((len(b), 12))
-        db = slope * (1 - beta)
-        # A pixel sees the pattern from H^-1 x: moving the pattern by d moves B by -grad.d
-        jacobian[:, :8] = -db[:, None] * (bx[:, None] * moved[:, 0, :]
-                                          + by[:, None] * moved[:, 1, :])
-        jacobian[:, 8] = powered
-        jacobian[:, 9] = slope * (1 - b)
-        jacobian[:, 10] = model * np.log(level)
-        jacobian[:, 11] = db * bs
-        weight = _huber(residual[keep], self.robust_px)
-        self.count = int(keep.sum())
-        r = residual[keep] * weight
-        return float(r @ r), r, jacobian[keep] * weight[:, None]
+    def relative_rms(self, params) -> np.ndarray:
+        """RMS residual of each side relative to its contrast, shape (S,)."""
+        residual, _ = self.residuals(params)
+        used = np.maximum(np.sum(self.weight > 0, axis=1), 1)
+        contrast = np.maximum(params[:, 1] - params[:, 0], 1e-9)
+        return np.sqrt(np.sum(residual ** 2, axis=1) / used) / contrast
 
 
-def _apply(homography: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Points (N, 2) mapped by a 3x3 homography."""
-    mapped = points @ homography[:, :2].T + homography[:, 2]
-    return mapped[:, :2] / mapped[:, 2:3]
+def _intersect_sides(sides: _Sides, params: np.ndarray) -> np.ndarray:
+    """Corners (M, 4, 2): each corner where its two sides' fitted lines cross."""
+    offset, tilt = params[:, 3], params[:, 4]
+    start = sides.origin + (offset - 0.5 * tilt)[:, None] * sides.normal
+    end = sides.origin + sides.length[:, None] * sides.along \
+        + (offset + 0.5 * tilt)[:, None] * sides.normal
+    start, end = start.reshape(-1, 4, 2), end.reshape(-1, 4, 2)
+    # corner k joins side k-1 (ending at it) and side k (starting from it)
+    a1, d1 = np.roll(start, 1, axis=1), np.roll(end - start, 1, axis=1)
+    a2, d2 = start, end - start
+    cross = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
+    delta = a2 - a1
+    t = (delta[..., 0] * d2[..., 1] - delta[..., 1] * d2[..., 0]) / cross
+    return a1 + t[..., None] * d1
 
 
-def _huber(residual: np.ndarray, threshold: float) -> np.ndarray:
+def _masked_percentile(values: np.ndarray, mask: np.ndarray, q: float) -> np.ndarray:
+    """Per-row percentile (nearest rank) of the masked values, NaN where a row has none;
+    shape (S,)."""
+    ordered = np.sort(np.where(mask, values, np.inf), axis=1)
+    count = mask.sum(axis=1)
+    rank = np.clip(np.round(q / 100 * (count - 1)).astype(int), 0, values.shape[1] - 1)
+    chosen = np.take_along_axis(ordered, rank[:, None], axis=1)[:, 0]
+    return np.where(count > 0, chosen, np.nan)
+
+
+def _normal_cdf_pdf(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The standard normal CDF (to 1e-7: Abramowitz and Stegun 7.1.26 for erf) and PDF,
+    sharing one exponential, without importing scipy.special (as long as a frame's fit)."""
+    gauss = np.exp(-0.5 * u * u)
+    t = 1.0 / (1.0 + (0.3275911 / np.sqrt(2.0)) * np.abs(u))
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741
+                                                       + t * (-1.453152027 + t * 1.061405429))))
+    half_tail = 0.5 * poly * gauss
+    return np.where(u >= 0, 1.0 - half_tail, half_tail), gauss * (1 / np.sqrt(2 * np.pi))
+
+
+def _huber(residual: np.ndarray, threshold: np.ndarray) -> np.ndarray:
     """Square roots of Huber weights beyond ``threshold`` (grey levels), so that glints
-    and occluders pull the fit less; fixed per marker, so costs stay comparable."""
-    ratio = np.abs(residual) / threshold
-    ratio = np.maximum(ratio, 1e-12)
+    and occluders pull the fit less."""
+    ratio = np.maximum(np.abs(residual) / threshold, 1e-12)
     return np.where(ratio <= 1, 1.0, np.sqrt(np.maximum(2 * ratio - 1, 1e-12)) / ratio)

@@ -60,6 +60,8 @@ def true_center(sim: SimRig, marker_id: int) -> np.ndarray:
 
 
 DETECTOR = MarkerDetector("DICT_4X4_50", size=0.04, sizes={5: 0.05})
+CONTOUR_DETECTOR = MarkerDetector("DICT_4X4_50", size=0.04, sizes={5: 0.05}, refine="subpix")
+"""OpenCV's corners, whose z is biased far by the threshold: the fusion's own subject."""
 
 
 # --- fusion ------------------------------------------------------------------------------------
@@ -70,19 +72,32 @@ def test_fusion_beats_aruco_alone_in_z(distance):
     assert truth[2] == pytest.approx(distance, abs=0.01)
     errors_rgb, errors_fused = [], []
     for _ in range(8):
-        marker = DETECTOR.measure(sim.camera.read()).markers[5]
+        marker = CONTOUR_DETECTOR.measure(sim.camera.read()).markers[5]
         assert marker.status == FUSED
         errors_rgb.append(marker.position_rgb - truth)
         errors_fused.append(marker.position - truth)
     rms_rgb = np.sqrt(np.mean(np.square(errors_rgb), axis=0))
     rms_fused = np.sqrt(np.mean(np.square(errors_fused), axis=0))
-    # ArUco's z is far worse than its x and y (and biased far); fusion removes most of it.
+    # OpenCV's z is far worse than its x and y (and biased far); fusion removes most of it.
     assert rms_rgb[2] > 10 * max(rms_rgb[0], rms_rgb[1])
     assert np.mean(errors_rgb, axis=0)[2] > 0
     assert rms_fused[2] < rms_rgb[2] / 3
     assert rms_fused[2] < 0.003
     # The reported sigma covers the fused error.
     assert np.all(np.abs(np.mean(errors_fused, axis=0)) < 3 * marker.sigma + 5e-4)
+
+
+@pytest.mark.parametrize("distance", [0.5, 1.0, 1.5])
+def test_fitted_edges_take_the_bias_out_of_arucos_z(distance):
+    """On the simulated camera (noise, blur) the edge fit's z is 5-20x closer than OpenCV's."""
+    sim = target_sim(distance)
+    truth = true_center(sim, 5)
+    frame = sim.camera.read()
+    fitted = DETECTOR.measure(frame).markers[5].position_rgb - truth
+    contour = CONTOUR_DETECTOR.measure(frame).markers[5].position_rgb - truth
+    assert contour[2] > 0.002                              # OpenCV's: farther than it is
+    assert abs(fitted[2]) < 0.3 * contour[2] and abs(fitted[2]) < 0.012, (fitted, contour)
+    assert np.all(np.abs(fitted[:2]) < 0.001)
 
 
 def test_fusion_follows_equations_1_and_2():
