@@ -182,6 +182,30 @@ def board_pose(rng: np.random.Generator, spec: CharucoSpec, k: Intrinsics) -> np
     raise DriverError(f"no pose of the {spec.cols}x{spec.rows} board shows it to the camera")
 
 
+def board_views(rig: RigSpec, seed: int, frames: int, spec: CharucoSpec,
+                profile: ErrorProfile | str = "realistic"):
+    """``frames`` views of the board held before the camera of ``seed``'s rig.
+
+    Yields
+    ------
+    frame : RGBDFrame
+        As the camera saw it (nominal intrinsics, ids ``000000``, ...).
+    T_cam_board : ndarray, shape (4, 4)
+        Where the board was (m).
+    scene : BoardScene
+        Its true camera and errors.
+    """
+    profile = ErrorProfile.named(profile) if isinstance(profile, str) else profile
+    pose_seed, noise_seed = np.random.SeedSequence([seed, BOARD_STREAM]).spawn(2)
+    scene = BoardScene(rig, spec, seed, profile, np.random.default_rng(noise_seed))
+    rng = np.random.default_rng(pose_seed)
+    for index in range(frames):
+        scene.pose = board_pose(rng, spec, scene.true_intrinsics())
+        frame = replace(scene.camera.read(), id=f"{index:06d}")
+        yield frame, scene.pose.copy(), scene
+        scene.time_s += 1.0
+
+
 def record_board(out: Path, rig: RigSpec, seed: int, frames: int, spec: CharucoSpec,
                  profile: ErrorProfile | str = "realistic",
                  progress: Callable[[int], None] | None = None) -> dict:
@@ -197,25 +221,19 @@ def record_board(out: Path, rig: RigSpec, seed: int, frames: int, spec: CharucoS
         The contents of ``truth.json``.
     """
     out = Path(out)
-    profile = ErrorProfile.named(profile) if isinstance(profile, str) else profile
-    pose_seed, noise_seed = np.random.SeedSequence([seed, BOARD_STREAM]).spawn(2)
-    scene = BoardScene(rig, spec, seed, profile, np.random.default_rng(noise_seed))
-    rng = np.random.default_rng(pose_seed)
     truth: dict[str, dict] = {}
-    document = {"rig": rig.name, "seed": seed,
-                "camera": camera_truth(scene.true_intrinsics()),
-                "errors": scene.errors.to_dict(), "board": asdict(spec), "frames": truth}
+    document: dict = {}
     writer = None
-    for index in range(frames):
-        scene.pose = board_pose(rng, spec, scene.true_intrinsics())
-        frame = scene.camera.read()
-        frame_id = f"{index:06d}"
+    for frame, T_cam_board, scene in board_views(rig, seed, frames, spec, profile):
         if writer is None:
             writer = DatasetWriter(out, frame.intrinsics, depth_scale=1000.0)
-        writer.write(replace(frame, id=frame_id))
-        truth[frame_id] = {"T_cam_board": scene.pose.tolist()}
+            document = {"rig": rig.name, "seed": seed,
+                        "camera": camera_truth(scene.true_intrinsics()),
+                        "errors": scene.errors.to_dict(), "board": asdict(spec),
+                        "frames": truth}
+        writer.write(frame)
+        truth[frame.id] = {"T_cam_board": T_cam_board.tolist()}
         writer.owner.write_json(out / "truth.json", document)
-        scene.time_s += 1.0
         if progress is not None:
             progress(1)
     return document

@@ -51,7 +51,9 @@ class ErrorProfile:
     principal_point_error_px : int
         Largest offset of the true principal point from the image centre (px), each axis.
     marker_size_error : tuple of float
-        Range of the printed marker's relative size error ``|true / nominal - 1|``.
+        Range of the printer's relative scale error ``|true / nominal - 1|``: every
+        marker of the rig, the arm's and the table's, is printed with it (one printer,
+        one sheet), so ArUco's z errs by as much.
     table_tilt_deg : tuple of float
         Range of the table's tilt against the robot's z axis (degrees).
     lens_distortion : tuple of float
@@ -125,7 +127,7 @@ class RigErrors:
     principal_offset_px : tuple of int
         True principal point = nominal - this (px).
     marker_scale : float
-        Printed marker size = nominal x this.
+        Printed marker size = nominal x this, for every marker of the rig.
     table_tilt : float
         Table tilt against the robot's z axis (rad).
     table_tilt_axis : float

@@ -358,7 +358,8 @@ class SimRig:
                                          f"target{target.id}")
                 center = self.data.xpos[body] + self.data.xmat[body].reshape(3, 3)[:, 2] * 2e-4
                 markers.append({"id": target.id, "dictionary": self.rig.marker.dictionary,
-                                "center": (R @ center + t).tolist(), "size": target.size,
+                                "center": (R @ center + t).tolist(),
+                                "size": target.size * self.errors.marker_scale,
                                 "on": "table", "visible_px": visible[f"target{target.id}"]})
         return {"plane": {"normal": normal.tolist(), "offset": offset}, "objects": objects,
                 "markers": markers}

@@ -236,7 +236,9 @@ class ModelBuilder:
                        f'<freejoint/><geom name="object{k}" {geom} density="300" '
                        f'rgba="{_fmt(color)} 1"/></body>')
         for marker in self.targets:
-            sheet = marker_sheet_size(self.rig.marker.dictionary, marker.size) / 2
+            # printed with the arm's marker, so off nominal by the same scale
+            sheet = marker_sheet_size(self.rig.marker.dictionary,
+                                      marker.size * self.errors.marker_scale) / 2
             pos = self.table_point(marker.xy) + np.array([0.0, 0.0, 0.0002])
             quat = lying_quat(self.errors, marker.yaw)
             out.append(f'<body name="target{marker.id}" pos="{_fmt(pos)}" quat="{_fmt(quat)}">'

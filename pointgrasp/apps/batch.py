@@ -1,13 +1,15 @@
 """Batch perception over captured datasets: resumable, on local processes or on Ray.
 
 Every frame becomes ``DIR/frames/ID.json`` (the frame object of
-``pointgrasp perceive --json``), written atomically and flushed to disk, so after
+``pointgrasp perceive --json``, with the frame's markers as ``pointgrasp marker --json``
+gives them when markers are measured), written atomically and flushed to disk, so after
 any interruption a frame is either done or absent and a rerun does exactly the
 rest. Frames that fail are listed in ``DIR/failures.jsonl`` and retried by the
 next run. ``DIR/summary.csv`` and ``DIR/summary.parquet`` are rebuilt from all
 the frame files at the end of each run, however it ends. ``DIR/batch.json``
-records the datasets and parameters, and a rerun with others is refused, so
-results of different settings never mix.
+records the datasets and parameters (the marker options and the calibration's
+corrections too), and a rerun with others is refused, so results of different
+settings never mix.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -34,7 +36,9 @@ from drivers.documents import DocumentError, parse_json, read_document
 from drivers.errors import DriverError
 from drivers.files import TEMPORARY_PREFIX, temporary_target, write_atomically
 from pointgrasp.errors import PointgraspError
+from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.perception.scene import PerceptionParams
+from pointgrasp.tasks.camera_correction import FrameCorrection, load_correction
 
 
 class BatchError(PointgraspError):
@@ -48,6 +52,38 @@ class FrameTask:
     dataset: str
     frame_id: str
     key: str
+
+
+@dataclass(frozen=True)
+class MarkerOptions:
+    """How ``batch --markers`` measures markers, as ``pointgrasp marker`` does: the ArUco
+    ``dictionary`` name, the black square's ``size`` (m) and the corner ``refine`` method
+    (:class:`~pointgrasp.markers.detection.MarkerDetector`'s), plain values from which
+    each worker builds its own detector."""
+
+    dictionary: str = "DICT_4X4_50"
+    size: float = 0.04
+    refine: str = "edges"
+
+    def detector(self, correction: FrameCorrection) -> MarkerDetector:
+        """The detector ``pointgrasp marker`` builds, with the fusion noise of ``correction``;
+        ParameterError for an unknown dictionary or refinement, or a bad size."""
+        return MarkerDetector(self.dictionary, self.size, refine=self.refine,
+                              noise=correction.noise())
+
+
+@dataclass(frozen=True)
+class BatchSettings:
+    """What every frame is processed with (sent to the workers, so plain values only):
+    perception ``params`` and RANSAC ``seed``, ``overlay`` (write ``DIR/overlays/ID.png``),
+    ``markers`` (None: none measured) and a calibration's ``correction``, applied to each
+    frame before perception and markers."""
+
+    params: PerceptionParams = field(default_factory=PerceptionParams)
+    seed: int = 0
+    overlay: bool = False
+    markers: MarkerOptions | None = None
+    correction: FrameCorrection = field(default_factory=FrameCorrection)
 
 
 @dataclass
@@ -98,6 +134,7 @@ def frame_path(out: Path, key: str) -> Path:
 # --- worker side -------------------------------------------------------------------
 
 _CAMERAS: dict[str, DatasetCamera] = {}
+_DETECTORS: dict[tuple, MarkerDetector] = {}
 
 
 def _init_worker() -> None:
@@ -117,9 +154,8 @@ def _init_worker() -> None:
             pass
 
 
-def process_frame(task: FrameTask, out: str, params: PerceptionParams, seed: int,
-                  overlay: bool) -> dict:
-    """Perceive one frame and write its JSON (and overlay).
+def process_frame(task: FrameTask, out: str, settings: BatchSettings) -> dict:
+    """Perceive one frame (and measure its markers) and write its JSON (and overlay).
 
     Any error is returned as the frame's failure, so one frame never stops the others.
 
@@ -130,7 +166,7 @@ def process_frame(task: FrameTask, out: str, params: PerceptionParams, seed: int
         and ``"reason"``.
     """
     try:
-        _process(task, out, params, seed, overlay)
+        _process(task, out, settings)
     except (DriverError, PointgraspError) as exc:
         return {"key": task.key, "dataset": task.dataset, "status": "failed",
                 "reason": str(exc)}
@@ -140,27 +176,44 @@ def process_frame(task: FrameTask, out: str, params: PerceptionParams, seed: int
     return {"key": task.key, "dataset": task.dataset, "status": "ok"}
 
 
-def _process(task: FrameTask, out: str, params: PerceptionParams, seed: int,
-             overlay: bool) -> None:
+def _process(task: FrameTask, out: str, settings: BatchSettings) -> None:
     from pointgrasp.perception.overlay import draw_overlay
     from pointgrasp.perception.scene import perceive
 
     camera = _CAMERAS.get(task.dataset)
     if camera is None:
         camera = _CAMERAS[task.dataset] = DatasetCamera(task.dataset)
-    frame = camera.load(task.frame_id)
-    scene = perceive(frame, params, seed=seed)
+    # One correction for both, as perceive and marker apply it.
+    frame = settings.correction.apply(camera.load(task.frame_id))
+    scene = perceive(frame, settings.params, seed=settings.seed)
     doc = scene.to_dict()
     doc["id"] = task.key
-    if overlay:
+    found = None
+    if settings.markers is not None:
+        found = _detector(settings.markers, settings.correction).measure(frame)
+        doc["markers"] = [m.to_dict() for m in found.markers.values()]
+        doc["markers_rejected"] = [{"id": i, "reason": r} for i, r in found.rejected]
+    if settings.overlay:
         import cv2
 
-        ok, png = cv2.imencode(".png", cv2.cvtColor(draw_overlay(frame, scene),
-                                                    cv2.COLOR_RGB2BGR))
+        image = draw_overlay(frame, scene)
+        if found is not None:
+            from pointgrasp.markers.overlay import draw_markers
+
+            image = draw_markers(replace(frame, color=image), found)
+        ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
         if ok:
             write_atomically(Path(out) / "overlays" / f"{task.key}.png", png.tobytes())
     # The frame file last: its presence means the frame is done.
     write_atomically(frame_path(Path(out), task.key), (json.dumps(doc) + "\n").encode())
+
+
+def _detector(markers: MarkerOptions, correction: FrameCorrection) -> MarkerDetector:
+    """The worker's detector for these options, built once (edge refinement precomputes)."""
+    key = (markers, correction.noise())
+    if key not in _DETECTORS:
+        _DETECTORS[key] = markers.detector(correction)
+    return _DETECTORS[key]
 
 
 # --- executors ----------------------------------------------------------------------
@@ -209,7 +262,7 @@ def _bounded(tasks, limit, submit, wait_some, pending):
         yield from results
 
 
-def _run_local(tasks, out, params, seed, overlay, workers):
+def _run_local(tasks, out, settings, workers):
     def wait_some(futures):
         done, rest = wait(futures, return_when=FIRST_COMPLETED)
         return [f.result() for f in done], list(rest)
@@ -218,7 +271,7 @@ def _run_local(tasks, out, params, seed, overlay, workers):
         try:
             yield from _bounded(
                 tasks, 2 * workers,
-                lambda task: pool.submit(process_frame, task, str(out), params, seed, overlay),
+                lambda task: pool.submit(process_frame, task, str(out), settings),
                 wait_some, [])
         finally:
             pool.shutdown(wait=True, cancel_futures=True)      # only running frames finish
@@ -244,7 +297,7 @@ def _check_reachable(address: str, timeout: float = 3.0) -> None:
         raise BatchError(f"no Ray cluster answers at {address} ({exc})") from None
 
 
-def _run_ray(tasks, out, params, seed, overlay, workers, address):
+def _run_ray(tasks, out, settings, workers, address):
     ray = _import_ray()
     started_here = not ray.is_initialized()
     if started_here:
@@ -260,7 +313,7 @@ def _run_ray(tasks, out, params, seed, overlay, workers, address):
     @ray.remote(num_cpus=1)
     def remote(task):
         _init_worker()
-        return process_frame(task, str(out), params, seed, overlay)
+        return process_frame(task, str(out), settings)
 
     def wait_some(refs):
         done, rest = ray.wait(refs, num_returns=1)
@@ -276,12 +329,19 @@ def _run_ray(tasks, out, params, seed, overlay, workers, address):
             ray.shutdown()
 
 
-def _write_manifest(out: Path, tasks: list[FrameTask], params: PerceptionParams, seed: int,
-                    overlay: bool) -> None:
-    """Record what the results in ``out`` were made from; refuse to mix in other runs."""
+def _write_manifest(out: Path, tasks: list[FrameTask], settings: BatchSettings) -> None:
+    """Record what the results in ``out`` were made from; refuse to mix in other runs.
+
+    ``markers`` and ``calibration`` are recorded only when used, so that a folder made
+    before they existed resumes; the calibration by what it corrects, not by its path.
+    """
     manifest = {"datasets": sorted({t.dataset for t in tasks}),
-                "params": json.loads(json.dumps(asdict(params))), "seed": seed,
-                "overlay": overlay}
+                "params": json.loads(json.dumps(asdict(settings.params))),
+                "seed": settings.seed, "overlay": settings.overlay}
+    if settings.markers is not None:
+        manifest["markers"] = asdict(settings.markers)
+    if settings.correction != FrameCorrection():
+        manifest["calibration"] = json.loads(json.dumps(asdict(settings.correction)))
     path = out / "batch.json"
     if path.is_file():
         try:
@@ -289,7 +349,8 @@ def _write_manifest(out: Path, tasks: list[FrameTask], params: PerceptionParams,
         except (OSError, DocumentError):
             earlier = None
         if earlier != manifest:
-            differing = [k for k in manifest if not earlier or earlier.get(k) != manifest[k]]
+            old = earlier if isinstance(earlier, dict) else {}
+            differing = [k for k in {**old, **manifest} if old.get(k) != manifest.get(k)]
             raise BatchError(f"{out} holds results of a run with other {', '.join(differing)}"
                              f": resume with the same arguments or use another --out")
         return
@@ -310,13 +371,18 @@ def _read_failures(path: Path) -> list[dict]:
     return failures
 
 
-def _done(path: Path) -> bool:
-    """Whether a frame file is complete; a damaged one is removed so the frame is redone."""
+FRAME_KEYS = frozenset({"id", "plane", "objects", "timing_ms"})
+MARKER_KEYS = frozenset({"markers", "markers_rejected"})
+
+
+def _done(path: Path, keys: frozenset[str] = FRAME_KEYS) -> bool:
+    """Whether a frame file is complete (holds ``keys``); a damaged one is removed so the
+    frame is redone."""
     if not path.is_file():
         return False
     try:
         doc = read_document(path, allow_nonfinite=True)
-        if isinstance(doc, dict) and {"id", "plane", "objects", "timing_ms"} <= set(doc):
+        if isinstance(doc, dict) and keys <= set(doc):
             return True
     except (OSError, DocumentError):
         pass
@@ -326,9 +392,9 @@ def _done(path: Path) -> bool:
 
 def run_batch(datasets: list[Path], out: Path, workers: int | None = None,
               executor: str = "local", address: str | None = None,
-              params: PerceptionParams | None = None, seed: int = 0,
-              overlay: bool = False, *, progress: bool | None = None) -> BatchReport:
-    """Perceive every frame of ``datasets`` not yet done in ``out``.
+              settings: BatchSettings | None = None, *, calibration: str | Path | None = None,
+              progress: bool | None = None) -> BatchReport:
+    """Perceive every frame of ``datasets`` (and measure its markers) not yet done in ``out``.
 
     Parameters
     ----------
@@ -340,8 +406,18 @@ def run_batch(datasets: list[Path], out: Path, workers: int | None = None,
     executor : {"local", "ray"}
     address : str, optional
         Address of a Ray cluster; a local Ray when absent.
+    settings : BatchSettings, optional
+        Perception parameters, seed, overlay and markers (default: perception only).
+    calibration : path, optional
+        A calibration file whose corrections (:func:`load_correction`, as ``perceive`` and
+        ``marker`` apply them) replace ``settings.correction``.
     progress : bool, optional
         Show a progress bar; by default when stderr is a terminal.
+
+    Raises
+    ------
+    BatchError, DatasetError, ParameterError, CalibrationFileError
+        Bad arguments, found before any frame is processed.
     """
     if executor not in ("local", "ray"):
         raise BatchError(f"unknown executor {executor!r}: use local or ray")
@@ -353,16 +429,22 @@ def run_batch(datasets: list[Path], out: Path, workers: int | None = None,
         _import_ray()
         if address:
             _check_reachable(address)
-    params = params or PerceptionParams()
-    params.validate()
+    settings = settings or BatchSettings()
+    settings.params.validate()
     out = Path(out).resolve()          # workers (and Ray nodes) write here, not to their cwd
     tasks = plan_tasks(datasets)
+    if calibration is not None:        # the same for every dataset: its size must be theirs
+        settings = replace(settings, correction=[
+            load_correction(str(calibration), DatasetCamera(d).intrinsics)
+            for d in datasets][0])
+    if settings.markers is not None:
+        settings.markers.detector(settings.correction)    # bad options fail here, once
     if out.exists() and not out.is_dir():
         raise BatchError(f"{out} exists and is not a folder")
     (out / "frames").mkdir(parents=True, exist_ok=True)
     with _exclusive(out):
-        return _run_batch_locked(out, tasks, workers, executor, address, params, seed=seed,
-                                 overlay=overlay, progress=progress)
+        return _run_batch_locked(out, tasks, workers, executor, address, settings,
+                                 progress=progress)
 
 
 LOCK_NAME = ".batch.lock"
@@ -394,20 +476,21 @@ def _exclusive(out: Path):
 
 
 def _run_batch_locked(out: Path, tasks: list[FrameTask], workers: int, executor: str,
-                      address: str | None, params: PerceptionParams, *, seed: int,
-                      overlay: bool, progress: bool | None) -> BatchReport:
-    _write_manifest(out, tasks, params, seed, overlay)
+                      address: str | None, settings: BatchSettings, *,
+                      progress: bool | None) -> BatchReport:
+    _write_manifest(out, tasks, settings)
     for folder in (out / "frames", out / "overlays"):    # temporary files of a killed run
         for stale in folder.rglob(f"{TEMPORARY_PREFIX}*"):
             if stale.is_file() and temporary_target(stale.name) is not None:
                 stale.unlink(missing_ok=True)
-    todo = [t for t in tasks if not _done(frame_path(out, t.key))]
+    keys = FRAME_KEYS | MARKER_KEYS if settings.markers is not None else FRAME_KEYS
+    todo = [t for t in tasks if not _done(frame_path(out, t.key), keys)]
     earlier_failures = _read_failures(out / "failures.jsonl")
     attempted: set[str] = set()
     report = BatchReport(total=len(tasks), skipped=len(tasks) - len(todo))
     start = time.perf_counter()
-    results = (_run_local(todo, out, params, seed, overlay, workers) if executor == "local"
-               else _run_ray(todo, out, params, seed, overlay, workers, address))
+    results = (_run_local(todo, out, settings, workers) if executor == "local"
+               else _run_ray(todo, out, settings, workers, address))
     try:
         with tqdm(total=len(todo), desc="batch", unit="frame", file=sys.stderr,
                   disable=None if progress is None else not progress) as bar:
@@ -438,6 +521,7 @@ def _run_batch_locked(out: Path, tasks: list[FrameTask], workers: int, executor:
 
 SUMMARY_COLUMNS = ["id", "objects", "feasible_grasps", "plane_nx", "plane_ny", "plane_nz",
                    "plane_offset", "plane_inlier_ratio"]
+INTEGER_COLUMNS = ("objects", "feasible_grasps", "markers")
 
 
 def summary_row(doc: dict) -> dict:
@@ -448,6 +532,8 @@ def summary_row(doc: dict) -> dict:
            "plane_nx": plane["normal"][0], "plane_ny": plane["normal"][1],
            "plane_nz": plane["normal"][2], "plane_offset": plane["offset"],
            "plane_inlier_ratio": plane["inlier_ratio"]}
+    if "markers" in doc:               # batch --markers: the markers measured
+        row["markers"] = len(doc["markers"])
     row.update({f"timing_ms_{k}": v for k, v in doc["timing_ms"].items()})
     return row
 
@@ -471,7 +557,7 @@ def write_summaries(out: Path, keys: list[str]) -> list[dict]:
     import pyarrow.parquet as pq
 
     table = pa.Table.from_pylist(rows, schema=pa.schema(
-        [(c, pa.string() if c == "id" else pa.int64() if c in ("objects", "feasible_grasps")
+        [(c, pa.string() if c == "id" else pa.int64() if c in INTEGER_COLUMNS
           else pa.float64()) for c in columns]))
     buffer = pa.BufferOutputStream()
     pq.write_table(table, buffer)
@@ -486,18 +572,18 @@ def measure_throughput(datasets: list[Path], workers: int, passes: int, out: Pat
     The pool is warmed up first (a few frames per worker, so that every worker has
     started and imported), so start-up is not counted: this is the steady-state rate.
     """
-    params = params or PerceptionParams()
+    settings = BatchSettings(params or PerceptionParams())
     base = plan_tasks(datasets)
     tasks = [FrameTask(t.dataset, t.frame_id, f"{index}/{t.key}")
              for index in range(passes) for t in base]
     with _worker_pool(workers) as pool:
         warm = [pool.submit(process_frame, FrameTask(t.dataset, t.frame_id, f"warm{i}"),
-                            str(out), params, 0, False)
+                            str(out), settings)
                 for i, t in enumerate(base[:1] * (4 * workers))]
         wait(warm)
         start = time.perf_counter()
         results = [future.result() for future in
-                   [pool.submit(process_frame, t, str(out), params, 0, False) for t in tasks]]
+                   [pool.submit(process_frame, t, str(out), settings) for t in tasks]]
         rate = len(tasks) / (time.perf_counter() - start)
     failed = [r for r in results if r["status"] != "ok"]
     if failed:

@@ -13,9 +13,10 @@ from pointgrasp.errors import UsageError
 NAME = "calibrate"
 HELP = "hand-eye calibration of a SCARA rig (the shoulder axis)"
 DESCRIPTION = """Move the arm, measure the marker and the supporting plane, fit the
-shoulder axis in the camera frame and write a calibration file. An existing file is kept
-while the supporting plane has not moved in the camera's view; when it has (the camera was
-moved), it recalibrates."""
+shoulder axis in the camera frame and write a calibration file, with the depth sensor's
+bend and scale and the colour lens (--lens FILE from calibrate-camera; the simulated rig
+measures its own from board views). An existing file is kept while the supporting plane
+has not moved in the camera's view; when it has (the camera was moved), it recalibrates."""
 DRIVES_ROBOT = True
 
 
@@ -29,6 +30,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "three_point (default least_squares)")
     parser.add_argument("--out", default="out/calibration.json", metavar="FILE")
     parser.add_argument("--force", action="store_true", help="recalibrate even if valid")
+    parser.add_argument("--lens", metavar="FILE",
+                        help="the camera.json calibrate-camera wrote: calibrate with that lens "
+                             "and keep it in the file (the simulated rig measures its own "
+                             "from board views)")
     options.add_seed(parser, "simulated rig seed")
     options.add_profile(parser)
     options.add_json(parser)
@@ -39,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     from calibration.store import write_calibration
     from pointgrasp.markers.detection import MarkerDetector
     from pointgrasp.tasks.calibrate import calibrate_rig
+    from pointgrasp.tasks.lens import read_lens
     from pointgrasp.tasks.rigs import open_rig
     from pointgrasp.tasks.run import json_ready
 
@@ -56,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
         if reason is None:
             return options.EXIT_OK
         detector = MarkerDetector(spec.marker.dictionary, spec.marker.size)
-        record, summary = calibrate_rig(rig, detector, args.method, args.seed)
+        lens = None if args.lens is None else read_lens(args.lens)
+        record, summary = calibrate_rig(rig, detector, args.method, args.seed, lens)
         write_calibration(out, record)
     summary = {"calibration": str(out), "status": "calibrated", "reason": reason, **summary}
     if args.json:
@@ -66,6 +73,9 @@ def run(args: argparse.Namespace) -> int:
                           if k.startswith("simulated_"))
         depth = (f"; depth scale {summary['depth_scale']:.4f} +- "
                  f"{summary['depth_scale_std']:.4f}" if "depth_scale_std" in summary else "")
+        lens = summary.get("lens")
+        depth += (f"; lens fx {lens['fx']:.1f} fy {lens['fy']:.1f} cx {lens['cx']:.1f} "
+                  f"cy {lens['cy']:.1f} px" if lens else "")
         print(f"{out}: {summary['method']} calibration ({reason}){depth}"
               + (f"; on the simulated rig it is {truth}" if truth else ""))
     return options.EXIT_OK

@@ -17,15 +17,8 @@ metres."""
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``marker``; :func:`run` runs it."""
     parser.add_argument("dataset", help="dataset folder")
-    parser.add_argument("--dictionary", default="DICT_4X4_50",
-                        help="OpenCV ArUco dictionary (default DICT_4X4_50)")
-    parser.add_argument("--size", type=options.positive_float, default=0.04,
-                        help="side of the black square in metres (default 0.04)")
+    options.add_marker_options(parser)
     parser.add_argument("--id", type=int, default=None, help="only this marker id")
-    parser.add_argument("--refine", choices=("edges", "subpix", "none", "contour", "apriltag"),
-                        default="edges",
-                        help="corner refinement (default edges: fits the black square's "
-                             "edges with their own blur and levels; the others are OpenCV's)")
     parser.add_argument("--overlay", metavar="DIR", help="write an overlay PNG per frame")
     parser.add_argument("--calibration", metavar="FILE",
                         help="a calibration file (pointgrasp calibrate or calibrate-camera): "

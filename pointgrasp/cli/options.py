@@ -111,6 +111,25 @@ def add_rig_options(parser: argparse.ArgumentParser, rig_help: str) -> None:
                              "bundle)")
 
 
+MARKER_DEFAULTS = {"dictionary": "DICT_4X4_50", "size": 0.04, "refine": "edges"}
+REFINE_CHOICES = ("edges", "subpix", "none", "contour", "apriltag")
+
+
+def add_marker_options(parser, with_defaults: bool = True) -> None:
+    """``--dictionary``, ``--size`` and ``--refine`` of the marker detector (``parser`` or an
+    argument group), with :data:`MARKER_DEFAULTS`, or None when ``with_defaults`` is false
+    (so that a command can tell whether one was given)."""
+    default = MARKER_DEFAULTS if with_defaults else dict.fromkeys(MARKER_DEFAULTS)
+    parser.add_argument("--dictionary", default=default["dictionary"],
+                        help=f"OpenCV ArUco dictionary (default {MARKER_DEFAULTS['dictionary']})")
+    parser.add_argument("--size", type=positive_float, default=default["size"],
+                        help=f"side of the black square in metres (default "
+                             f"{MARKER_DEFAULTS['size']})")
+    parser.add_argument("--refine", choices=REFINE_CHOICES, default=default["refine"],
+                        help="corner refinement (default edges: fits the black square's "
+                             "edges with their own blur and levels; the others are OpenCV's)")
+
+
 def add_perception_options(parser: argparse.ArgumentParser) -> None:
     """The options :func:`perception_params` reads, and the RANSAC ``--seed``."""
     parser.add_argument("--seed", type=seed, default=0, help="RANSAC seed (default 0)")

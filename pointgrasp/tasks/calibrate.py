@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from calibration.scara import AxisCalibration, CalibrationError, fit_axis, two_step
-from calibration.sensor import DepthBend, SensorCalibrationError, fit_depth_bend, radius2_image
+from calibration.sensor import DepthBend, SensorCalibrationError, fit_depth_bend
 from calibration.store import CalibrationFileError, CalibrationRecord, read_calibration
 from drivers.frames import Camera
 from drivers.rigs.kinematics import tool_tip
@@ -30,10 +30,13 @@ from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.perception.cloud import organized_cloud
 from pointgrasp.perception.plane import Plane, segment_supporting_plane
 from pointgrasp.tasks.camera_correction import (
+    CorrectedCamera,
+    FrameCorrection,
+    correction_from_record,
     depth_point,
     measure_depth_scale,
-    record_depth_correction,
 )
+from pointgrasp.tasks.lens import lens_intrinsics, measure_sim_lens
 
 STALE_ANGLE_DEG = 1.0
 SEARCH_STEPS, SEARCH_STEP_DEG = 4, 8.0      # shoulder sweep that looks for the marker
@@ -78,30 +81,10 @@ class ScaraCapture:
                 "rotation_deg": math.degrees(self.rotation), **extra}
 
 
-class BendCorrectedCamera:
-    """A camera whose depth is divided by its measured radial bend ``1 + k r^2``
-    (:func:`calibration.sensor.fit_depth_bend`) and its depth scale ``s``
-    (:func:`calibration.sensor.fit_depth_scale`); everything else passes through."""
-
-    def __init__(self, camera: Camera, bend: float, depth_scale: float = 1.0):
-        self.camera, self.bend, self.depth_scale = camera, float(bend), float(depth_scale)
-        k = camera.intrinsics
-        self._gain = (self.depth_scale * (1.0 + self.bend * radius2_image(
-            (k.height, k.width), k.cx, k.cy))).astype(np.float32)
-
-    @property
-    def intrinsics(self):
-        return self.camera.intrinsics
-
-    def correct(self, frame):
-        """``frame`` (of this camera's size) with the bend and scale taken out of its depth."""
-        return replace(frame, depth=(frame.depth / self._gain).astype(frame.depth.dtype))
-
-    def read(self):
-        return self.correct(self.camera.read())
-
-    def close(self) -> None:
-        self.camera.close()
+def bend_corrected(camera: Camera, bend: float) -> CorrectedCamera:
+    """``camera`` with its measured radial depth bend ``1 + k r^2`` taken out of the depth
+    (:func:`calibration.sensor.fit_depth_bend`); everything else passes through."""
+    return CorrectedCamera(camera, FrameCorrection(bend=float(bend)))
 
 
 def measure_depth_bend(camera: Camera) -> DepthBend:
@@ -120,11 +103,12 @@ def measure_depth_bend(camera: Camera) -> DepthBend:
 
 
 def corrected_camera(camera: Camera, record: CalibrationRecord) -> Camera:
-    """``camera`` with the depth bend and scale a calibration file holds taken out (if any)."""
-    bend, scale, _ = record_depth_correction(record)
-    if bend != 0 or scale != 1.0:
-        return BendCorrectedCamera(camera, bend, scale)
-    return camera
+    """``camera`` with what a calibration file holds applied: the depth bend and scale taken
+    out, the measured lens on the frames (each where it holds one)."""
+    correction = correction_from_record(record, camera.intrinsics)
+    if correction == FrameCorrection():
+        return camera
+    return CorrectedCamera(camera, correction)
 
 
 def supporting_plane(camera: Camera) -> Plane:
@@ -386,13 +370,16 @@ def axis_from_record(record: CalibrationRecord) -> AxisCalibration:
                            float(record.result.get("axis_sigma_deg", float("nan"))))
 
 
-def calibrate_rig(rig, detector: MarkerDetector, method: str = "least_squares", seed: int = 0
-                  ) -> tuple[CalibrationRecord, dict]:
+def calibrate_rig(rig, detector: MarkerDetector, method: str = "least_squares", seed: int = 0,
+                  lens: dict | None = None) -> tuple[CalibrationRecord, dict]:
     """Calibrate an open rig (``pointgrasp.tasks.rigs.OpenRig``) by ``method``.
 
     SCARA: ``least_squares`` or ``two_step`` (paper 002); Dobot: ``least_squares`` or
-    ``three_point`` (paper 001). Returns the record to store and a summary (with the
-    error against the simulator's truth when the rig is simulated).
+    ``three_point`` (paper 001). ``lens`` (:func:`pointgrasp.tasks.lens.read_lens`) is the
+    measured colour lens, used for the whole calibration and stored with it; a simulated
+    rig measures its own from board views (:func:`pointgrasp.tasks.lens.measure_sim_lens`).
+    Returns the record to store and a summary (with the error against the simulator's
+    truth when the rig is simulated).
     """
     methods = ("least_squares", "two_step") if rig.spec.kind == "scara" else (
         "least_squares", "three_point")
@@ -404,7 +391,25 @@ def calibrate_rig(rig, detector: MarkerDetector, method: str = "least_squares", 
     # printed size) are common to all: weigh ArUco and depth by their noise alone.
     detector = copy.copy(detector)
     detector.noise = replace(detector.noise, depth_scale_std=0.0, size_std=0.0)
-    return calibrate(rig, detector, method, seed)
+    if lens is None and rig.sim is not None:
+        lens = measure_sim_lens(rig.sim)
+    if lens is None:
+        return calibrate(rig, detector, method, seed)
+    nominal = camera_info(rig)
+    try:
+        k = lens_intrinsics(lens, nominal["width"], nominal["height"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ParameterError(f"the lens does not fit this camera: {exc}") from None
+    measured = replace(rig, camera=CorrectedCamera(rig.camera, FrameCorrection(intrinsics=k)))
+    record, summary = calibrate(measured, detector, method, seed)
+    record = replace(record, camera=nominal, result={**record.result, "lens": lens})
+    summary["lens"] = {key: lens[key] for key in ("fx", "fy", "cx", "cy", "distortion")}
+    if rig.sim is not None:
+        true = rig.sim.true_intrinsics()
+        summary["simulated_focal_error"] = k.fx / true.fx - 1
+        summary["simulated_principal_point_error_px"] = math.hypot(k.cx - true.cx,
+                                                                   k.cy - true.cy)
+    return record, summary
 
 
 def _unscaled(capture: ScaraCapture, scale: float) -> ScaraCapture:
@@ -419,7 +424,7 @@ def _unscaled(capture: ScaraCapture, scale: float) -> ScaraCapture:
 def _calibrate_scara(rig, detector, method, seed):
     spec = rig.spec
     bend = measure_depth_bend(rig.camera)
-    camera = BendCorrectedCamera(rig.camera, bend.k)
+    camera = bend_corrected(rig.camera, bend.k)
     capture = capture_scara(rig.robot, camera, detector, spec.marker.id,
                             track_steps=DEPTH_TRACK_STEPS)
     scale = measure_depth_scale(capture.track_depth, capture.track_commanded)

@@ -12,8 +12,11 @@ and the fusion's noise with the measured depth-scale uncertainty in place of the
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, replace
+from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -27,6 +30,7 @@ from calibration.store import CalibrationFileError, CalibrationRecord, read_cali
 from drivers.frames import Intrinsics, RGBDFrame
 from pointgrasp.errors import PerceptionError
 from pointgrasp.markers.detection import MarkerMeasurement, MarkerNoise, center_px
+from pointgrasp.tasks.lens import lens_intrinsics, read_lens
 
 
 # --- measuring the depth scale (pointgrasp calibrate) -------------------------------------
@@ -87,12 +91,13 @@ class FrameCorrection:
     intrinsics: Intrinsics | None = None
 
     def apply(self, frame: RGBDFrame) -> RGBDFrame:
-        """``frame`` with its depth divided by ``s (1 + k r^2)`` (``r`` about the frame's own
-        principal point, as ``calibrate`` measured the bend) and the file's intrinsics."""
+        """``frame`` with its depth divided by ``s (1 + k r^2)`` (``r`` about the principal
+        point ``calibrate`` measured the bend about: the file's lens when it holds one, else
+        the frame's own) and the file's intrinsics."""
         if self.bend != 0 or self.depth_scale != 1.0:
-            k = frame.intrinsics
-            gain = self.depth_scale * (1.0 + self.bend * radius2_image((k.height, k.width),
-                                                                       k.cx, k.cy))
+            k = self.intrinsics or frame.intrinsics   # the principal point it was measured about
+            gain = self.depth_scale * (1.0 + self.bend * _radius2(k.height, k.width, k.cx,
+                                                                  k.cy))
             frame = replace(frame, depth=(frame.depth / gain).astype(frame.depth.dtype))
         if self.intrinsics is not None:
             frame = replace(frame, intrinsics=self.intrinsics)
@@ -125,21 +130,63 @@ def correction_from_record(record: CalibrationRecord, intrinsics: Intrinsics,
         raise CalibrationFileError(f"{source}: calibrated for {camera.get('width')}x"
                                    f"{camera.get('height')} images, these are "
                                    f"{intrinsics.width}x{intrinsics.height}")
+    # calibrate keeps the lens it measured under result.lens (camera stays the nominal
+    # one, which says which camera the file is for); a lens-only file has it in camera
+    entry = record.result.get("lens")
+    if not isinstance(entry, dict) and isinstance(camera.get("distortion"), list):
+        entry = camera
     lens = None
-    if isinstance(camera.get("distortion"), list):
+    if isinstance(entry, dict):
         try:
-            lens = Intrinsics(float(camera["fx"]), float(camera["fy"]), float(camera["cx"]),
-                              float(camera["cy"]), intrinsics.width, intrinsics.height,
-                              tuple(float(v) for v in camera["distortion"]))
+            lens = lens_intrinsics(entry, intrinsics.width, intrinsics.height)
         except (KeyError, TypeError, ValueError) as exc:
-            raise CalibrationFileError(f"{source}: malformed camera intrinsics ({exc})"
-                                       ) from None
+            raise CalibrationFileError(f"{source}: malformed lens ({exc})") from None
     return FrameCorrection(bend, scale, std, lens)
+
+
+@lru_cache(maxsize=8)
+def _radius2(height: int, width: int, cx: float, cy: float) -> np.ndarray:
+    """:func:`calibration.sensor.radius2_image`, once per camera (a frame's worth of work)."""
+    return radius2_image((height, width), cx, cy)
+
+
+class CorrectedCamera:
+    """A camera whose frames come out through a :class:`FrameCorrection`."""
+
+    def __init__(self, camera, correction: FrameCorrection):
+        self.camera, self.correction = camera, correction
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self.correction.intrinsics or self.camera.intrinsics
+
+    def read(self) -> RGBDFrame:
+        return self.correction.apply(self.camera.read())
+
+    def close(self) -> None:
+        self.camera.close()
 
 
 def load_correction(path: str | None, intrinsics: Intrinsics) -> FrameCorrection:
     """The corrections the calibration file at ``path`` holds for frames with ``intrinsics``
-    (none when ``path`` is None)."""
+    (none when ``path`` is None): a ``pointgrasp calibrate`` file, or the camera.json that
+    ``calibrate-camera`` wrote (its lens alone)."""
     if path is None:
         return FrameCorrection()
+    if _is_camera_json(path):
+        lens = read_lens(path, "--calibration")
+        try:
+            return FrameCorrection(intrinsics=lens_intrinsics(lens, intrinsics.width,
+                                                              intrinsics.height))
+        except ValueError as exc:
+            raise CalibrationFileError(f"{path}: {exc}") from None
     return correction_from_record(read_calibration(path), intrinsics, str(path))
+
+
+def _is_camera_json(path: str) -> bool:
+    """Whether ``path`` holds a camera.json (intrinsics, no rig) rather than a calibration."""
+    try:
+        document = json.loads(Path(path).read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False              # read_calibration says what is wrong with it
+    return isinstance(document, dict) and "fx" in document and "rig" not in document

@@ -212,7 +212,7 @@ def test_markers_are_detected_at_their_true_corners(name, profile):
     marker = sim.rig.marker
     expected = {marker.id: true_corners_px(sim, "end_marker",
                                            marker.size * sim.errors.marker_scale),
-                7: true_corners_px(sim, "target7", 0.05)}
+                7: true_corners_px(sim, "target7", 0.05 * sim.errors.marker_scale)}
     for marker_id, corners in expected.items():
         assert marker_id in found, f"marker {marker_id} not detected"
         assert np.abs(found[marker_id] - corners).max() <= 1.5

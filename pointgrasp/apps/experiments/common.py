@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.sim import SimRig
-from pointgrasp.tasks.calibrate import BendCorrectedCamera, measure_depth_bend
+from pointgrasp.tasks.calibrate import bend_corrected, measure_depth_bend
+from pointgrasp.tasks.camera_correction import CorrectedCamera
 
 MARKER_HEIGHT_ABOVE_TARGET = 0.2     # m, as in paper 002's servoing experiments
 
@@ -28,9 +29,9 @@ def reaim_camera(sim: SimRig, rng: np.random.Generator, degrees: float) -> None:
                         camera.tilt + math.radians(rng.uniform(-degrees, degrees)))
 
 
-def bend_corrected_camera(sim: SimRig) -> BendCorrectedCamera:
+def bend_corrected_camera(sim: SimRig) -> CorrectedCamera:
     """The rig's camera with the depth bend measured in a fresh frame taken out."""
-    return BendCorrectedCamera(sim.camera, measure_depth_bend(sim.camera).k)
+    return bend_corrected(sim.camera, measure_depth_bend(sim.camera).k)
 
 
 def random_spot(rig, rng: np.random.Generator, inner: float, outer: float = 0.0

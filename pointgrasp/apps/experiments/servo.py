@@ -25,12 +25,12 @@ from pointgrasp.control.servo import ServoError, ServoParams
 from pointgrasp.errors import PerceptionError
 from pointgrasp.markers.detection import MarkerDetector
 from pointgrasp.tasks.calibrate import (
-    BendCorrectedCamera,
     calibrate_least_squares,
     capture_scara,
     measure_marker,
     rezero_height,
 )
+from pointgrasp.tasks.camera_correction import CorrectedCamera
 from pointgrasp.tasks.run import fold_away
 
 PAPER_002_TABLE_1 = {"mean_error_mm": 3.65, "fraction_under_5mm": 0.8767}
@@ -41,7 +41,7 @@ class _Calibrated(NamedTuple):
     shoulder axis (camera frame), the compensator with the backlash taken up and the
     target marker's id."""
 
-    camera: BendCorrectedCamera
+    camera: CorrectedCamera
     detector: MarkerDetector
     calibration: AxisCalibration
     compensator: BacklashCompensator
