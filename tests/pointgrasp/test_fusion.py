@@ -8,6 +8,7 @@ import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -87,7 +88,8 @@ def test_the_depth_scale_round_trips_through_the_calibration_file(tmp_path):
     old = replace(back, result={"depth_scale": 1.05})
     assert correction_from_record(old, k).depth_scale == 1.0
     assert correction_from_record(old, k).noise().depth_scale_std == 0.02    # the prior
-    assert corrected_camera(object(), old).__class__ is object
+    camera = SimpleNamespace(intrinsics=k)
+    assert corrected_camera(camera, old) is camera                  # nothing to correct
 
 
 def test_the_correction_divides_depth_and_takes_the_files_lens(dataset):
@@ -129,8 +131,14 @@ def test_marker_and_perceive_apply_the_calibration(dataset):
     fixed = json.loads(result.stdout)["frames"][0]["plane"]
     true_offset = truth["frames"]["000000"]["plane"]["offset"]
     assert abs(fixed["offset"] - true_offset) < abs(plain["offset"] - true_offset)
+    # A camera.json is taken for calibrate-camera's lens: a dataset's has none to give.
     other = run("marker", str(path), "--calibration", str(path / "camera.json"))
-    assert other.returncode == 2 and "not a pointgrasp calibration" in other.stderr
+    assert other.returncode == 2 and "no distortion in it" in other.stderr
+    assert len(other.stderr.strip().splitlines()) == 1
+    garbage = path / "garbage.json"
+    garbage.write_text("[1, 2")
+    bad = run("marker", str(path), "--calibration", str(garbage))
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
 
 
 def test_the_fusion_experiment_beats_aruco_alone():
