@@ -141,7 +141,10 @@ class EdgeRefiner:
         with np.errstate(all="ignore"):
             for _ in range(2):
                 params, residual_rms, sides = self._fit_sides(image, current)
-                current = _intersect_sides(sides, params)
+                fitted = _intersect_sides(sides, params)
+                # a marker whose first pass diverged starts its second one afresh
+                current = np.where(np.isfinite(fitted), fitted, start)
+            current = fitted
         results = [self._verdict(start[m], current[m], params[4 * m:4 * m + 4],
                                  residual_rms[4 * m:4 * m + 4]) for m in range(len(start))]
         for result in results:
@@ -222,8 +225,10 @@ class _Sides:
         side_px = np.repeat(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=1),
                                                    axis=2), axis=1), 4)
         self.cell_px = (side_px / cells)[:, None]
-        spans = ((1 - 2 * end_fraction) * self.length.max(),
-                 (inside + outside) * self.cell_px.max())
+        finite = np.isfinite(self.length)             # a diverged marker's are not
+        longest = float(self.length[finite].max()) if finite.any() else 0.0
+        cell = float(self.cell_px[finite].max()) if finite.any() else 0.0
+        spans = ((1 - 2 * end_fraction) * longest, (inside + outside) * cell)
         positions, offsets = (int(np.clip(np.ceil(span / step), low, high)) for span, step,
                               low, high in zip(spans, SAMPLE_STEP_PX, MIN_SAMPLES, MAX_SAMPLES,
                                                strict=True))

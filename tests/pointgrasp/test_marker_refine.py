@@ -95,6 +95,15 @@ def test_implausible_fits_keep_the_detector_corners():
     assert refiner.stats == {"refined": 0, "kept": 2}
 
 
+def test_a_marker_that_diverges_does_not_spoil_the_others():
+    image = render(CORNERS, gamma=1.0)
+    marker_id, start = plain_corners(image)
+    nowhere = np.full((4, 2), np.nan)
+    results = EdgeRefiner(DICTIONARY).refine_all(image, [marker_id, 3], [start, nowhere])
+    assert results[0].accepted and np.abs(results[0].corners - CORNERS).max() < 0.1
+    assert not results[1].accepted and results[1].reason == "fit diverged"
+
+
 def test_markers_near_the_image_border_are_fitted_on_what_is_inside():
     image = render(CORNERS - [52.0, 0.0], gamma=1.0)         # the quiet zone cut on the left
     marker_id, start = plain_corners(image)
