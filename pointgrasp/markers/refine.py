@@ -54,6 +54,7 @@ MAX_RMS = 0.2                   # of the contrast: beyond it the edge is not a b
 SAMPLE_STEP_PX = (1.0, 0.5)     # along and across each side, at most...
 MAX_SAMPLES = (20, 14)          # ...until these many: a large marker needs no more
 MIN_SAMPLES = (6, 6)
+CONVERGED_PX = 0.005           # an edge's offset and tilt steps below this: converged
 
 
 @dataclass(frozen=True)
@@ -103,13 +104,14 @@ class EdgeRefiner:
 
     def __init__(self, dictionary: cv2.aruco.Dictionary, inside_cells: float = 0.9,
                  outside_cells: float = 1.0, end_fraction: float = 0.15,
-                 max_shift_px: float = 3.0, iterations: int = 5):
+                 max_shift_px: float = 3.0, iterations: int = 8, passes: int = 2):
         self.dictionary = dictionary
         self.cells = dictionary.markerSize + 2
         self.inside, self.outside = float(inside_cells), float(outside_cells)
         self.end_fraction = float(end_fraction)
         self.max_shift_px = float(max_shift_px)
         self.iterations = int(iterations)
+        self.passes = int(passes)
         self.stats = {"refined": 0, "kept": 0}
 
     def refine(self, grey: np.ndarray, marker_id: int, corners: np.ndarray) -> Refinement:
@@ -133,14 +135,12 @@ class EdgeRefiner:
         """
         if not marker_ids:
             return []
-        # grey and where it is clipped, sampled together: a sample that mixes a clipped
-        # pixel in is only a lower bound of what the camera saw there
-        image = np.dstack([grey.astype(np.float32), (grey > SATURATED).astype(np.float32)])
         start = np.array([np.asarray(c, np.float64).reshape(4, 2) for c in corners])
         current = start
         with np.errstate(all="ignore"):
-            for _ in range(2):
-                params, residual_rms, sides = self._fit_sides(image, current)
+            params = None
+            for _ in range(self.passes):
+                params, residual_rms, sides = self._fit_sides(grey, current, params)
                 fitted = _intersect_sides(sides, params)
                 # a marker whose first pass diverged starts its second one afresh
                 current = np.where(np.isfinite(fitted), fitted, start)
@@ -152,19 +152,22 @@ class EdgeRefiner:
         return results
 
     # --- the model ------------------------------------------------------------------------
-    def _fit_sides(self, image: np.ndarray, corners: np.ndarray):
-        """Fit every side's edge. Returns parameters (S, 5) ``b, w, sigma, offset, tilt``,
-        relative RMS residuals (S,) and the sides' sampling geometry."""
+    def _fit_sides(self, grey: np.ndarray, corners: np.ndarray, previous=None):
+        """Fit every side's edge, starting from the levels and blur of ``previous`` (S, 5)
+        when given. Returns parameters (S, 5) ``b, w, sigma, offset, tilt``, relative RMS
+        residuals (S,) and the sides' sampling geometry."""
         sides = _Sides(corners, self.cells, self.inside, self.outside, self.end_fraction)
         count = len(sides.length)
-        points = sides.points.reshape(-1, 1, 2).astype(np.float32)
-        sampled = cv2.remap(image, points, None, cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=(-1.0, -1.0))
+        points = sides.points.reshape(-1, 1, 2)
+        sampled = _sample(grey, points)
         values = sampled[..., 0].reshape(count, -1)
         clipped = sampled[..., 1].reshape(count, -1) > 1e-3
         valid = values >= 0                                    # inside the image
         problem = _EdgeProblem(values, valid, clipped, sides.x.reshape(count, -1),
                                sides.s.reshape(count, -1))
+        if previous is not None:
+            warm = np.all(np.isfinite(previous), axis=1)
+            problem.start[warm, :3] = previous[warm, :3]      # the edge itself resampled
         params = problem.solve(self.iterations)
         return params, problem.relative_rms(params), sides
 
@@ -256,68 +259,64 @@ class _EdgeProblem:
         inner = x < 0.5 * x.min(axis=1, keepdims=True)         # the band's deeper halves
         outer = x > 0.5 * x.max(axis=1, keepdims=True)
         self.start = np.zeros((len(values), 5))
-        self.start[:, 0] = _masked_percentile(values, valid & inner, 10)
-        self.start[:, 1] = _masked_percentile(values, valid & outer, 90)
+        self.start[:, 0] = _masked_mean(values, valid & inner)
+        self.start[:, 1] = _masked_mean(values, valid & outer)
         self.start[:, 2] = 1.0
         # where the white is clipped it lies above 255: start a third of the way beyond
         high = np.any(self.saturated, axis=1)
         self.start[high, 1] += 0.3 * (self.start[high, 1] - self.start[high, 0])
         self.robust = np.maximum(0.15 * (self.start[:, 1] - self.start[:, 0]), 2.0)[:, None]
 
-    def model(self, params):
-        """Model values (S, N) and their Jacobian (S, N, 5)."""
-        black, white, sigma, offset, tilt = (params[:, k:k + 1].astype(np.float32)
-                                             for k in range(5))
+    def residuals(self, params):
+        """Weighted residuals (S, N) and Jacobian (S, 5, N) at ``params`` (S, 5); samples of
+        clipped pixels censored: the model only has to reach them."""
+        black, white, sigma, offset, tilt = params.astype(np.float32).T[:, :, None]
         u = (self.x - offset - tilt * self.s) / sigma
         step, slope = _normal_cdf_pdf(u)
         contrast = white - black
-        jacobian = np.empty((*u.shape, 5), np.float32)
-        jacobian[..., 0] = 1 - step
-        jacobian[..., 1] = step
-        jacobian[..., 2] = -contrast * slope * u / sigma
-        jacobian[..., 3] = -contrast * slope / sigma
-        jacobian[..., 4] = jacobian[..., 3] * self.s
-        return black + contrast * step, jacobian
-
-    def residuals(self, params):
-        """Weighted residuals (S, N) and Jacobian; samples of clipped pixels censored: the
-        model only has to reach them."""
-        model, jacobian = self.model(params)
-        residual = model - self.values
-        censored = self.saturated & (model >= self.values)     # a bound that holds
-        residual = np.where(censored, 0.0, residual)
-        weight = self.weight * _huber(residual, self.robust) * ~censored
-        return residual * weight, jacobian * weight[..., None]
+        residual = black + contrast * step - self.values
+        censored = self.saturated & (residual >= 0)            # a bound that holds
+        weight = self.weight * _huber(residual, self.robust)
+        weight[censored] = 0.0
+        d_offset = (-contrast / sigma) * slope * weight
+        jacobian = np.stack([(1 - step) * weight, step * weight, d_offset * u,
+                             d_offset, d_offset * self.s], axis=1)
+        return residual * weight, jacobian
 
     def solve(self, iterations: int) -> np.ndarray:
+        """Parameters (S, 5) after at most ``iterations`` steps; it stops sooner once no
+        side's edge would move by :data:`CONVERGED_PX` or more."""
         params = self.start.copy()
         residual, jacobian = self.residuals(params)
-        cost = np.sum(residual.astype(np.float64) ** 2, axis=1)
+        cost = np.einsum("sn,sn->s", residual, residual, dtype=np.float64)
         damping = np.full(len(params), 1e-3)
+        ridge = 1e-6 * np.eye(5)
         for _ in range(iterations):
-            transposed = jacobian.transpose(0, 2, 1)
-            normal = (transposed @ jacobian).astype(np.float64)
-            gradient = (transposed @ residual[..., None])[..., 0].astype(np.float64)
+            normal = (jacobian @ jacobian.transpose(0, 2, 1)).astype(np.float64)
+            gradient = (jacobian @ residual[..., None]).astype(np.float64)
             diagonal = np.diagonal(normal, axis1=1, axis2=2) + 1e-9
-            system = normal + np.eye(5)[None] * (damping[:, None] * diagonal + 1e-6)[:, None, :]
-            step = -np.linalg.solve(system, gradient[..., None])[..., 0]
+            system = normal + ridge + np.eye(5) * (damping[:, None] * diagonal)[:, None, :]
+            step = -np.linalg.solve(system, gradient)[..., 0]
             trial = params + step
             trial[:, 2] = np.clip(np.abs(trial[:, 2]), *SIGMA_RANGE_PX)
             trial_residual, trial_jacobian = self.residuals(trial)
-            trial_cost = np.sum(trial_residual.astype(np.float64) ** 2, axis=1)
+            trial_cost = np.einsum("sn,sn->s", trial_residual, trial_residual,
+                                   dtype=np.float64)
             better = trial_cost < cost
             params[better] = trial[better]
             residual[better], jacobian[better] = trial_residual[better], trial_jacobian[better]
             cost[better] = trial_cost[better]
             damping = np.where(better, np.maximum(damping / 3, 1e-7), damping * 8)
+            if np.max(np.abs(step[:, 3:5])) < CONVERGED_PX:
+                break
+        self.final_cost = cost
         return params
 
     def relative_rms(self, params) -> np.ndarray:
-        """RMS residual of each side relative to its contrast, shape (S,)."""
-        residual, _ = self.residuals(params)
+        """RMS residual of each side relative to its contrast at the solution, shape (S,)."""
         used = np.maximum(np.sum(self.weight > 0, axis=1), 1)
         contrast = np.maximum(params[:, 1] - params[:, 0], 1e-9)
-        return np.sqrt(np.sum(residual ** 2, axis=1) / used) / contrast
+        return np.sqrt(self.final_cost / used) / contrast
 
 
 def _intersect_sides(sides: _Sides, params: np.ndarray) -> np.ndarray:
@@ -336,14 +335,27 @@ def _intersect_sides(sides: _Sides, params: np.ndarray) -> np.ndarray:
     return a1 + t[..., None] * d1
 
 
-def _masked_percentile(values: np.ndarray, mask: np.ndarray, q: float) -> np.ndarray:
-    """Per-row percentile (nearest rank) of the masked values, NaN where a row has none;
-    shape (S,)."""
-    ordered = np.sort(np.where(mask, values, np.inf), axis=1)
-    count = mask.sum(axis=1)
-    rank = np.clip(np.round(q / 100 * (count - 1)).astype(int), 0, values.shape[1] - 1)
-    chosen = np.take_along_axis(ordered, rank[:, None], axis=1)[:, 0]
-    return np.where(count > 0, chosen, np.nan)
+def _sample(grey: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Bilinear samples (N, 1, 2) of grey and of where it is clipped at ``points`` (N, 1, 2)
+    px, -1 outside the image: a sample that mixes a clipped pixel in is only a lower bound
+    of what the camera saw there. Only the points' bounding box is converted."""
+    finite = points[np.all(np.isfinite(points), axis=-1)]
+    height, width = grey.shape
+    if not len(finite):
+        return np.full((*points.shape[:2], 2), -1.0, np.float32)
+    x0, y0 = np.clip(np.floor(finite.min(axis=0)).astype(int) - 1, 0, [width, height])
+    x1, y1 = np.clip(np.ceil(finite.max(axis=0)).astype(int) + 2, 0, [width, height])
+    crop = grey[y0:y1, x0:x1]
+    image = np.dstack([crop.astype(np.float32), (crop > SATURATED).astype(np.float32)])
+    local = (points - [x0, y0]).astype(np.float32)
+    return cv2.remap(image, local, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=(-1.0, -1.0))
+
+
+def _masked_mean(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per-row mean of the masked values, NaN where a row has none; shape (S,)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sum(values * mask, axis=1) / np.sum(mask, axis=1)
 
 
 def _normal_cdf_pdf(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
