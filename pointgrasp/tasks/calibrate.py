@@ -36,7 +36,7 @@ from pointgrasp.tasks.camera_correction import (
     depth_point,
     measure_depth_scale,
 )
-from pointgrasp.tasks.lens import lens_intrinsics, measure_sim_lens
+from pointgrasp.tasks.lens import lens_intrinsics, measure_sim_board
 
 STALE_ANGLE_DEG = 1.0
 SEARCH_STEPS, SEARCH_STEP_DEG = 4, 8.0      # shoulder sweep that looks for the marker
@@ -377,7 +377,8 @@ def calibrate_rig(rig, detector: MarkerDetector, method: str = "least_squares", 
     SCARA: ``least_squares`` or ``two_step`` (paper 002); Dobot: ``least_squares`` or
     ``three_point`` (paper 001). ``lens`` (:func:`pointgrasp.tasks.lens.read_lens`) is the
     measured colour lens, used for the whole calibration and stored with it; a simulated
-    rig measures its own from board views (:func:`pointgrasp.tasks.lens.measure_sim_lens`).
+    rig measures its own from board views (:func:`pointgrasp.tasks.lens.measure_sim_board`),
+    and its depth scale from the board's depth.
     Returns the record to store and a summary (with the error against the simulator's
     truth when the rig is simulated).
     """
@@ -391,17 +392,19 @@ def calibrate_rig(rig, detector: MarkerDetector, method: str = "least_squares", 
     # printed size) are common to all: weigh ArUco and depth by their noise alone.
     detector = copy.copy(detector)
     detector.noise = replace(detector.noise, depth_scale_std=0.0, size_std=0.0)
+    board = None
     if lens is None and rig.sim is not None:
-        lens = measure_sim_lens(rig.sim)
+        board = measure_sim_board(rig.sim)
+        lens = board.lens
     if lens is None:
-        return calibrate(rig, detector, method, seed)
+        return calibrate(rig, detector, method, seed, None)
     nominal = camera_info(rig)
     try:
         k = lens_intrinsics(lens, nominal["width"], nominal["height"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ParameterError(f"the lens does not fit this camera: {exc}") from None
     measured = replace(rig, camera=CorrectedCamera(rig.camera, FrameCorrection(intrinsics=k)))
-    record, summary = calibrate(measured, detector, method, seed)
+    record, summary = calibrate(measured, detector, method, seed, board)
     record = replace(record, camera=nominal, result={**record.result, "lens": lens})
     summary["lens"] = {key: lens[key] for key in ("fx", "fy", "cx", "cy", "distortion")}
     if rig.sim is not None:
@@ -421,13 +424,16 @@ def _unscaled(capture: ScaraCapture, scale: float) -> ScaraCapture:
                    plane_offset=capture.plane_offset / scale)
 
 
-def _calibrate_scara(rig, detector, method, seed):
+def _calibrate_scara(rig, detector, method, seed, board):
     spec = rig.spec
     bend = measure_depth_bend(rig.camera)
     camera = bend_corrected(rig.camera, bend.k)
     capture = capture_scara(rig.robot, camera, detector, spec.marker.id,
                             track_steps=DEPTH_TRACK_STEPS)
-    scale = measure_depth_scale(capture.track_depth, capture.track_commanded)
+    track_scale = measure_depth_scale(capture.track_depth, capture.track_commanded)
+    # A board of measured size, where there are views of it, is the better measure: the
+    # track's scale is kept in the quality report as a check.
+    scale = track_scale if board is None else board.depth_scale(bend.k)
     capture = _unscaled(capture, scale.scale)
     axis = (calibrate_two_step(capture) if method == "two_step"
             else calibrate_least_squares(capture, seed=seed))
@@ -438,6 +444,8 @@ def _calibrate_scara(rig, detector, method, seed):
     quality["plane_rms_mm"] = {"before_bend": 1000 * bend.rms_before,
                                "after_bend": 1000 * bend.rms_after}
     quality["depth_scale"] = scale.to_dict()
+    quality["depth_scale_from"] = "track" if board is None else "board"
+    quality["depth_scale_track"] = track_scale.to_dict()
     depth = {"depth_scale": scale.scale, "depth_scale_std": scale.std}
     record = CalibrationRecord(spec.name, camera_info(rig), axis.method,
                                {**axis.to_dict(), "depth_bend": bend.k, **depth},
@@ -459,7 +467,7 @@ in ``calibrate``'s track: 12 cm of travel give the depth scale to about 0.3 % (t
 capture's default 4 steps, 0.6 %); the simulated vicra's table is about 16 cm below."""
 
 
-def _calibrate_cartesian(rig, detector, method, seed):
+def _calibrate_cartesian(rig, detector, method, seed, board):
     from calibration.cartesian import fit_least_squares, three_point
 
     spec = rig.spec
@@ -476,12 +484,18 @@ def _calibrate_cartesian(rig, detector, method, seed):
     # commanded steps is reported, not applied: an encoder-less Dobot's believed positions
     # are off by its unknown start through the arm's non-linear kinematics, which biased
     # it by ~1.4 % (5 of its sigmas) on the simulated rig; a vertical-only track would not.
+    # A board's depth is not biased so; its scale is reported too, but not yet applied: the
+    # fit above is made in the uncorrected depth.
     result = {"T_cam_robot": T.tolist(), "fit_scale": scale}
-    record = CalibrationRecord(spec.name, camera_info(rig), method, result,
-                               capture.to_dict(), {"residual_rms_mm": rms,
-                                                   "depth_scale_unapplied": depth.to_dict()})
+    quality = {"residual_rms_mm": rms, "depth_scale_unapplied": depth.to_dict()}
     summary = {"method": method, "residual_rms_mm": rms, **result,
                "depth_scale_unapplied": depth.scale, "depth_scale_unapplied_std": depth.std}
+    if board is not None:
+        measured = board.depth_scale()
+        quality["depth_scale_board_unapplied"] = measured.to_dict()
+        summary["depth_scale_board_unapplied"] = measured.scale
+    record = CalibrationRecord(spec.name, camera_info(rig), method, result,
+                               capture.to_dict(), quality)
     if rig.sim is not None:
         # How far the calibration puts workspace points from where they are.
         grid = np.stack(np.meshgrid(np.linspace(*spec.workspace_radius, 4),
@@ -492,6 +506,9 @@ def _calibrate_cartesian(rig, detector, method, seed):
         summary["simulated_workspace_error_mm"] = float(1000 * np.median(errors))
         summary["simulated_workspace_max_error_mm"] = float(1000 * errors.max())
         summary["simulated_depth_scale_error"] = depth.scale / rig.sim.errors.depth_scale - 1
+        if board is not None:
+            summary["simulated_board_depth_scale_error"] = (
+                summary["depth_scale_board_unapplied"] / rig.sim.errors.depth_scale - 1)
     return record, summary
 
 

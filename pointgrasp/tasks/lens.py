@@ -4,8 +4,10 @@ On hardware a user prints a board (``pointgrasp board``), waves it before the ca
 runs ``pointgrasp calibrate-camera`` and hands its camera.json to ``pointgrasp calibrate
 --lens FILE``. On the simulated rig ``calibrate`` does the same by itself: it holds
 :data:`SIM_BOARD` before the seed's camera at :data:`SIM_BOARD_VIEWS` random poses
-(:func:`drivers.sim.board.board_views`, the views ``record --board`` records) and calibrates
-the lens from them. Either way the calibration file stores the lens under ``result.lens``
+(:func:`drivers.sim.board.board_views`, the views ``record --board`` records), calibrates
+the lens from them, and reads the depth sensor's scale off the board's depth
+(:meth:`BoardViews.depth_scale`): a board of measured size, as good on a Dobot as on a
+SCARA. Either way the calibration file stores the lens under ``result.lens``
 and ``--calibration FILE`` puts its intrinsics and distortion on every frame, so that
 the marker pose, the cloud and the calibration itself use the measured camera instead
 of the nominal one (on the simulated rig: focal length off by up to 1 %, principal point
@@ -15,7 +17,10 @@ by up to 3 px).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from drivers.frames import Intrinsics
 from pointgrasp.errors import PerceptionError, UsageError
@@ -26,26 +31,88 @@ defaults: it fits on A4)."""
 SIM_BOARD_VIEWS = 15
 
 
-def measure_sim_lens(sim) -> dict:
-    """The lens of the simulated rig ``sim`` (a ``SimRig``), from board views.
+BOARD_SCALE_FLOOR = 0.001
+"""Relative error (0.1 %) below which the board's depth scale is not trusted, whatever its
+views agree to: on simulated rigs (seeds 0-5) it erred by 0.02-0.17 % while its views'
+spread gave 0.02-0.03 % (a misregistration that the tilts of 15 views do not average
+out, and the fitted lens)."""
 
-    Returns
-    -------
-    dict
-        :func:`lens_entry` of the calibration.
+
+@dataclass
+class BoardViews:
+    """Views of a ChArUco board before the camera (RGB-D) and the lens measured from them.
+
+    Attributes
+    ----------
+    frames : list of RGBDFrame
+    views : tuple of calibration.lens.View
+        The board's corners found in ``frames``, by frame id.
+    lens : dict
+        :func:`lens_entry` of the lens calibration.
     """
+
+    frames: list
+    views: tuple
+    lens: dict
+
+    def depth_scale(self, bend: float = 0.0):
+        """The depth sensor's scale from the board: in each view, the depth over the board
+        (the radial ``bend`` taken out) against where the board's pose from its corners puts
+        it, a median per view; their mean, with its standard error or
+        :data:`BOARD_SCALE_FLOOR`, whichever is larger.
+
+        Returns
+        -------
+        calibration.sensor.DepthScale
+        """
+        import cv2
+
+        from calibration.sensor import DepthScale, radius2_image
+
+        k = lens_intrinsics(self.lens, self.lens["width"], self.lens["height"])
+        frames = {frame.id: frame for frame in self.frames}
+        ratios = []
+        for view in self.views:
+            depth = frames[view.name].depth
+            ok, rvec, tvec = cv2.solvePnP(view.object_points, view.image_points, k.K, k.D)
+            if not ok:
+                continue
+            normal = cv2.Rodrigues(rvec)[0][:, 2]
+            hull = cv2.convexHull(view.image_points.reshape(-1, 2).astype(np.float32))
+            inside = np.zeros(depth.shape, np.uint8)
+            cv2.fillConvexPoly(inside, hull.astype(np.int32), 1)
+            v, u = np.nonzero(cv2.erode(inside, np.ones((9, 9), np.uint8)) & (depth > 0))
+            if len(u) < 100:
+                continue
+            rays = k.undistort(np.stack([u, v], 1).astype(float))
+            true = float(normal @ tvec.ravel()) / (rays @ normal[:2] + normal[2])
+            gain = 1.0 + bend * radius2_image(depth.shape, k.cx, k.cy)[v, u]
+            ratios.append(float(np.median(depth[v, u] / gain / true)))
+        if len(ratios) < 3:
+            raise PerceptionError(f"the board's depth was read in {len(ratios)} views, at "
+                                  f"least 3 needed")
+        spread = float(np.std(ratios, ddof=1)) / math.sqrt(len(ratios))
+        return DepthScale(float(np.mean(ratios)), max(spread, BOARD_SCALE_FLOOR),
+                          len(ratios), float("nan"))
+
+
+def measure_sim_board(sim) -> BoardViews:
+    """Views of :data:`SIM_BOARD` before the simulated rig ``sim``'s camera (a ``SimRig``;
+    the views ``record --board`` records) and the lens calibrated from them."""
     from calibration.lens import BoardSpec, LensCalibrationError, calibrate_lens, detect_views
     from drivers.sim.board import CharucoSpec, board_views
 
     cols, rows, square, marker, dictionary = SIM_BOARD
-    views = board_views(sim.rig, sim.seed, SIM_BOARD_VIEWS,
-                        CharucoSpec(cols, rows, square, marker, dictionary), sim.profile)
-    images = [(frame.id, frame.color) for frame, _, _ in views]
+    frames = [frame for frame, _, _ in board_views(
+        sim.rig, sim.seed, SIM_BOARD_VIEWS, CharucoSpec(cols, rows, square, marker, dictionary),
+        sim.profile)]
     try:
-        detection = detect_views(images, BoardSpec(cols, rows, square, marker, dictionary))
-        return lens_entry(calibrate_lens(detection.views, detection.image_size))
+        detection = detect_views([(frame.id, frame.color) for frame in frames],
+                                 BoardSpec(cols, rows, square, marker, dictionary))
+        lens = lens_entry(calibrate_lens(detection.views, detection.image_size))
     except LensCalibrationError as exc:
         raise PerceptionError(f"the simulated lens cannot be calibrated: {exc}") from None
+    return BoardViews(frames, detection.views, lens)
 
 
 def lens_entry(lens) -> dict:

@@ -17,7 +17,7 @@ from drivers.frames import Intrinsics
 from drivers.sim import SimRig, load_rig
 from pointgrasp.errors import UsageError
 from pointgrasp.tasks.camera_correction import correction_from_record, load_correction
-from pointgrasp.tasks.lens import lens_intrinsics, measure_sim_lens, read_lens
+from pointgrasp.tasks.lens import lens_intrinsics, measure_sim_board, read_lens
 
 REPO = Path(__file__).resolve().parents[2]
 NOMINAL = Intrinsics(560.0, 560.0, 319.5, 239.5, 640, 480)
@@ -30,20 +30,33 @@ def run(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=300)
 
 
-def test_the_simulated_rig_measures_its_lens_from_board_views():
+def test_the_simulated_rig_measures_its_lens_and_depth_scale_from_board_views():
     sim = SimRig(load_rig("vicra"), seed=1, objects=0, targets=0)
     try:
-        lens = measure_sim_lens(sim)
+        board = measure_sim_board(sim)
+        lens = board.lens
         true = sim.true_intrinsics()
         nominal = sim.camera.intrinsics
+        scale = board.depth_scale(sim.errors.depth_radial)
+        true_scale = sim.errors.depth_scale
     finally:
         sim.close()
+    assert abs(true_scale - 1) >= 0.01                    # the drawn error: 1-2 %
+    assert abs(scale.scale / true_scale - 1) < 0.003 and scale.std >= 0.001
+    assert scale.n >= 12
     # The drawn errors (up to 1 % and 3 px) against what the views recover.
     assert abs(nominal.fx / true.fx - 1) > 5e-3 or np.hypot(nominal.cx - true.cx,
                                                            nominal.cy - true.cy) >= 1
     assert abs(lens["fx"] / true.fx - 1) < 2e-3 and abs(lens["fy"] / true.fy - 1) < 2e-3
     assert np.hypot(lens["cx"] - true.cx, lens["cy"] - true.cy) < 1.0
     assert lens["views_used"] >= 10 and lens["rms_px"] < 0.5
+
+
+def test_the_simulated_board_is_the_one_record_board_records():
+    from pointgrasp.cli.record import BOARD_DEFAULTS
+    from pointgrasp.tasks.lens import SIM_BOARD
+
+    assert SIM_BOARD[2:] == BOARD_DEFAULTS      # one board for calibrate and record --board
 
 
 def test_a_lens_fits_only_frames_of_its_size_and_holds_finite_values():
