@@ -71,7 +71,7 @@ class BoardViews:
 
         k = lens_intrinsics(self.lens, self.lens["width"], self.lens["height"])
         frames = {frame.id: frame for frame in self.frames}
-        ratios = []
+        ratios, distances = [], []
         for view in self.views:
             depth = frames[view.name].depth
             ok, rvec, tvec = cv2.solvePnP(view.object_points, view.image_points, k.K, k.D)
@@ -88,12 +88,16 @@ class BoardViews:
             true = float(normal @ tvec.ravel()) / (rays @ normal[:2] + normal[2])
             gain = 1.0 + bend * radius2_image(depth.shape, k.cx, k.cy)[v, u]
             ratios.append(float(np.median(depth[v, u] / gain / true)))
+            distances.append(float(np.median(true)))
         if len(ratios) < 3:
             raise PerceptionError(f"the board's depth was read in {len(ratios)} views, at "
                                   f"least 3 needed")
+        ratios = np.array(ratios)
         spread = float(np.std(ratios, ddof=1)) / math.sqrt(len(ratios))
-        return DepthScale(float(np.mean(ratios)), max(spread, BOARD_SCALE_FLOOR),
-                          len(ratios), float("nan"))
+        # residual: each view's depth at the board against the mean scale's (m)
+        residual = (ratios - ratios.mean()) * np.array(distances)
+        return DepthScale(float(ratios.mean()), max(spread, BOARD_SCALE_FLOOR), len(ratios),
+                          float(np.sqrt(np.mean(residual ** 2))))
 
 
 def measure_sim_board(sim) -> BoardViews:
