@@ -1,13 +1,15 @@
 """The depth sensor's scale, measured on the rig and applied with the rest of a calibration.
 
 ``pointgrasp calibrate`` measures the scale from depth-only marker centres
-(:func:`depth_point`) at the arm's commanded positions (:func:`measure_depth_scale`).
+(:func:`depth_point`) at the arm's commanded positions (:func:`measure_depth_scale`), or,
+where it has views of a board, from the board's depth
+(:meth:`pointgrasp.tasks.lens.BoardViews.depth_scale`).
 
-``pointgrasp marker --calibration FILE`` and ``pointgrasp perceive --calibration FILE``
-share :func:`load_correction`: the depth bend and scale ``pointgrasp calibrate`` measured
-(depth divided by ``s (1 + k r^2)``), the intrinsics and lens distortion when the file's
-``camera`` holds a measured lens (a ``distortion`` entry, as ``calibrate-camera`` writes),
-and the fusion's noise with the measured depth-scale uncertainty in place of the prior.
+``pointgrasp marker|perceive|batch --calibration FILE`` share :func:`load_correction`: the
+depth bend and scale ``pointgrasp calibrate`` measured (depth divided by
+``s (1 + k r^2)``), the lens it measured (``result.lens``) or the one a calibrate-camera
+camera.json holds, and the fusion's noise with the measured depth-scale uncertainty in
+place of the prior; :class:`CorrectedCamera` applies the same to a live camera.
 """
 
 from __future__ import annotations
