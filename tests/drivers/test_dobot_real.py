@@ -92,6 +92,12 @@ def settled(board, expected, hold_s: float = 0.3):
     return status
 
 
+def settled_at(board, q: dict) -> dict:
+    """:func:`settled` at the steps from the start pose to the joint angles ``q``."""
+    return settled(board, tuple(a - b for a, b in zip(steps_of(q), steps_of(start_pose()),
+                                                      strict=True)))
+
+
 def connect(board, **options) -> DobotRobot:
     """The driver on the board; a reply may take 1 s (a loaded machine slows the board)."""
     return DobotRobot(RIG, board.port, **{"servo_wait_s": 0.0, "timeout_s": 1.0, **options})
@@ -141,8 +147,7 @@ def test_several_joints_at_once_with_a_slow_joint_that_steps_sparsely(fresh):
         q["rear_arm"] -= 0.3 * DEG
         q["forearm"] += 7 * DEG
         assert robot.counters() == steps_of(q)
-        settled(fresh, tuple(a - b for a, b in zip(steps_of(q), steps_of(start_pose()),
-                                                     strict=True)))
+        settled_at(fresh, q)
 
 
 def test_a_host_late_with_every_slice_is_still_counted_exactly(fresh):
@@ -206,8 +211,7 @@ def test_stop_cuts_a_long_move_short_and_the_driver_goes_on(fresh):
         q["base"] -= 0.5 * DEG
         q["rear_arm"] += 0.5 * DEG
         assert robot.counters() == steps_of(q)
-        settled(fresh, tuple(a - b for a, b in zip(steps_of(q), steps_of(start_pose()),
-                                                     strict=True)))
+        settled_at(fresh, q)
 
 
 def test_pointgrasp_jog_on_a_fresh_board_half_a_degree(fresh):
